@@ -1,0 +1,74 @@
+"""The simplified 1-D agent (paper section `simplified_agent_modeling`, eq. `toy_dynamic`).
+
+State ``(x, v)`` on a line, action ``a in [-1, 1]`` (1-d).  One dynamics serves all four tasks,
+since the agent is never told which task it is in:
+
+* ``mass_damper`` (default): ``m dv/dt = F - c v - m g``, ``F = force_scale * a``, integrated
+  with semi-implicit Euler ``v' = clip(v + dt (F - c v - m g) / m, -v_max, v_max)``,
+  ``x' = x + dt v'``.
+* ``kinematic``: bounded kinematics ``x' = x + a_max a``, ``v' = (x' - x) / dt``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State
+
+from envs.base import TaskEnv
+from remap_jax.config import EnvConfig, SimplifiedConfig
+
+
+class PointState(NamedTuple):
+    x: jax.Array
+    v: jax.Array
+
+
+def point_step(p: PointState, action: jax.Array, cfg: SimplifiedConfig) -> PointState:
+    """One step of the simplified agent's dynamics (see module docstring)."""
+    a = jnp.clip(jnp.asarray(action, jnp.float32).reshape(()), -1.0, 1.0)
+    if cfg.dynamics == "mass_damper":
+        force = cfg.force_scale * a
+        acc = (force - cfg.damping * p.v) / cfg.mass - cfg.gravity
+        v = jnp.clip(p.v + cfg.dt * acc, -cfg.v_max, cfg.v_max)
+        return PointState(p.x + cfg.dt * v, v)
+    x = p.x + cfg.a_max * a
+    return PointState(x, (x - p.x) / cfg.dt)
+
+
+class SimplifiedAgent(TaskEnv):
+    """The simplified agent as a task env; observation ``(x, v)``."""
+
+    def __init__(self, cfg: EnvConfig):
+        super().__init__(cfg)
+        self.scfg = cfg.simplified
+
+    def _obs(self, p: PointState) -> jax.Array:
+        return jnp.stack([p.x, p.v]).astype(jnp.float32)
+
+    def _body_reset(self, key: jax.Array) -> State:
+        noise = self.scfg.reset_noise_scale * jax.random.uniform(key, (2,), jnp.float32, -1.0, 1.0)
+        p = PointState(noise[0], noise[1])
+        zero = jnp.zeros((), jnp.float32)
+        return State(pipeline_state=p, obs=self._obs(p), reward=zero, done=zero, metrics={}, info={})
+
+    def _body_step(self, state: State, action: jax.Array) -> State:
+        p = point_step(state.pipeline_state, action, self.scfg)
+        return state.replace(pipeline_state=p, obs=self._obs(p))
+
+    def abstract_state(self, state: State) -> tuple[jax.Array, jax.Array]:
+        return state.pipeline_state.x, state.pipeline_state.v
+
+    @property
+    def dt(self) -> float:
+        return self.scfg.dt
+
+    @property
+    def observation_size(self) -> int:
+        return 2
+
+    @property
+    def action_size(self) -> int:
+        return 1

@@ -1,0 +1,68 @@
+"""The four locomotion tasks (paper Table `tab:low_level_task_config`, SPEC section 1).
+
+Task ids double as the SMAI guidance channels of the low-level controller:
+``0 goal_forward, 1 goal_backward, 2 velocity_forward, 3 velocity_backward``.
+Goal tasks track the x position, velocity tasks the x velocity; the reward is the negative L1
+distance ``-|target - quantity|``.  The task lives in the env state (``info["task_id"]``,
+``info["target"]``), never in the observation.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from remap_jax.config import TASK_NAMES, TaskConfig
+
+GOAL_FORWARD, GOAL_BACKWARD, VELOCITY_FORWARD, VELOCITY_BACKWARD = range(4)
+NUM_TASKS = len(TASK_NAMES)
+# channel -> tracks velocity (True) or position (False)
+IS_VELOCITY = jnp.array([False, False, True, True])
+# the end of a range that is open: goal forward (0, 10] is open at its low end,
+# goal backward [-10, 0) at its high end; velocity ranges are closed.
+_OPEN_LOW = jnp.array([True, False, False, False])
+
+
+class Task(NamedTuple):
+    """One task instance: which task (int32 id) and its target (float32)."""
+
+    task_id: jax.Array
+    target: jax.Array
+
+
+def make_task(task_id: int | jax.Array, target: float | jax.Array) -> Task:
+    """A task with the dtypes the env state keeps (int32 id, float32 target)."""
+    return Task(jnp.asarray(task_id, jnp.int32), jnp.asarray(target, jnp.float32))
+
+
+def task_ids(cfg: TaskConfig) -> jax.Array:
+    """The ids of the enabled tasks."""
+    return jnp.array([TASK_NAMES.index(n) for n in cfg.enabled], jnp.int32)
+
+
+def sample_target(key: jax.Array, task_id: jax.Array, cfg: TaskConfig) -> jax.Array:
+    """A target drawn uniformly from ``task_id``'s range, respecting open ends."""
+    ranges = jnp.array(cfg.ranges(), jnp.float32)
+    lo, hi = ranges[task_id, 0], ranges[task_id, 1]
+    u = jax.random.uniform(key, (), jnp.float32)  # in [0, 1)
+    return jnp.where(_OPEN_LOW[task_id], hi - u * (hi - lo), lo + u * (hi - lo))
+
+
+def sample_task(key: jax.Array, cfg: TaskConfig) -> Task:
+    """A task drawn uniformly from the enabled tasks, then its target from its range."""
+    k_id, k_target = jax.random.split(key)
+    ids = task_ids(cfg)
+    task_id = ids[jax.random.randint(k_id, (), 0, ids.shape[0])]
+    return Task(task_id, sample_target(k_target, task_id, cfg))
+
+
+def task_quantity(x: jax.Array, vx: jax.Array, channel: jax.Array) -> jax.Array:
+    """``Phi_u``: the quantity channel ``u`` tracks (x for goal channels, vx for velocity)."""
+    return jnp.where(IS_VELOCITY[channel], vx, x)
+
+
+def task_reward(task: Task, x: jax.Array, vx: jax.Array) -> jax.Array:
+    """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`)."""
+    return -jnp.abs(task.target - task_quantity(x, vx, task.task_id))

@@ -1,0 +1,145 @@
+"""Orbax checkpoints of any training pytree, with its config and step.
+
+A checkpoint is a step folder ``DIR/<step>/`` holding the pytree (``state``) and a JSON record
+(``meta``: step, config, anything else the program wants back).  Orbax writes each one into a
+temporary folder and renames it on success, so a checkpoint is either whole or absent; a save
+never overwrites an existing step, and the oldest are dropped (``max_to_keep``) only after a
+newer one was written whole.  A missing or unreadable checkpoint raises an error that names the
+folder; nothing on disk is touched by a failed restore.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    """Base class of checkpoint errors."""
+
+
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
+    """No checkpoint where one was asked for."""
+
+
+class CheckpointCorruptError(CheckpointError):
+    """A checkpoint exists but cannot be read, or does not match the expected state."""
+
+
+class ConfigMismatchError(CheckpointError):
+    """Resuming with a config that differs from the one the checkpoint was made with."""
+
+
+def _json_ready(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_json_ready(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}.{k}" if prefix else str(k))
+        return out
+    return [] if a == b else [f"{prefix}: saved {a!r}, now {b!r}"]
+
+
+class Checkpointer:
+    """Saves and restores ``(state, meta)`` checkpoints in one folder."""
+
+    def __init__(self, directory: str | Path, max_to_keep: int | None = 3):
+        self.directory = Path(directory).absolute()
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._mngr = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
+        )
+
+    # ------------------------------------------------------------------ queries
+    def steps(self) -> list[int]:
+        self._mngr.reload()
+        return sorted(self._mngr.all_steps())
+
+    def latest_step(self) -> int | None:
+        steps = self.steps()
+        return steps[-1] if steps else None
+
+    # ------------------------------------------------------------------ save / restore
+    def save(self, step: int, state: Any, config: dict | None = None, **extra: Any) -> Path:
+        """Write checkpoint ``step`` and wait until it is on disk; returns its folder."""
+        step = int(step)
+        if step in self.steps():
+            raise CheckpointError(f"checkpoint step {step} already exists in {self.directory}; refusing to overwrite it")
+        meta = _json_ready({"step": step, "config": config or {}, **extra})
+        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+        self._mngr.wait_until_finished()
+        return self.directory / str(step)
+
+    def restore(self, target: Any, step: int | None = None, expect_config: dict | None = None) -> tuple[Any, dict]:
+        """Restore ``(state, meta)`` into the structure of ``target`` (newest step by default).
+
+        ``expect_config``: if given, the saved config must equal it (after JSON conversion),
+        else :class:`ConfigMismatchError` lists the differing fields.
+        """
+        steps = self.steps()
+        if not steps:
+            raise CheckpointNotFoundError(f"no checkpoint in {self.directory}")
+        if step is None:
+            step = steps[-1]
+        if step not in steps:
+            raise CheckpointNotFoundError(f"no checkpoint step {step} in {self.directory} (have {steps})")
+        where = self.directory / str(step)
+        try:
+            meta = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # orbax raises many types for unreadable files
+            raise CheckpointCorruptError(
+                f"checkpoint {where} is unreadable (its metadata): {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
+            ) from e
+        if expect_config is not None:
+            diffs = _diff(meta.get("config", {}), _json_ready(expect_config))
+            if diffs:
+                raise ConfigMismatchError(f"checkpoint {where} was made with another config: " + "; ".join(diffs[:10]))
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
+        try:
+            state = self._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
+        except Exception as e:
+            raise CheckpointCorruptError(
+                f"checkpoint {where} cannot be restored into the expected state: {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
+            ) from e
+        bad = [
+            jax.tree_util.keystr(p)
+            for (p, a), b in zip(jax.tree_util.tree_leaves_with_path(state), jax.tree_util.tree_leaves(target), strict=True)
+            if np.shape(a) != np.shape(b)
+        ]
+        if bad:
+            raise CheckpointCorruptError(f"checkpoint {where} has leaves of other shapes than expected: {bad[:5]}")
+        return state, meta
+
+    def close(self) -> None:
+        self._mngr.close()
+
+    def __enter__(self) -> Checkpointer:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def write_json(path: str | Path, obj: Any) -> None:
+    """Write JSON atomically (temporary file then rename), so a crash leaves the old file."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(_json_ready(obj), indent=2, sort_keys=True))
+    tmp.replace(path)

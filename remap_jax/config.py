@@ -1,0 +1,581 @@
+"""Configs, presets and validation (SPEC section 3).
+
+Every config is a frozen dataclass of *static* values (shapes, batch sizes, horizons, network
+widths) that ``make_*`` closes over; every value that a sweep may vary lives in an ``*HParams``
+``flax.struct.dataclass`` of JAX scalars that is passed to the jitted program as an argument,
+so a sweep is a ``jax.vmap`` over it.
+
+``validate(cfg)`` runs before anything is compiled and raises :class:`ConfigError`, which names
+the field, the value and what is allowed.  Presets: ``smoke`` (CPU, seconds, for CI), ``cpu``
+(a real but small run on 2 CPU cores) and ``paper`` (full scale, GPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, Literal
+
+import jax.numpy as jnp
+from flax import struct
+
+ALL_ENVS: tuple[str, ...] = ("simplified", "hopper", "walker2d", "halfcheetah", "ant")
+BODIES: tuple[str, ...] = ALL_ENVS[1:]
+TASK_NAMES: tuple[str, ...] = (
+    "goal_forward",
+    "goal_backward",
+    "velocity_forward",
+    "velocity_backward",
+)
+PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
+PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
+
+
+class ConfigError(ValueError):
+    """A config value is outside what the program accepts."""
+
+    def __init__(self, field_name: str, value: Any, allowed: str):
+        self.field_name, self.value, self.allowed = field_name, value, allowed
+        super().__init__(f"config field `{field_name}` = {value!r} is invalid: allowed {allowed}")
+
+
+# --------------------------------------------------------------------------- env and tasks
+
+
+@dataclass(frozen=True)
+class TaskConfig:
+    """Target ranges of the four tasks (paper Table `tab:low_level_task_config`).
+
+    Goal forward is ``(0, 10]`` and goal backward ``[-10, 0)``: the end at the start position
+    is open, so a goal task never asks the agent to stay where it is.
+    """
+
+    goal_forward: tuple[float, float] = (0.0, 10.0)
+    goal_backward: tuple[float, float] = (-10.0, 0.0)
+    velocity_forward: tuple[float, float] = (1.0, 3.0)
+    velocity_backward: tuple[float, float] = (-3.0, -1.0)
+    # which tasks an episode samples from (names of TASK_NAMES); all four by default
+    enabled: tuple[str, ...] = TASK_NAMES
+
+    def ranges(self) -> tuple[tuple[float, float], ...]:
+        """Ranges in task-id order."""
+        return tuple(getattr(self, n) for n in TASK_NAMES)
+
+
+@dataclass(frozen=True)
+class SimplifiedConfig:
+    """The 1-D simplified agent (paper eq. `toy_dynamic`; SPEC section 7 for the numbers).
+
+    ``mass_damper``: ``m dv/dt = F - c v - m g`` with ``F = force_scale * a``, semi-implicit
+    Euler, velocity clipped to ``+-v_max``.  ``kinematic``: ``x' = x + a_max * a``.
+    """
+
+    dynamics: Literal["mass_damper", "kinematic"] = "mass_damper"
+    mass: float = 1.0
+    damping: float = 10.0
+    force_scale: float = 50.0
+    gravity: float = 0.0
+    dt: float = 0.1
+    v_max: float = 5.0
+    a_max: float = 0.5
+    reset_noise_scale: float = 0.0
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """One environment: which body, its horizon, the task suite and the abstract state.
+
+    ``horizon`` is the default episode length in env steps; the episode wrapper keeps it in the
+    env state, so a curriculum can change it without recompiling.
+    """
+
+    name: str = "simplified"
+    horizon: int = 200
+    abstract_state: Literal["com", "root"] = "com"
+    tasks: TaskConfig = field(default_factory=TaskConfig)
+    # MJX bodies: brax's defaults where None
+    reset_noise_scale: float | None = None
+    terminate_when_unhealthy: bool = True
+    simplified: SimplifiedConfig = field(default_factory=SimplifiedConfig)
+
+
+DEFAULT_HORIZON = {"simplified": 200, "hopper": 1000, "walker2d": 1000, "halfcheetah": 1000, "ant": 1000}
+
+
+def env_config(name: str, **overrides: Any) -> EnvConfig:
+    """The default config of env ``name`` with ``overrides`` (nested dataclasses as objects)."""
+    if name not in ALL_ENVS:
+        raise ConfigError("env.name", name, f"one of {ALL_ENVS}")
+    cfg = EnvConfig(name=name, horizon=DEFAULT_HORIZON[name])
+    known = {f.name for f in fields(EnvConfig)}
+    unknown = set(overrides) - known
+    if unknown:
+        raise ConfigError(f"env.{sorted(unknown)[0]}", overrides[sorted(unknown)[0]], f"a field of EnvConfig {sorted(known)}")
+    return dataclasses.replace(cfg, **overrides)
+
+
+# --------------------------------------------------------------------------- algorithms
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Static part of SAC (shapes and loop sizes)."""
+
+    hidden: tuple[int, ...] = (256, 256)
+    num_envs: int = 16
+    batch_size: int = 256
+    replay_size: int = 100_000
+    prefill_steps: int = 1_000  # env steps per env before learning starts (random actions)
+    grad_updates_per_step: int = 1
+    normalize_observations: bool = False
+    num_devices: int = 1
+
+
+@struct.dataclass
+class SACHParams:
+    """Sweepable SAC hyperparameters (JAX scalars, vmappable)."""
+
+    lr_actor: jnp.ndarray
+    lr_critic: jnp.ndarray
+    lr_alpha: jnp.ndarray
+    gamma: jnp.ndarray
+    tau: jnp.ndarray
+    target_entropy_scale: jnp.ndarray  # target entropy = scale * (-action_dim)
+    init_alpha: jnp.ndarray
+
+    @classmethod
+    def default(cls, **kw: float) -> SACHParams:
+        vals = dict(lr_actor=3e-4, lr_critic=3e-4, lr_alpha=3e-4, gamma=0.99, tau=0.005, target_entropy_scale=1.0, init_alpha=1.0)
+        vals.update(kw)
+        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+
+
+@dataclass(frozen=True)
+class DPMMConfig:
+    """Static part of the DPMM prior (stick-breaking VI, Hughes & Sudderth 2013)."""
+
+    prior: str = "dpmm"  # one of PRIORS
+    k_max: int = 16
+    num_batches: int = 4  # MemoVB batches the latent buffer is cut into
+    passes: int = 2
+    birth_components: int = 4
+    gmm_k: int = 2
+
+
+@struct.dataclass
+class DPMMHParams:
+    """Sweepable DPMM hyperparameters."""
+
+    alpha: jnp.ndarray  # DP concentration
+
+    @classmethod
+    def default(cls, alpha: float = 5.0) -> DPMMHParams:
+        return cls(alpha=jnp.asarray(alpha, jnp.float32))
+
+
+@dataclass(frozen=True)
+class MetaConfig:
+    """Meta-knowledge acquisition on the simplified agent (paper section `meta_knowledge_acquisition`)."""
+
+    env: EnvConfig = field(default_factory=lambda: env_config("simplified"))
+    context_len: int = 48
+    latent_dim: int = 4
+    gru_hidden: int = 25
+    decoder_hidden: int = 35
+    epochs: int = 1000
+    trajectories_per_epoch: int = 80
+    rec_steps_per_epoch: int = 128
+    rec_batch_size: int = 4096
+    latent_buffer_size: int = 4096
+    sac: SACConfig = field(default_factory=SACConfig)
+    dpmm: DPMMConfig = field(default_factory=DPMMConfig)
+
+
+@struct.dataclass
+class MetaHParams:
+    """Sweepable weights of the task-inference loss (paper eq. `rec_loss`)."""
+
+    lr_vae: jnp.ndarray
+    lambda_s: jnp.ndarray
+    lambda_r: jnp.ndarray
+    lambda_y: jnp.ndarray
+    beta_kl: jnp.ndarray
+
+    @classmethod
+    def default(cls, **kw: float) -> MetaHParams:
+        vals = dict(lr_vae=3e-4, lambda_s=1 / 3, lambda_r=1 / 3, lambda_y=0.05, beta_kl=1e-3)
+        vals.update(kw)
+        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+
+
+@dataclass(frozen=True)
+class CurriculumConfig:
+    """Low-level curriculum as pure functions of the epoch (SPEC section 4)."""
+
+    horizons: tuple[int, ...] = (1000,)
+    horizon_epochs: tuple[int, ...] = ()  # epoch at which horizons[i+1] starts
+    vel_half_until: int = 200  # E_vel
+    switches: tuple[int, ...] = (0, 2, 3, 6)  # C(e) command switches per rollout
+    switch_epochs: tuple[int, ...] = (100, 200, 300)
+    wide_reset_from: int = -1  # E_rand, -1: never
+    perf_switch_prob: float = 0.2
+    perf_switch_threshold: float = 0.1
+
+
+@dataclass(frozen=True)
+class LowLevelConfig:
+    """Low-level SMAI controller for one body (paper section `lowlevelpretrain`)."""
+
+    env: EnvConfig = field(default_factory=lambda: env_config("halfcheetah"))
+    epochs: int = 300
+    rollouts_per_epoch: int = 20
+    reward: Literal["squared", "absolute"] = "squared"
+    sac: SACConfig = field(default_factory=lambda: SACConfig(hidden=(300, 300, 300, 300)))
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+
+
+@dataclass(frozen=True)
+class DeployConfig:
+    """Deployment / reutilization (paper section `metareuse`)."""
+
+    episodes_per_task: int = 50
+    high_level_steps: int = 100
+    max_stride: int = 20
+    seeds: int = 5
+    target_source: Literal["task", "inferred"] = "task"
+    adaptation_episodes: int = 50
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """All stages; ``agents`` are the bodies the pipeline runs on."""
+
+    preset: str = "cpu"
+    agents: tuple[str, ...] = BODIES
+    meta: MetaConfig = field(default_factory=MetaConfig)
+    low_level: LowLevelConfig = field(default_factory=LowLevelConfig)
+    deploy: DeployConfig = field(default_factory=DeployConfig)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _positive(name: str, value: int | float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ConfigError(name, value, "a finite number > 0")
+
+
+def _nonneg(name: str, value: int | float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        raise ConfigError(name, value, "a finite number >= 0")
+
+
+def _one_of(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(name, value, f"one of {allowed}")
+
+
+def _increasing(name: str, value: tuple[int, ...]) -> None:
+    if any(b <= a for a, b in itertools.pairwise(value)):
+        raise ConfigError(name, value, "strictly increasing values")
+
+
+def validate_tasks(cfg: TaskConfig, prefix: str = "env.tasks") -> None:
+    for n in TASK_NAMES:
+        lo, hi = getattr(cfg, n)
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ConfigError(f"{prefix}.{n}", (lo, hi), "a non-empty finite range (low < high)")
+    if not cfg.enabled:
+        raise ConfigError(f"{prefix}.enabled", cfg.enabled, f"a non-empty subset of {TASK_NAMES}")
+    for n in cfg.enabled:
+        _one_of(f"{prefix}.enabled", n, TASK_NAMES)
+    g_f, g_b = cfg.goal_forward, cfg.goal_backward
+    if g_f[0] < 0 or g_b[1] > 0:
+        raise ConfigError(f"{prefix}.goal_forward/goal_backward", (g_f, g_b), "forward goals >= 0 and backward goals <= 0")
+
+
+def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
+    _one_of(f"{prefix}.name", cfg.name, ALL_ENVS)
+    if not isinstance(cfg.horizon, int) or cfg.horizon <= 0:
+        raise ConfigError(f"{prefix}.horizon", cfg.horizon, "an integer > 0")
+    _one_of(f"{prefix}.abstract_state", cfg.abstract_state, ("com", "root"))
+    validate_tasks(cfg.tasks, f"{prefix}.tasks")
+    if cfg.reset_noise_scale is not None:
+        _nonneg(f"{prefix}.reset_noise_scale", cfg.reset_noise_scale)
+    s = cfg.simplified
+    _one_of(f"{prefix}.simplified.dynamics", s.dynamics, ("mass_damper", "kinematic"))
+    for n in ("mass", "dt", "v_max", "a_max", "force_scale"):
+        _positive(f"{prefix}.simplified.{n}", getattr(s, n))
+    _nonneg(f"{prefix}.simplified.damping", s.damping)
+    _nonneg(f"{prefix}.simplified.reset_noise_scale", s.reset_noise_scale)
+
+
+def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
+    for n in ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "num_devices"):
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _nonneg(f"{prefix}.prefill_steps", cfg.prefill_steps)
+    if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
+        raise ConfigError(f"{prefix}.hidden", cfg.hidden, "a non-empty tuple of positive widths")
+    for n in ("num_envs", "batch_size"):
+        if getattr(cfg, n) % cfg.num_devices:
+            raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), f"a multiple of {prefix}.num_devices={cfg.num_devices}")
+    if cfg.replay_size < cfg.batch_size:
+        raise ConfigError(f"{prefix}.replay_size", cfg.replay_size, f">= {prefix}.batch_size={cfg.batch_size}")
+    if cfg.replay_size % cfg.num_envs:
+        raise ConfigError(f"{prefix}.replay_size", cfg.replay_size, f"a multiple of {prefix}.num_envs={cfg.num_envs}")
+
+
+def validate_dpmm(cfg: DPMMConfig, prefix: str = "dpmm") -> None:
+    _one_of(f"{prefix}.prior", cfg.prior, PRIORS)
+    if not isinstance(cfg.k_max, int) or cfg.k_max < 1:
+        raise ConfigError(f"{prefix}.k_max", cfg.k_max, "an integer >= 1")
+    for n in ("num_batches", "passes"):
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer >= 1")
+    if not 1 <= cfg.birth_components <= cfg.k_max:
+        raise ConfigError(f"{prefix}.birth_components", cfg.birth_components, f"1..k_max={cfg.k_max}")
+    if not 1 <= cfg.gmm_k <= cfg.k_max:
+        raise ConfigError(f"{prefix}.gmm_k", cfg.gmm_k, f"1..k_max={cfg.k_max}")
+
+
+def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
+    validate_env(cfg.env, f"{prefix}.env")
+    if cfg.env.name != "simplified":
+        raise ConfigError(f"{prefix}.env.name", cfg.env.name, "'simplified' (meta-knowledge is learned on the simplified agent)")
+    for n in (
+        "context_len",
+        "latent_dim",
+        "gru_hidden",
+        "decoder_hidden",
+        "epochs",
+        "trajectories_per_epoch",
+        "rec_steps_per_epoch",
+        "rec_batch_size",
+        "latent_buffer_size",
+    ):
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    if cfg.context_len > cfg.env.horizon:
+        raise ConfigError(f"{prefix}.context_len", cfg.context_len, f"<= {prefix}.env.horizon={cfg.env.horizon}")
+    validate_sac(cfg.sac, f"{prefix}.sac")
+    validate_dpmm(cfg.dpmm, f"{prefix}.dpmm")
+    if cfg.latent_buffer_size % cfg.dpmm.num_batches:
+        raise ConfigError(
+            f"{prefix}.latent_buffer_size", cfg.latent_buffer_size, f"a multiple of {prefix}.dpmm.num_batches={cfg.dpmm.num_batches}"
+        )
+
+
+def validate_curriculum(cfg: CurriculumConfig, prefix: str = "curriculum") -> None:
+    if not cfg.horizons or any((not isinstance(h, int)) or h <= 0 for h in cfg.horizons):
+        raise ConfigError(f"{prefix}.horizons", cfg.horizons, "a non-empty tuple of integers > 0")
+    _increasing(f"{prefix}.horizons", cfg.horizons)
+    if len(cfg.horizon_epochs) != len(cfg.horizons) - 1:
+        raise ConfigError(
+            f"{prefix}.horizon_epochs", cfg.horizon_epochs, f"{len(cfg.horizons) - 1} epochs (one per horizon after the first)"
+        )
+    _increasing(f"{prefix}.horizon_epochs", cfg.horizon_epochs)
+    if len(cfg.switch_epochs) != len(cfg.switches) - 1:
+        raise ConfigError(
+            f"{prefix}.switch_epochs", cfg.switch_epochs, f"{len(cfg.switches) - 1} epochs (one per switch count after the first)"
+        )
+    _increasing(f"{prefix}.switch_epochs", cfg.switch_epochs)
+    if any(c < 0 or c >= min(cfg.horizons) for c in cfg.switches):
+        raise ConfigError(f"{prefix}.switches", cfg.switches, f"counts in [0, {min(cfg.horizons)}) (fewer switches than steps)")
+    if not 0.0 <= cfg.perf_switch_prob <= 1.0:
+        raise ConfigError(f"{prefix}.perf_switch_prob", cfg.perf_switch_prob, "a probability in [0, 1]")
+    _nonneg(f"{prefix}.perf_switch_threshold", cfg.perf_switch_threshold)
+
+
+def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
+    validate_env(cfg.env, f"{prefix}.env")
+    _one_of(f"{prefix}.env.name", cfg.env.name, BODIES)
+    for n in ("epochs", "rollouts_per_epoch"):
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _one_of(f"{prefix}.reward", cfg.reward, ("squared", "absolute"))
+    validate_sac(cfg.sac, f"{prefix}.sac")
+    validate_curriculum(cfg.curriculum, f"{prefix}.curriculum")
+
+
+def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
+    for n in ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes"):
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _one_of(f"{prefix}.target_source", cfg.target_source, ("task", "inferred"))
+
+
+def validate_pipeline(cfg: PipelineConfig) -> None:
+    _one_of("preset", cfg.preset, PRESETS)
+    if not cfg.agents:
+        raise ConfigError("agents", cfg.agents, f"a non-empty subset of {BODIES}")
+    for a in cfg.agents:
+        _one_of("agents", a, BODIES)
+    validate_meta(cfg.meta)
+    validate_low_level(cfg.low_level)
+    validate_deploy(cfg.deploy)
+
+
+_VALIDATORS = {
+    TaskConfig: validate_tasks,
+    EnvConfig: validate_env,
+    SACConfig: validate_sac,
+    DPMMConfig: validate_dpmm,
+    MetaConfig: validate_meta,
+    CurriculumConfig: validate_curriculum,
+    LowLevelConfig: validate_low_level,
+    DeployConfig: validate_deploy,
+    PipelineConfig: validate_pipeline,
+}
+
+
+def validate(cfg: Any) -> Any:
+    """Validate any config of this module; returns it unchanged so calls can be chained."""
+    fn = _VALIDATORS.get(type(cfg))
+    if fn is None:
+        raise TypeError(f"no validator for {type(cfg).__name__}")
+    fn(cfg)
+    return cfg
+
+
+# --------------------------------------------------------------------------- presets
+
+# Per-body low-level schedules from the authors' code (SPEC section 7); epochs of 20 rollouts.
+_BODY_CURRICULA = {
+    "halfcheetah": CurriculumConfig(
+        horizons=(1000,), horizon_epochs=(), vel_half_until=200, switches=(0, 2, 3, 6), switch_epochs=(100, 200, 300)
+    ),
+    "walker2d": CurriculumConfig(
+        horizons=(300, 500, 700), horizon_epochs=(350, 700), vel_half_until=200, switches=(0, 2, 4), switch_epochs=(250, 400)
+    ),
+    "ant": CurriculumConfig(
+        horizons=(200, 250, 350, 500),
+        horizon_epochs=(150, 400, 800),
+        vel_half_until=200,
+        switches=(0, 1, 2),
+        switch_epochs=(450, 800),
+        wide_reset_from=1200,
+    ),
+    "hopper": CurriculumConfig(
+        horizons=(300, 500, 700), horizon_epochs=(350, 700), vel_half_until=200, switches=(0, 2, 4), switch_epochs=(250, 400)
+    ),
+}
+_BODY_EPOCHS = {"halfcheetah": 300, "ant": 1500, "walker2d": 3000, "hopper": 3000}
+
+
+def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
+    """Per-body low-level config for a preset."""
+    _one_of("preset", preset, PRESETS)
+    _one_of("agent", agent, BODIES)
+    cur = _BODY_CURRICULA[agent]
+    if preset == "paper":
+        return LowLevelConfig(
+            env=env_config(agent, horizon=max(cur.horizons)),
+            epochs=_BODY_EPOCHS[agent],
+            rollouts_per_epoch=20,
+            sac=SACConfig(
+                hidden=(300, 300, 300, 300), num_envs=128, batch_size=256, replay_size=1_024_000, prefill_steps=100, grad_updates_per_step=8
+            ),
+            curriculum=cur,
+        )
+    # small runs: short horizons, scaled schedules
+    scale = 0.01 if preset == "smoke" else 0.1
+    horizons = (16, 32) if preset == "smoke" else tuple(max(50, h // 5) for h in cur.horizons)
+    horizons = tuple(sorted(set(horizons)))
+    small = CurriculumConfig(
+        horizons=horizons,
+        horizon_epochs=tuple(range(1, len(horizons))),
+        vel_half_until=max(1, int(cur.vel_half_until * scale)),
+        switches=(0, 1, 2),
+        switch_epochs=(1, 2),
+        wide_reset_from=-1 if cur.wide_reset_from < 0 else max(1, int(cur.wide_reset_from * scale)),
+    )
+    if preset == "smoke":
+        return LowLevelConfig(
+            env=env_config(agent, horizon=max(horizons)),
+            epochs=2,
+            rollouts_per_epoch=1,
+            sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=1024, prefill_steps=8, grad_updates_per_step=1),
+            curriculum=small,
+        )
+    return LowLevelConfig(
+        env=env_config(agent, horizon=max(horizons)),
+        epochs=max(20, int(_BODY_EPOCHS[agent] * scale)),
+        rollouts_per_epoch=4,
+        sac=SACConfig(hidden=(128, 128), num_envs=16, batch_size=256, replay_size=100_000, prefill_steps=50, grad_updates_per_step=1),
+        curriculum=small,
+    )
+
+
+def meta_preset(preset: str) -> MetaConfig:
+    _one_of("preset", preset, PRESETS)
+    if preset == "paper":
+        return MetaConfig(
+            sac=SACConfig(
+                hidden=(256, 256), num_envs=80, batch_size=512, replay_size=1_000_000, prefill_steps=200, grad_updates_per_step=1
+            ),
+            dpmm=DPMMConfig(k_max=16, num_batches=4, passes=2, birth_components=4),
+        )
+    if preset == "smoke":
+        return MetaConfig(
+            env=env_config("simplified", horizon=32),
+            context_len=8,
+            gru_hidden=8,
+            decoder_hidden=16,
+            epochs=2,
+            trajectories_per_epoch=4,
+            rec_steps_per_epoch=2,
+            rec_batch_size=32,
+            latent_buffer_size=64,
+            sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=512, prefill_steps=8),
+            dpmm=DPMMConfig(k_max=8, num_batches=2, passes=1, birth_components=2),
+        )
+    return MetaConfig(
+        epochs=60,
+        trajectories_per_epoch=32,
+        rec_steps_per_epoch=32,
+        rec_batch_size=512,
+        latent_buffer_size=2048,
+        sac=SACConfig(hidden=(128, 128), num_envs=32, batch_size=256, replay_size=200_000, prefill_steps=50),
+        dpmm=DPMMConfig(k_max=12, num_batches=4, passes=2, birth_components=4),
+    )
+
+
+def deploy_preset(preset: str) -> DeployConfig:
+    _one_of("preset", preset, PRESETS)
+    if preset == "smoke":
+        return DeployConfig(episodes_per_task=2, high_level_steps=8, max_stride=4, seeds=2, adaptation_episodes=2)
+    if preset == "cpu":
+        return DeployConfig(episodes_per_task=10, high_level_steps=100, seeds=5, adaptation_episodes=10)
+    return DeployConfig()
+
+
+def get_preset(preset: str, agents: tuple[str, ...] = BODIES) -> PipelineConfig:
+    """The named pipeline preset; the low-level config is that of ``agents[0]``."""
+    _one_of("preset", preset, PRESETS)
+    cfg = PipelineConfig(
+        preset=preset,
+        agents=tuple(agents),
+        meta=meta_preset(preset),
+        low_level=low_level_preset(preset, agents[0]) if agents else LowLevelConfig(),
+        deploy=deploy_preset(preset),
+    )
+    return validate(cfg)
+
+
+def to_dict(cfg: Any) -> Any:
+    """A JSON-ready view of a config (dataclasses to dicts, tuples to lists)."""
+    if is_dataclass(cfg) and not isinstance(cfg, type):
+        return {f.name: to_dict(getattr(cfg, f.name)) for f in fields(cfg)}
+    if isinstance(cfg, (tuple, list)):
+        return [to_dict(v) for v in cfg]
+    if hasattr(cfg, "item") and getattr(cfg, "shape", None) == ():
+        return cfg.item()
+    return cfg

@@ -1,0 +1,151 @@
+"""Run directories: ``config.json``, ``metrics.jsonl``, TensorBoard events (SPEC section 3).
+
+``config.json`` records the config, the git commit, the package versions and the device.
+A run directory that already holds a run is never overwritten: start a new ``--out`` or pass
+``--resume``.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import subprocess
+import time
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from remap_jax.checkpoint import _json_ready, write_json
+
+PACKAGES = ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "distrax", "orbax-checkpoint", "numpy", "scikit-learn")
+
+
+class RunDirError(RuntimeError):
+    """The output folder cannot be used as asked."""
+
+
+def git_commit() -> str | None:
+    try:
+        root = Path(__file__).resolve().parent.parent
+        out = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def package_versions() -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for p in PACKAGES:
+        try:
+            out[p] = metadata.version(p)
+        except metadata.PackageNotFoundError:
+            out[p] = None
+    return out
+
+
+def device_info() -> dict[str, Any]:
+    d = jax.devices()[0]
+    return {
+        "platform": d.platform,
+        "device_kind": d.device_kind,
+        "device_count": jax.device_count(),
+        "host": platform.node(),
+        "processor": platform.processor() or platform.machine(),
+    }
+
+
+def device_name() -> str:
+    """A short name of the device that produced a number (e.g. 'NVIDIA H100 80GB HBM3', 'cpu x2')."""
+    d = jax.devices()[0]
+    if d.platform == "cpu":
+        import os
+
+        return f"cpu ({os.cpu_count()} cores)"
+    return d.device_kind
+
+
+class RunDir:
+    """One run's output folder."""
+
+    def __init__(self, out: str | Path, config: Any, resume: bool = False, tensorboard: bool = True):
+        from remap_jax.config import to_dict
+
+        self.path = Path(out)
+        cfg_file = self.path / "config.json"
+        if cfg_file.exists() and not resume:
+            raise RunDirError(f"{self.path} already holds a run (config.json); pass --resume to continue it or choose another --out")
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.config = to_dict(config)
+        if resume and cfg_file.exists():
+            saved = json.loads(cfg_file.read_text()).get("config")
+            if saved is not None and saved != _json_ready(self.config):
+                raise RunDirError(f"--resume with a config that differs from {cfg_file}; use the same preset and overrides")
+        else:
+            write_json(
+                cfg_file,
+                {
+                    "config": self.config,
+                    "git_commit": git_commit(),
+                    "packages": package_versions(),
+                    "device": device_info(),
+                    "created": time.time(),
+                },
+            )
+        self._metrics = open(self.path / "metrics.jsonl", "a")  # noqa: SIM115 (kept open for the run)
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._tb = SummaryWriter(str(self.path / "tb"))
+
+    def log(self, step: int, **metrics: Any) -> None:
+        """Append one JSON line and TensorBoard scalars for the numeric entries."""
+        row = {"step": int(step), **_json_ready(metrics)}
+        self._metrics.write(json.dumps(row) + "\n")
+        self._metrics.flush()
+        if self._tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, (int, float)) and np.isfinite(v):
+                    self._tb.add_scalar(k, v, int(step))
+            self._tb.flush()
+
+    def close(self) -> None:
+        self._metrics.close()
+        if self._tb is not None:
+            self._tb.close()
+
+    def __enter__(self) -> RunDir:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def update_markdown_section(path: str | Path, section: str, body: str, title: str | None = None) -> None:
+    """Replace (or append) the block between ``<!-- BEGIN section -->`` and ``<!-- END section -->``."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else (f"# {title}\n" if title else "")
+    begin, end = f"<!-- BEGIN {section} -->", f"<!-- END {section} -->"
+    block = f"{begin}\n{body.rstrip()}\n{end}"
+    if begin in text and end in text:
+        pre, rest = text.split(begin, 1)
+        _, post = rest.split(end, 1)
+        text = pre + block + post
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+
+
+def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines)

@@ -1,0 +1,45 @@
+"""Shared fixtures.  MJX programs cost 10-25 s each to compile on this CPU, so every body is
+built and its batched reset/step compiled once per session (SPEC section 8), and JAX's
+persistent compilation cache is on for the whole run."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+import pytest
+
+_CACHE = Path(os.environ.get("REMAP_JAX_TEST_CACHE", Path(__file__).resolve().parent.parent / ".jax_cache"))
+jax.config.update("jax_compilation_cache_dir", str(_CACHE))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+BATCH = 2  # one batch size for every MJX test, so compiled programs are shared
+
+
+class BatchedBody:
+    """A body, its batched training stack, and jitted reset/step for it."""
+
+    def __init__(self, name: str, horizon: int = 1000):
+        import envs
+
+        self.env = envs.make(name, horizon=horizon)
+        self.stack = envs.wrap(self.env, BATCH)
+        self.reset = jax.jit(self.stack.reset)
+        self.step = jax.jit(self.stack.step)
+
+
+_BODIES: dict[str, BatchedBody] = {}
+
+
+@pytest.fixture(scope="session")
+def body():
+    """``body(name)`` -> the session's :class:`BatchedBody` for ``name``."""
+
+    def get(name: str) -> BatchedBody:
+        if name not in _BODIES:
+            _BODIES[name] = BatchedBody(name)
+        return _BODIES[name]
+
+    return get

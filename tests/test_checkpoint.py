@@ -1,0 +1,90 @@
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from remap_jax.checkpoint import (
+    CheckpointCorruptError,
+    CheckpointError,
+    Checkpointer,
+    CheckpointNotFoundError,
+    ConfigMismatchError,
+)
+
+
+class TrainState(NamedTuple):
+    params: dict
+    step: jax.Array
+    key: jax.Array
+
+
+def _state(seed: int = 0) -> TrainState:
+    k = jax.random.PRNGKey(seed)
+    return TrainState(
+        params={"w": jax.random.normal(k, (3, 4)), "b": jnp.arange(4, dtype=jnp.float32) * 1e-7},
+        step=jnp.int32(17 + seed),
+        key=jax.random.split(k)[0],
+    )
+
+
+def _assert_equal(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        assert np.asarray(x).dtype == np.asarray(y).dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_round_trip_is_exact(tmp_path):
+    ck = Checkpointer(tmp_path / "ck")
+    st = _state()
+    ck.save(5, st, config={"lr": 3e-4, "hidden": (32, 32)}, env_steps=1234)
+    restored, meta = ck.restore(_state(1))
+    _assert_equal(restored, st)
+    assert isinstance(restored, TrainState)
+    assert meta == {"step": 5, "config": {"lr": 3e-4, "hidden": [32, 32]}, "env_steps": 1234}
+    ck.restore(_state(1), expect_config={"lr": 3e-4, "hidden": (32, 32)})  # same config: fine
+    with pytest.raises(ConfigMismatchError, match="lr"):
+        ck.restore(_state(1), expect_config={"lr": 1e-3, "hidden": (32, 32)})
+
+
+def test_missing_checkpoint(tmp_path):
+    ck = Checkpointer(tmp_path / "none")
+    with pytest.raises(CheckpointNotFoundError, match="no checkpoint"):
+        ck.restore(_state())
+    ck.save(1, _state())
+    with pytest.raises(CheckpointNotFoundError, match="step 9"):
+        ck.restore(_state(), step=9)
+
+
+def test_never_overwrites_and_keeps_newest(tmp_path):
+    ck = Checkpointer(tmp_path / "ck", max_to_keep=2)
+    for s in (1, 2, 3):
+        ck.save(s, _state(s))
+    assert ck.steps() == [2, 3]
+    with pytest.raises(CheckpointError, match="already exists"):
+        ck.save(3, _state(0))
+    _assert_equal(ck.restore(_state())[0], _state(3))
+
+
+def test_corrupt_checkpoint_raises_and_older_survive(tmp_path):
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(1, _state(1))
+    ck.save(2, _state(2))
+    for f in Path(tmp_path / "ck" / "2" / "state").rglob("*"):
+        if f.is_file() and f.parent.name == "d":
+            f.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointCorruptError, match=r"ck/2.*Other steps: \[1\]"):
+        ck.restore(_state())
+    # nothing was deleted, and the older one is whole
+    assert ck.steps() == [1, 2]
+    _assert_equal(ck.restore(_state(), step=1)[0], _state(1))
+
+
+def test_wrong_structure_is_a_clear_error(tmp_path):
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(1, _state())
+    bad = _state()._replace(params={"w": jnp.zeros((5, 4)), "b": jnp.zeros(4)})
+    with pytest.raises(CheckpointCorruptError, match="cannot be restored|other shapes"):
+        ck.restore(bad)

@@ -1,0 +1,101 @@
+import dataclasses
+
+import pytest
+
+import envs
+from remap_jax.config import (
+    PRESETS,
+    ConfigError,
+    CurriculumConfig,
+    DPMMConfig,
+    SACConfig,
+    TaskConfig,
+    env_config,
+    get_preset,
+    low_level_preset,
+    meta_preset,
+    to_dict,
+    validate,
+)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_presets_validate(preset):
+    cfg = get_preset(preset)
+    assert cfg.preset == preset
+    for agent in cfg.agents:
+        validate(low_level_preset(preset, agent))
+    d = to_dict(cfg)
+    assert d["meta"]["context_len"] == cfg.meta.context_len
+
+
+def _raises(field: str, fn):
+    with pytest.raises(ConfigError) as e:
+        fn()
+    assert e.value.field_name == field
+    assert field in str(e.value) and "allowed" in str(e.value)
+    return e.value
+
+
+def test_unknown_env_name():
+    err = _raises("env.name", lambda: envs.make("humanoid"))
+    assert "halfcheetah" in err.allowed
+
+
+def test_unknown_env_override():
+    _raises("env.horizn", lambda: env_config("hopper", horizn=3))
+
+
+@pytest.mark.parametrize("horizon", [0, -5])
+def test_non_positive_horizon(horizon):
+    _raises("env.horizon", lambda: envs.make("simplified", horizon=horizon))
+
+
+def test_context_longer_than_horizon():
+    cfg = dataclasses.replace(meta_preset("smoke"), context_len=64)
+    err = _raises("meta.context_len", lambda: validate(cfg))
+    assert "horizon=32" in str(err)
+
+
+def test_empty_target_range():
+    _raises("env.tasks.velocity_forward", lambda: envs.make("simplified", tasks=TaskConfig(velocity_forward=(3.0, 3.0))))
+
+
+def test_disabled_all_tasks_and_unknown_task():
+    _raises("env.tasks.enabled", lambda: envs.make("simplified", tasks=TaskConfig(enabled=())))
+    _raises("env.tasks.enabled", lambda: envs.make("simplified", tasks=TaskConfig(enabled=("jump",))))
+
+
+def test_abstract_state_choice():
+    _raises("env.abstract_state", lambda: envs.make("ant", abstract_state="head"))
+
+
+def test_batch_not_divisible_by_devices():
+    _raises("sac.num_envs", lambda: validate(SACConfig(num_envs=6, batch_size=8, num_devices=4, replay_size=1024)))
+    _raises("sac.batch_size", lambda: validate(SACConfig(num_envs=8, batch_size=6, num_devices=4, replay_size=1024)))
+
+
+def test_buffer_not_divisible_by_memovb_batches():
+    cfg = dataclasses.replace(meta_preset("smoke"), latent_buffer_size=63)
+    _raises("meta.latent_buffer_size", lambda: validate(cfg))
+
+
+def test_dpmm_bounds():
+    _raises("dpmm.k_max", lambda: validate(DPMMConfig(k_max=0)))
+    _raises("dpmm.prior", lambda: validate(DPMMConfig(prior="beta")))
+    _raises("dpmm.birth_components", lambda: validate(DPMMConfig(k_max=4, birth_components=5)))
+
+
+def test_curriculum_schedules():
+    _raises("curriculum.horizons", lambda: validate(CurriculumConfig(horizons=(500, 300), horizon_epochs=(10,))))
+    _raises("curriculum.horizon_epochs", lambda: validate(CurriculumConfig(horizons=(300, 500), horizon_epochs=())))
+    _raises("curriculum.perf_switch_prob", lambda: validate(CurriculumConfig(perf_switch_prob=1.5)))
+
+
+def test_replay_smaller_than_batch():
+    _raises("sac.replay_size", lambda: validate(SACConfig(batch_size=512, replay_size=256, num_envs=16)))
+
+
+def test_unknown_preset_and_agent():
+    _raises("preset", lambda: get_preset("huge"))
+    _raises("agent", lambda: low_level_preset("cpu", "simplified"))

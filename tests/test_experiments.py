@@ -1,0 +1,79 @@
+"""Smoke runs of the experiment entry points, in-process (SPEC section 8)."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
+
+import bench_envs  # noqa: E402
+import pipeline  # noqa: E402
+
+from remap_jax.config import ConfigError  # noqa: E402
+from remap_jax.runlog import RunDirError, update_markdown_section  # noqa: E402
+
+
+def test_bench_envs_smoke(tmp_path):
+    rows = bench_envs.main(["--preset", "smoke", "--out", str(tmp_path), "--envs", "simplified", "--no-docs", "--repeats", "1"])
+    saved = json.loads((tmp_path / "bench_envs.json").read_text())
+    assert saved == json.loads(json.dumps(rows))
+    r = saved[0]
+    assert {"env", "batch", "steps", "wrapped_steps_per_s", "raw_steps_per_s"} <= set(r)
+    assert r["env"] == "simplified" and r["batch"] == 2 and r["steps"] == 5
+    assert r["wrapped_steps_per_s"] > 0 and r["raw_steps_per_s"] > 0
+
+
+def test_bench_envs_rejects_unknown_env(tmp_path):
+    with pytest.raises(ConfigError, match="envs"):
+        bench_envs.main(["--preset", "smoke", "--out", str(tmp_path), "--envs", "humanoid", "--no-docs"])
+
+
+@pytest.mark.mjx
+def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
+    out = tmp_path / "pipe"
+    argv = ["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah"]
+    report = pipeline.main(argv)
+    text = report.read_text()
+    assert "halfcheetah" in text and "simplified" in text
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["config"]["preset"] == "smoke" and cfg["packages"]["mujoco-mjx"] == "3.17.0"
+    done = json.loads((out / "envs" / "halfcheetah" / "DONE.json").read_text())
+    assert done["finite"] and done["env_steps"] == done["num_envs"] * done["steps"]
+    assert done["mean_reward"] < 0  # -|target - quantity| is never positive
+    before = (out / "envs" / "halfcheetah" / "DONE.json").stat().st_mtime_ns
+    capsys.readouterr()
+    pipeline.main(argv)
+    assert "done already, skipped" in capsys.readouterr().out
+    assert (out / "envs" / "halfcheetah" / "DONE.json").stat().st_mtime_ns == before
+
+
+def test_pipeline_refuses_other_config_in_same_dir(tmp_path):
+    out = tmp_path / "pipe"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"config": {"preset": "paper"}}))
+    with pytest.raises(RunDirError, match="differs"):
+        pipeline.main(["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah"])
+    # the old record is untouched
+    assert json.loads((out / "config.json").read_text()) == {"config": {"preset": "paper"}}
+
+
+def test_cli_override_and_validation(tmp_path):
+    from remap_jax.cli import parse
+    from remap_jax.config import get_preset
+
+    _, cfg, _ = parse(["--preset", "smoke", "--out", str(tmp_path), "--meta.context-len", "4"], "t", lambda ns: get_preset(ns.preset))
+    assert cfg.meta.context_len == 4
+    with pytest.raises(ConfigError, match="meta.context_len"):
+        parse(["--preset", "smoke", "--out", str(tmp_path), "--meta.context-len", "400"], "t", lambda ns: get_preset(ns.preset))
+
+
+def test_markdown_section_update(tmp_path):
+    p = tmp_path / "b.md"
+    update_markdown_section(p, "a", "one", title="T")
+    update_markdown_section(p, "b", "two")
+    update_markdown_section(p, "a", "three")
+    text = p.read_text()
+    assert text.startswith("# T") and "three" in text and "two" in text and "one" not in text
+    assert text.index("three") < text.index("two")

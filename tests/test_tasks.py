@@ -1,0 +1,51 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import tasks as T
+from remap_jax.config import TaskConfig
+
+
+def test_sampled_targets_respect_ranges_and_open_ends():
+    cfg = TaskConfig()
+    keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+    tasks = jax.vmap(lambda k: T.sample_task(k, cfg))(keys)
+    ids, tg = np.asarray(tasks.task_id), np.asarray(tasks.target)
+    assert set(np.unique(ids)) == {0, 1, 2, 3}
+    # each task drawn about a quarter of the time
+    assert np.all(np.abs(np.bincount(ids) / ids.size - 0.25) < 0.02)
+    gf, gb, vf, vb = (tg[ids == i] for i in range(4))
+    assert gf.min() > 0.0 and gf.max() <= 10.0
+    assert gb.min() >= -10.0 and gb.max() < 0.0
+    assert vf.min() >= 1.0 and vf.max() <= 3.0
+    assert vb.min() >= -3.0 and vb.max() <= -1.0
+    # uniform: mean near the middle of each range
+    np.testing.assert_allclose([gf.mean(), gb.mean(), vf.mean(), vb.mean()], [5, -5, 2, -2], atol=0.15)
+
+
+def test_open_end_is_never_hit():
+    # u = 0 maps to the closed end: goal forward gives hi, goal backward gives lo
+    cfg = TaskConfig()
+    key = jax.random.PRNGKey(3)
+    u = jax.random.uniform(key, (), jnp.float32)
+    gf = T.sample_target(key, jnp.int32(0), cfg)
+    gb = T.sample_target(key, jnp.int32(1), cfg)
+    np.testing.assert_allclose(gf, 10.0 - 10.0 * u, rtol=1e-6)
+    np.testing.assert_allclose(gb, -10.0 + 10.0 * u, rtol=1e-6)
+
+
+def test_enabled_subset():
+    cfg = TaskConfig(enabled=("velocity_backward",))
+    tasks = jax.vmap(lambda k: T.sample_task(k, cfg))(jax.random.split(jax.random.PRNGKey(1), 100))
+    assert np.all(np.asarray(tasks.task_id) == 3)
+
+
+@pytest.mark.parametrize(
+    "task_id,target,x,vx,expected",
+    [(0, 4.0, 1.5, -2.0, -2.5), (1, -3.0, 1.0, 0.5, -4.0), (2, 2.0, 7.0, 2.5, -0.5), (3, -1.5, -9.0, 1.0, -2.5)],
+)
+def test_reward_by_hand(task_id, target, x, vx, expected):
+    r = T.task_reward(T.make_task(task_id, target), jnp.float32(x), jnp.float32(vx))
+    assert float(r) == pytest.approx(expected)
+    assert T.task_quantity(jnp.float32(x), jnp.float32(vx), jnp.int32(task_id)) == (vx if task_id >= 2 else x)

@@ -1,0 +1,77 @@
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.tasks import make_task
+from remap_jax.config import SimplifiedConfig
+
+
+@pytest.mark.parametrize("reset_mode", ["cached", "fresh"])
+def test_truncation_vs_termination_flags_and_auto_reset(reset_mode):
+    env = envs.make("simplified", horizon=3, simplified=SimplifiedConfig(reset_noise_scale=0.1))
+    stack = envs.wrap(env, 4, reset_mode=reset_mode)
+    step = jax.jit(stack.step)
+    s = stack.reset(jax.random.PRNGKey(0))
+    # per-env horizons: envs 0,1 end after 2 steps, envs 2,3 after 3 (traced: same program)
+    s = envs.set_horizon(s, jnp.array([2, 2, 3, 3]))
+    a = jnp.ones((4, 1))
+    s1 = step(s, a)
+    assert np.all(np.asarray(s1.done) == 0) and np.all(np.asarray(s1.info["steps"]) == 1)
+    s2 = step(s1, a)
+    np.testing.assert_array_equal(s2.done, [1, 1, 0, 0])
+    np.testing.assert_array_equal(s2.info["truncation"], [1, 1, 0, 0])
+    # done envs restarted: step counter 0, fresh physics state, the pre-reset obs kept
+    np.testing.assert_array_equal(s2.info["steps"], [0, 0, 2, 2])
+    assert np.all(np.abs(np.asarray(s2.obs[:2])) <= 0.1)  # a reset state: within the reset noise
+    assert np.all(np.asarray(s2.info["last_obs"][:2, 0]) > 0.1)  # the pre-reset obs, moved by the push
+    if reset_mode == "cached":
+        np.testing.assert_array_equal(s2.obs[:2], s.obs[:2])  # back to each env's first state
+    else:
+        assert not np.allclose(s2.obs[:2], s.obs[:2])  # new reset noise
+    np.testing.assert_array_equal(s2.obs[2:], s2.info["last_obs"][2:])
+    # the reward of the last step is the old task's, the horizon is kept
+    np.testing.assert_array_equal(s2.info["horizon"], [2, 2, 3, 3])
+    s3 = step(s2, a)
+    np.testing.assert_array_equal(s3.done, [0, 0, 1, 1])
+    np.testing.assert_array_equal(s3.info["steps"], [1, 1, 0, 0])
+
+
+@pytest.mark.parametrize("reset_mode", ["cached", "fresh"])
+def test_auto_reset_draws_fresh_tasks(reset_mode):
+    env = envs.make("simplified", horizon=1)
+    stack = envs.wrap(env, 64, reset_mode=reset_mode)
+    step = jax.jit(stack.step)
+    s = stack.reset(jax.random.PRNGKey(0))
+    ids = [np.asarray(s.info["task_id"])]
+    for _ in range(3):
+        s = step(s, jnp.zeros((64, 1)))
+        ids.append(np.asarray(s.info["task_id"]))
+    changed = np.mean([np.mean(a != b) for a, b in itertools.pairwise(ids)])
+    assert 0.6 < changed < 0.9  # a fresh uniform draw over 4 tasks differs 3/4 of the time
+
+
+def test_truncation_flag_and_done_does_not_carry_over():
+    env = envs.make("simplified", horizon=5)
+    inner = envs.EpisodeWrapper(env, 5)
+    s = inner.reset_with_task(jax.random.PRNGKey(0), make_task(0, 1.0))
+    # a done flag left on the incoming state (the last step's) must not leak into this one
+    mid = inner.step(s.replace(done=jnp.float32(1.0)), jnp.zeros(1))
+    assert float(mid.done) == 0.0 and float(mid.info["truncation"]) == 0.0
+    at_limit = inner.step(s.replace(info={**s.info, "steps": jnp.int32(4)}), jnp.zeros(1))
+    assert float(at_limit.done) == 1.0 and float(at_limit.info["truncation"]) == 1.0
+
+
+def test_reset_with_explicit_targets_batched():
+    env = envs.make("simplified")
+    stack = envs.wrap(env, 3, auto_reset=False)
+    task = make_task(jnp.array([0, 2, 3]), jnp.array([5.0, 1.5, -2.0]))
+    s = stack.reset_with_task(jax.random.PRNGKey(0), task)
+    np.testing.assert_array_equal(s.info["task_id"], [0, 2, 3])
+    np.testing.assert_allclose(s.info["target"], [5.0, 1.5, -2.0])
+    s = stack.step(s, jnp.ones((3, 1)))
+    x, v = stack.abstract_state(s)
+    np.testing.assert_allclose(s.reward, -np.abs(np.array([5.0 - x[0], 1.5 - v[1], -2.0 - v[2]])), rtol=1e-6)
