@@ -5,6 +5,7 @@ persistent compilation cache is on for the whole run."""
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import jax
@@ -14,6 +15,9 @@ _CACHE = Path(os.environ.get("REMAP_JAX_TEST_CACHE", Path(__file__).resolve().pa
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# the experiment files are entry points, not a package: tests import them from experiments/
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
 
 BATCH = 2  # one batch size for every MJX test, so compiled programs are shared
 

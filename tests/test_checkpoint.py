@@ -8,8 +8,8 @@ import pytest
 
 from remap_jax.checkpoint import (
     CheckpointCorruptError,
-    CheckpointError,
     Checkpointer,
+    CheckpointError,
     CheckpointNotFoundError,
     ConfigMismatchError,
 )
@@ -86,5 +86,5 @@ def test_wrong_structure_is_a_clear_error(tmp_path):
     ck = Checkpointer(tmp_path / "ck")
     ck.save(1, _state())
     bad = _state()._replace(params={"w": jnp.zeros((5, 4)), "b": jnp.zeros(4)})
-    with pytest.raises(CheckpointCorruptError, match="cannot be restored|other shapes"):
+    with pytest.raises(CheckpointCorruptError, match=r"cannot be restored|other shapes"):
         ck.restore(bad)

@@ -1,18 +1,13 @@
 """Smoke runs of the experiment entry points, in-process (SPEC section 8)."""
 
 import json
-import sys
-from pathlib import Path
 
+import bench_envs  # experiments/ is put on sys.path by conftest.py
+import pipeline
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "experiments"))
-
-import bench_envs  # noqa: E402
-import pipeline  # noqa: E402
-
-from remap_jax.config import ConfigError  # noqa: E402
-from remap_jax.runlog import RunDirError, update_markdown_section  # noqa: E402
+from remap_jax.config import ConfigError
+from remap_jax.runlog import RunDirError, update_markdown_section
 
 
 def test_bench_envs_smoke(tmp_path):
@@ -65,7 +60,7 @@ def test_cli_override_and_validation(tmp_path):
 
     _, cfg, _ = parse(["--preset", "smoke", "--out", str(tmp_path), "--meta.context-len", "4"], "t", lambda ns: get_preset(ns.preset))
     assert cfg.meta.context_len == 4
-    with pytest.raises(ConfigError, match="meta.context_len"):
+    with pytest.raises(ConfigError, match=r"meta\.context_len"):
         parse(["--preset", "smoke", "--out", str(tmp_path), "--meta.context-len", "400"], "t", lambda ns: get_preset(ns.preset))
 
 
