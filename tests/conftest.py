@@ -47,3 +47,17 @@ def body():
         return _BODIES[name]
 
     return get
+
+
+def pytest_collection_modifyitems(config, items):
+    """Keep every test of one MJX body on one xdist worker (``--dist loadgroup``), so each body
+    is compiled once per run instead of once per worker."""
+    from remap_jax.config import BODIES
+
+    for item in items:
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        name = params.get("name")
+        if name not in BODIES:
+            name = next((b for b in BODIES if b in item.name), None)
+        if name is not None:
+            item.add_marker(pytest.mark.xdist_group(name))

@@ -26,6 +26,7 @@ def test_bench_envs_rejects_unknown_env(tmp_path):
 
 
 @pytest.mark.mjx
+@pytest.mark.xdist_group("halfcheetah")
 def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
     out = tmp_path / "pipe"
     argv = ["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah"]
