@@ -154,14 +154,30 @@ class SACHParams:
 
 @dataclass(frozen=True)
 class DPMMConfig:
-    """Static part of the DPMM prior (stick-breaking VI, Hughes & Sudderth 2013)."""
+    """Static part of the DPMM prior (stick-breaking VI, Hughes & Sudderth 2013; paper section `vi_dpmm`).
 
-    prior: str = "dpmm"  # one of PRIORS
-    k_max: int = 16
-    num_batches: int = 4  # MemoVB batches the latent buffer is cut into
-    passes: int = 2
-    birth_components: int = 4
+    Components are diagonal Gaussians with a Normal-Gamma prior per dimension,
+    ``mu | tau ~ N(0, 1 / (kappa0 tau))``, ``tau ~ Gamma(a0, rate=a0 * sF)``, so the prior mean
+    of ``1 / tau`` is about ``sF``.  With ``standardize`` the data are shifted and scaled per
+    dimension to zero mean and unit variance first (the prior is then relative to the data's
+    own scale, as scikit-learn's data-dependent priors are).
+    """
+
+    prior: str = "dpmm"  # one of PRIORS: dpmm | stick_breaking | gmm | gaussian
+    k_max: int = 16  # truncation
+    num_batches: int = 4  # MemoVB batches the data are cut into
+    passes: int = 2  # MemoVB passes per `update` call of the meta loop
+    birth_components: int = 4  # fresh components a birth proposes
+    birth_iters: int = 10  # restricted VI iterations that shape a birth proposal
+    merge_candidates: int = 8  # closest pairs tried per merge move
+    merge_from_pass: int = 1  # merges start at this pass (0-based; the authors: from the second)
     gmm_k: int = 2
+    kappa0: float = 1e-2
+    a0: float = 1.0
+    sF: float = 1.0
+    standardize: bool = True
+    max_iters: int = 100  # passes of `fit`
+    tol: float = 1e-6  # `fit` stops when the relative ELBO gain of a pass is below this
 
 
 @struct.dataclass
@@ -333,14 +349,17 @@ def validate_dpmm(cfg: DPMMConfig, prefix: str = "dpmm") -> None:
     _one_of(f"{prefix}.prior", cfg.prior, PRIORS)
     if not isinstance(cfg.k_max, int) or cfg.k_max < 1:
         raise ConfigError(f"{prefix}.k_max", cfg.k_max, "an integer >= 1")
-    for n in ("num_batches", "passes"):
+    for n in ("num_batches", "passes", "birth_iters", "merge_candidates", "max_iters"):
         v = getattr(cfg, n)
         if not isinstance(v, int) or v < 1:
             raise ConfigError(f"{prefix}.{n}", v, "an integer >= 1")
-    if not 1 <= cfg.birth_components <= cfg.k_max:
-        raise ConfigError(f"{prefix}.birth_components", cfg.birth_components, f"1..k_max={cfg.k_max}")
+    if not isinstance(cfg.birth_components, int) or cfg.birth_components < 1:
+        raise ConfigError(f"{prefix}.birth_components", cfg.birth_components, "an integer >= 1 (a birth uses at most the free slots)")
     if not 1 <= cfg.gmm_k <= cfg.k_max:
         raise ConfigError(f"{prefix}.gmm_k", cfg.gmm_k, f"1..k_max={cfg.k_max}")
+    for n in ("kappa0", "a0", "sF"):
+        _positive(f"{prefix}.{n}", getattr(cfg, n))
+    _nonneg(f"{prefix}.tol", cfg.tol)
 
 
 def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:

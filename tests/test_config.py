@@ -83,7 +83,9 @@ def test_buffer_not_divisible_by_memovb_batches():
 def test_dpmm_bounds():
     _raises("dpmm.k_max", lambda: validate(DPMMConfig(k_max=0)))
     _raises("dpmm.prior", lambda: validate(DPMMConfig(prior="beta")))
-    _raises("dpmm.birth_components", lambda: validate(DPMMConfig(k_max=4, birth_components=5)))
+    _raises("dpmm.birth_components", lambda: validate(DPMMConfig(k_max=4, birth_components=0)))
+    _raises("dpmm.gmm_k", lambda: validate(DPMMConfig(k_max=4, gmm_k=5)))
+    _raises("dpmm.sF", lambda: validate(DPMMConfig(sF=0.0)))
 
 
 def test_curriculum_schedules():
