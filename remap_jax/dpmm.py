@@ -107,26 +107,69 @@ def expected_log_weights(w1: jax.Array, w0: jax.Array, active: jax.Array, dirich
     return jnp.where(active, out, -jnp.inf)
 
 
+_MASKED = -1e30  # logit of an inactive component: exp() underflows to exactly 0, no inf * 0
+
+
+def _features(x: jax.Array) -> jax.Array:
+    """``[x^2, x, 1]`` (N, 2D+1): the expected log-likelihood and the statistics are both linear in it."""
+    return jnp.concatenate([x * x, x, jnp.ones((x.shape[0], 1), x.dtype)], axis=1)
+
+
+def _loglik_matrix(post: Posterior) -> jax.Array:
+    """``W`` (2D+1, K) with ``E_q[log N(x | k)] = [x^2, x, 1] @ W``:
+    ``0.5 sum_d (E[log tau] - log 2 pi - 1/kappa - E[tau] (x - m)^2)``, expanded in powers of x."""
+    e_tau = post.a[:, None] / post.b  # (K, D)
+    e_log_tau = digamma(post.a)[:, None] - jnp.log(post.b)
+    const = 0.5 * jnp.sum(e_log_tau - LOG_2PI - 1.0 / post.kappa[:, None] - e_tau * post.m**2, axis=1)
+    return jnp.concatenate([-0.5 * e_tau.T, (e_tau * post.m).T, const[None]], axis=0)
+
+
 def expected_log_lik(post: Posterior, x: jax.Array) -> jax.Array:
     """``E_q[log N(x_n | mu_k, tau_k)]`` for every point and component, shape (N, K)."""
-    e_tau = post.a[:, None] / post.b  # (K, D)
-    e_log_tau = digamma(post.a)[:, None] - jnp.log(post.b)  # (K, D)
-    const = 0.5 * jnp.sum(e_log_tau - LOG_2PI - 1.0 / post.kappa[:, None], axis=1)  # (K,)
-    quad = (x**2) @ e_tau.T - 2.0 * x @ (e_tau * post.m).T + jnp.sum(e_tau * post.m**2, axis=1)
-    return const - 0.5 * quad
+    return _features(x) @ _loglik_matrix(post)
+
+
+def _logit_matrix(post: Posterior, active: jax.Array, dirichlet: bool) -> jax.Array:
+    elogw = jnp.where(active, expected_log_weights(post.w1, post.w0, active, dirichlet), 0.0)
+    w = _loglik_matrix(post)
+    return w.at[-1].set(jnp.where(active, w[-1] + elogw, _MASKED))
+
+
+def _normalize(logits: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(r, log r)`` from unnormalized log responsibilities, one exp per entry."""
+    mx = jnp.max(logits, axis=1, keepdims=True)
+    e = jnp.exp(logits - mx)
+    tot = jnp.sum(e, axis=1, keepdims=True)
+    return e / tot, logits - (mx + jnp.log(tot))
 
 
 def local_step(post: Posterior, active: jax.Array, x: jax.Array, dirichlet: bool = False) -> jax.Array:
-    """Responsibilities ``r`` (N, K) (eq. `local_update_dpmm`), normalized with logsumexp."""
-    logits = expected_log_lik(post, x) + expected_log_weights(post.w1, post.w0, active, dirichlet)
-    return jnp.exp(logits - logsumexp(logits, axis=1, keepdims=True))
+    """Responsibilities ``r`` (N, K) (eq. `local_update_dpmm`), exactly 0 on inactive components."""
+    return _normalize(_features(x) @ _logit_matrix(post, active, dirichlet))[0]
+
+
+def _stats_from_features(r: jax.Array, log_r: jax.Array, f: jax.Array, w: jax.Array | None) -> SuffStats:
+    rw = r if w is None else r * w[:, None]
+    d = (f.shape[1] - 1) // 2
+    s = rw.T @ f  # (K, 2D+1): S2, S1, N in one product
+    # log r is finite (about -1e30 on inactive slots, where r is exactly 0), so r log r is 0 there
+    ent = -jnp.sum(rw * log_r, axis=0)
+    return SuffStats(N=s[:, -1], S1=s[:, d : 2 * d], S2=s[:, :d], H=ent)
 
 
 def suff_stats(r: jax.Array, x: jax.Array, w: jax.Array | None = None) -> SuffStats:
-    """Statistics of responsibilities ``r`` (N, K) for points ``x`` (N, D) with weights ``w``."""
-    rw = r if w is None else r * w[:, None]
-    ent = -jnp.sum(jnp.where(r > 0, rw * jnp.log(jnp.where(r > 0, r, 1.0)), 0.0), axis=0)
-    return SuffStats(N=jnp.sum(rw, axis=0), S1=rw.T @ x, S2=rw.T @ (x**2), H=ent)
+    """Statistics (eq. `sufficient_stats_dpmm`) of responsibilities ``r`` (N, K) for points ``x``
+    (N, D) with weights ``w``: ``N_k``, ``S1_k``, ``S2_k`` and the entropy ``-sum r log r``."""
+    # the floor is a normal float32: a denormal one is flushed to 0 on CPU, and 0 * log 0 is NaN
+    return _stats_from_features(r, jnp.log(jnp.maximum(r, 1e-30)), _features(x), w)
+
+
+def local_stats(post: Posterior, active: jax.Array, x: jax.Array, w: jax.Array | None = None, dirichlet: bool = False) -> SuffStats:
+    """Local step and statistics fused: one product for the logits, one exp per entry, one
+    product for all statistics (the hot loop of every pass)."""
+    f = _features(x)
+    r, log_r = _normalize(f @ _logit_matrix(post, active, dirichlet))
+    return _stats_from_features(r, log_r, f, w)
 
 
 def _prior(cfg: DPMMConfig) -> tuple[float, float, float]:
@@ -313,7 +356,7 @@ def memo_pass(state: DPMMState, xs: jax.Array, ws: jax.Array) -> DPMMState:
     def visit(carry, inp):
         post, stats, cache = carry
         b, x, w = inp
-        new = suff_stats(local_step(post, state.active, x, dirichlet), x, w)
+        new = local_stats(post, state.active, x, w, dirichlet)
         old = jax.tree_util.tree_map(lambda c: c[b], cache)
         stats = jax.tree_util.tree_map(lambda s, o, n: s - o + n, stats, old, new)
         cache = jax.tree_util.tree_map(lambda c, n: c.at[b].set(n), cache, new)
@@ -435,9 +478,16 @@ def merge(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, ja
 
 
 def update(state: DPMMState, data: jax.Array) -> tuple[DPMMState, dict[str, jax.Array]]:
-    """One MemoVB pass over ``data`` (N, D) with the state's shapes, then (``dpmm`` only) a
-    birth and, from pass ``merge_from_pass`` on, a merge move.  Jittable."""
+    """One MemoVB pass over ``data`` (N, D), then (``dpmm`` only) a birth and, from pass
+    ``merge_from_pass`` on, a merge move.  Jittable.
+
+    ``data`` is cut into the state's ``num_batches`` batches; a new buffer of latents (same D,
+    any N) replaces each batch's cached statistics as its batch is visited, which is how the
+    meta loop refreshes the prior on fresh latents.
+    """
     check_data(data)
+    if data.shape[-1] != state.loc.shape[0]:
+        raise DPMMDataError(f"data has {data.shape[-1]} dimensions but the state was initialised for {state.loc.shape[0]}")
     cfg = state.cfg
     xs, ws = _prepare(state, data)
     state = memo_pass(state, xs, ws)

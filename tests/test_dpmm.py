@@ -188,6 +188,13 @@ def test_bad_data_raises(bad, match):
         dpmm.fit(KEY, bad, DPMMConfig())
 
 
+def test_update_with_other_dimension_raises():
+    x, _ = blobs(sizes=(100, 100), d=3)
+    st = dpmm.init(KEY, DPMMConfig(k_max=4, num_batches=2), x)
+    with pytest.raises(dpmm.DPMMDataError, match="dimensions"):
+        dpmm.update(st, x[:, :2])
+
+
 def test_bad_kmax_raises():
     with pytest.raises(ConfigError, match="k_max"):
         dpmm.fit(KEY, np.zeros((10, 2)), DPMMConfig(k_max=0))
