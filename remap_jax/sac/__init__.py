@@ -1,0 +1,1 @@
+"""Soft actor-critic: networks (tanh-squashed Gaussian actor, twin critics) and losses."""

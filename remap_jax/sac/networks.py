@@ -1,0 +1,66 @@
+"""SAC networks: a tanh-squashed diagonal Gaussian actor (distrax) and twin Q critics (flax)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import distrax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for h in self.hidden:
+            x = nn.relu(nn.Dense(h)(x))
+        return nn.Dense(self.out)(x)
+
+
+class Actor(nn.Module):
+    """``obs -> (mean, log_std)`` of the pre-tanh Gaussian; ``log_std`` squashed into
+    ``[LOG_STD_MIN, LOG_STD_MAX]`` with a tanh so its gradient never vanishes at a clip."""
+
+    hidden: Sequence[int]
+    action_size: int
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden, 2 * self.action_size)(obs)
+        mean, raw = jnp.split(out, 2, axis=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw) + 1.0)
+        return mean, log_std
+
+
+class TwinCritic(nn.Module):
+    """Two independent Q networks ``(obs, action) -> (..., 2)`` (clipped double-Q)."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        return jnp.concatenate([MLP(self.hidden, 1, name=f"q{i}")(x) for i in range(2)], axis=-1)
+
+
+def squashed_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
+    """``tanh(u)``, ``u ~ N(mean, diag exp(log_std)^2)``; its ``log_prob`` includes the
+    change of variables ``- sum log(1 - tanh(u)^2)``."""
+    return distrax.Transformed(distrax.MultivariateNormalDiag(mean, jnp.exp(log_std)), distrax.Block(distrax.Tanh(), ndims=1))
+
+
+def sample_action(actor: Actor, params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """A reparameterized action in ``(-1, 1)`` and its log-probability."""
+    mean, log_std = actor.apply(params, obs)
+    return squashed_gaussian(mean, log_std).sample_and_log_prob(seed=key)
+
+
+def mean_action(actor: Actor, params, obs: jax.Array) -> jax.Array:
+    """The deterministic (evaluation) action ``tanh(mean)``."""
+    return jnp.tanh(actor.apply(params, obs)[0])

@@ -1,0 +1,124 @@
+"""Replay buffer, SAC networks and losses against hand computation, and a critic probe."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from remap_jax import replay
+from remap_jax.sac import losses as L
+from remap_jax.sac.networks import Actor, TwinCritic, mean_action, sample_action
+
+
+def test_replay_wraps_around_and_samples_filled_rows():
+    buf = replay.init({"x": jnp.zeros(()), "y": jnp.zeros(2, jnp.int32)}, capacity=5)
+    buf = replay.add(buf, {"x": jnp.arange(3.0), "y": jnp.ones((3, 2), jnp.int32)})
+    assert int(buf.size) == 3 and int(buf.insert_pos) == 3
+    s = replay.sample(buf, jax.random.PRNGKey(0), 2000)
+    assert set(np.unique(np.asarray(s["x"]))) == {0.0, 1.0, 2.0}
+    buf = replay.add(buf, {"x": jnp.arange(3.0, 7.0), "y": 2 * jnp.ones((4, 2), jnp.int32)})
+    np.testing.assert_array_equal(buf.data["x"], [5.0, 6.0, 2.0, 3.0, 4.0])
+    np.testing.assert_array_equal(buf.data["y"][:, 0], [2, 2, 1, 2, 2])
+    assert int(buf.size) == 5 and int(buf.insert_pos) == 2
+    counts = np.bincount(np.asarray(replay.sample(buf, jax.random.PRNGKey(1), 50000)["x"]).astype(int) - 2, minlength=5)
+    np.testing.assert_allclose(counts / counts.sum(), 0.2, atol=0.01)
+    with pytest.raises(ValueError, match="does not fit"):
+        replay.add(buf, {"x": jnp.zeros(6), "y": jnp.zeros((6, 2), jnp.int32)})
+
+
+def test_squashed_gaussian_log_prob_by_hand():
+    actor = Actor(hidden=(), action_size=2)
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros(3))
+    obs = jnp.array([0.3, -0.7, 1.1])
+    a, logp = sample_action(actor, params, obs, jax.random.PRNGKey(5))
+    mean, log_std = (np.asarray(v, np.float64) for v in actor.apply(params, obs))
+    u = np.arctanh(np.asarray(a, np.float64))
+    std = np.exp(log_std)
+    hand = np.sum(-0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi) - np.log(1 - np.tanh(u) ** 2))
+    assert float(logp) == pytest.approx(hand, rel=1e-4, abs=1e-4)
+    np.testing.assert_allclose(mean_action(actor, params, obs), np.tanh(mean), rtol=1e-6)
+
+
+def _linear_critic(w0, w1, b):
+    """Twin critic params with no hidden layer: Q_i(s, a) = w_i . [s, a] + b_i."""
+    return {
+        "params": {f"q{i}": {"Dense_0": {"kernel": jnp.asarray(w)[:, None], "bias": jnp.array([b[i]])}} for i, w in enumerate((w0, w1))}
+    }
+
+
+def test_critic_actor_alpha_losses_by_hand():
+    actor, critic = Actor(hidden=(), action_size=1), TwinCritic(hidden=())
+    actor_params = actor.init(jax.random.PRNGKey(1), jnp.zeros(2))
+    cp = _linear_critic([1.0, -1.0, 0.5], [0.5, 2.0, -1.0], [0.1, -0.2])
+    tp = _linear_critic([0.8, -0.5, 0.2], [1.0, 1.0, 1.0], [0.0, 0.3])
+    t = L.Transition(
+        obs=jnp.array([[0.5, 1.0], [-1.0, 0.2], [0.3, 0.3]]),
+        action=jnp.array([[0.2], [-0.4], [0.9]]),
+        reward=jnp.array([1.0, -0.5, 2.0]),
+        next_obs=jnp.array([[0.1, 0.0], [2.0, -1.0], [0.0, 0.5]]),
+        done=jnp.array([0.0, 1.0, 1.0]),
+        truncation=jnp.array([0.0, 0.0, 1.0]),  # row 1 terminated, row 2 was cut by the horizon
+    )
+    log_alpha, gamma, key = jnp.log(0.2), jnp.float32(0.9), jax.random.PRNGKey(3)
+    loss, info = L.critic_loss(cp, tp, actor_params, log_alpha, t, key, gamma, actor, critic)
+    na, nlogp = (np.asarray(v, np.float64) for v in sample_action(actor, actor_params, t.next_obs, key))
+
+    def weights(p):
+        dense = [p["params"][f"q{i}"]["Dense_0"] for i in range(2)]
+        return np.stack([np.asarray(d["kernel"])[:, 0] for d in dense]), np.array([float(d["bias"][0]) for d in dense])
+
+    (wt, bt), (wc, bc) = weights(tp), weights(cp)
+    x_next = np.concatenate([np.asarray(t.next_obs), na], axis=1)
+    q_next = np.min(x_next @ wt.T + bt, axis=1)
+    disc = 0.9 * np.array([1.0, 0.0, 1.0])
+    y = np.asarray(t.reward) + disc * (q_next - 0.2 * nlogp)
+    q = np.concatenate([np.asarray(t.obs), np.asarray(t.action)], axis=1) @ wc.T + bc
+    hand = 0.5 * np.mean(np.sum((q - y[:, None]) ** 2, axis=1))
+    assert float(loss) == pytest.approx(hand, rel=1e-5)
+    assert float(info["target_mean"]) == pytest.approx(y.mean(), rel=1e-5)
+
+    a_loss, _ = L.actor_loss(actor_params, cp, log_alpha, t, key, actor, critic)
+    a, logp = (np.asarray(v, np.float64) for v in sample_action(actor, actor_params, t.obs, key))
+    qa = np.min(np.concatenate([np.asarray(t.obs), a], axis=1) @ wc.T + bc, axis=1)
+    assert float(a_loss) == pytest.approx(np.mean(0.2 * logp - qa), rel=1e-5)
+
+    # temperature: entropy below a high target -> the gradient raises log alpha
+    al, _ = L.alpha_loss(log_alpha, actor_params, t, key, jnp.float32(5.0), actor)
+    assert float(al) == pytest.approx(np.mean(0.2 * (-logp - 5.0)), rel=1e-5)
+    g = jax.grad(lambda la: L.alpha_loss(la, actor_params, t, key, jnp.float32(5.0), actor)[0])(log_alpha)
+    assert float(g) < 0
+
+
+def test_polyak():
+    out = L.polyak({"w": jnp.array([1.0, 2.0])}, {"w": jnp.array([3.0, 6.0])}, jnp.float32(0.25))
+    np.testing.assert_allclose(out["w"], [1.5, 3.0])
+
+
+def test_critic_probe_converges_to_discounted_constant_reward():
+    """Constant reward r = 1, never terminating, gamma = 0.9: Q -> r / (1 - gamma) = 10 (within 5%);
+    the same data marked as terminating every step must give Q -> r = 1."""
+    actor, critic = Actor(hidden=(16,), action_size=1), TwinCritic(hidden=(32, 32))
+    k = jax.random.PRNGKey(0)
+    actor_params = actor.init(k, jnp.zeros(2))
+    obs = jax.random.normal(k, (256, 2))
+    opt = optax.adam(3e-3)
+
+    def run(done):
+        t = L.Transition(obs, jnp.zeros((256, 1)), jnp.ones(256), jax.random.normal(jax.random.PRNGKey(1), (256, 2)), done, jnp.zeros(256))
+        cp = critic.init(k, jnp.zeros(2), jnp.zeros(1))
+
+        def step(carry, key):
+            cp, tp, os = carry
+            g, _ = jax.grad(L.critic_loss, has_aux=True)(cp, tp, actor_params, jnp.float32(-20.0), t, key, jnp.float32(0.9), actor, critic)
+            upd, os = opt.update(g, os)
+            cp = optax.apply_updates(cp, upd)
+            return (cp, L.polyak(tp, cp, jnp.float32(0.05)), os), ()
+
+        (cp, _, _), _ = jax.lax.scan(step, (cp, cp, opt.init(cp)), jax.random.split(k, 3000))
+        return critic.apply(cp, obs, jnp.zeros((256, 1)))
+
+    q = jax.jit(run)(jnp.zeros(256))
+    assert float(jnp.mean(q)) == pytest.approx(10.0, rel=0.05)
+    q_term = jax.jit(run)(jnp.ones(256))
+    assert float(jnp.mean(q_term)) == pytest.approx(1.0, rel=0.05)
