@@ -1,0 +1,62 @@
+"""SAC training loop: learning a fixed goal on the simplified agent, sweeps under vmap, resume."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from remap_jax.checkpoint import Checkpointer
+from remap_jax.config import SACConfig, SACHParams, TaskConfig, env_config
+from remap_jax.sac.train import make_train
+
+ENV = env_config("simplified", horizon=50, tasks=TaskConfig(enabled=("goal_forward",), goal_forward=(2.9, 3.0)))
+CFG = SACConfig(hidden=(64, 64), num_envs=16, batch_size=256, replay_size=32000, prefill_steps=50, grad_updates_per_step=1)
+HP = SACHParams.default(lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3)
+
+
+@pytest.fixture(scope="module")
+def sac():
+    init, run_chunk, train, evaluate = make_train(ENV, CFG)
+    return jax.jit(init), jax.jit(run_chunk, static_argnums=2), train, jax.jit(evaluate)
+
+
+def test_learns_fixed_goal_on_simplified_agent(sac):
+    """Goal x* in [2.9, 3.0] from rest at 0: after 32k env steps the deterministic policy holds
+    the target to within 0.15 over the last 10 of 50 steps (a random policy: about 3)."""
+    init, run_chunk, _, evaluate = sac
+    st = init(jax.random.PRNGKey(0), HP)
+    before = evaluate(st, jax.random.PRNGKey(9))
+    st, _ = run_chunk(st, HP, 2000)
+    after = evaluate(st, jax.random.PRNGKey(9))
+    final_err = float(jnp.mean(after["tracking_error_per_step"][-10:]))
+    assert final_err < 0.15, final_err
+    assert final_err < 0.1 * float(jnp.mean(before["tracking_error_per_step"][-10:]))
+    assert int(st.env_steps) == 16 * (50 + 2000) and int(st.grad_steps) == 2000
+
+
+def test_vmapped_sweep_equals_members_alone(sac):
+    _, _, train, _ = sac
+    hps = jax.tree_util.tree_map(lambda *v: jnp.stack(v), SACHParams.default(lr_critic=1e-3), SACHParams.default(lr_critic=3e-4, tau=0.01))
+
+    def run(h):
+        return train(jax.random.PRNGKey(1), h, 20)
+
+    swept, _ = jax.jit(jax.vmap(run))(hps)
+    for i in range(2):
+        alone, _ = jax.jit(run)(jax.tree_util.tree_map(lambda v, i=i: v[i], hps))
+        for a, b in zip(jax.tree_util.tree_leaves(alone.critic_params), jax.tree_util.tree_leaves(swept.critic_params), strict=True):
+            np.testing.assert_allclose(a, b[i], rtol=2e-4, atol=2e-6)
+
+
+def test_resume_from_checkpoint_equals_uninterrupted_run(sac, tmp_path):
+    init, run_chunk, _, _ = sac
+    st0 = init(jax.random.PRNGKey(2), HP)
+    straight, _ = run_chunk(run_chunk(st0, HP, 15)[0], HP, 15)
+    half, _ = run_chunk(st0, HP, 15)
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(15, half, config={"test": True})
+    restored, meta = ck.restore(st0)
+    assert meta["step"] == 15
+    resumed, _ = run_chunk(restored, HP, 15)
+    for a, b in zip(jax.tree_util.tree_leaves(straight), jax.tree_util.tree_leaves(resumed), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
