@@ -458,9 +458,18 @@ _VALIDATORS = {
 def validate(cfg: Any) -> Any:
     """Validate any config of this module; returns it unchanged so calls can be chained."""
     fn = _VALIDATORS.get(type(cfg))
-    if fn is None:
+    if fn is not None:
+        fn(cfg)
+    elif is_dataclass(cfg) and not isinstance(cfg, type):
+        # a program's own run config: validate the configs of this module it holds
+        for f in fields(cfg):
+            value = getattr(cfg, f.name)
+            if type(value) in _VALIDATORS:
+                _VALIDATORS[type(value)](value, f.name)
+            elif isinstance(value, int) and not isinstance(value, bool) and value <= 0:
+                raise ConfigError(f.name, value, "an integer > 0")
+    else:
         raise TypeError(f"no validator for {type(cfg).__name__}")
-    fn(cfg)
     return cfg
 
 

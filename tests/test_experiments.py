@@ -73,3 +73,22 @@ def test_markdown_section_update(tmp_path):
     text = p.read_text()
     assert text.startswith("# T") and "three" in text and "two" in text and "one" not in text
     assert text.index("three") < text.index("two")
+
+
+def test_sac_train_smoke_checkpoints_and_resumes(tmp_path):
+    import sac_train
+
+    out = tmp_path / "sac"
+    argv = ["--preset", "smoke", "--out", str(out), "--env", "simplified"]
+    # stopped by the wall-clock limit after the first chunk: it checkpoints step 10 of 20
+    first = sac_train.main([*argv, "--max-wall-s", "1e-6"])
+    assert first["steps"] == 10
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 10 and {"critic_loss", "actor_loss", "alpha", "eval_return", "env_steps"} <= set(rows[-1])
+    with pytest.raises(RunDirError, match="already holds a run"):
+        sac_train.main(argv)
+    resumed = sac_train.main([*argv, "--resume"])
+    assert resumed["steps"] == 20 and resumed["env_steps"] == 4 * (8 + 20)
+    assert [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()] == [10, 20]
+    with pytest.raises(RunDirError, match="differs"):
+        sac_train.main([*argv, "--resume", "--total-steps", "40"])

@@ -1,0 +1,113 @@
+"""Train SAC alone on any registered env with its task reward.
+
+    python experiments/sac_train.py --env simplified --preset cpu --out runs/sac_simplified
+    python experiments/sac_train.py --env halfcheetah --preset paper --out runs/sac_cheetah --resume
+
+The loop is :func:`remap_jax.sac.train.make_train`; this driver runs it in jitted chunks,
+writing ``metrics.jsonl`` / TensorBoard after each, an orbax checkpoint every
+``--checkpoint-every`` chunks and before ``--max-wall-s`` runs out, and resumes from the newest
+checkpoint with ``--resume``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from rich.progress import Progress
+
+from remap_jax.checkpoint import Checkpointer
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import ALL_ENVS, EnvConfig, SACConfig, SACHParams, env_config, to_dict
+from remap_jax.runlog import RunDir
+from remap_jax.sac.train import make_train
+
+
+@dataclasses.dataclass(frozen=True)
+class SACRunConfig:
+    env: EnvConfig
+    sac: SACConfig
+    total_steps: int  # vectorized env steps after the prefill
+    chunk_steps: int
+    checkpoint_every: int = 10  # chunks
+
+
+def preset(name: str, env: str) -> SACRunConfig:
+    horizon = {"smoke": 16, "cpu": 100}.get(name)
+    ecfg = env_config(env) if horizon is None else env_config(env, horizon=horizon)
+    if name == "smoke":
+        return SACRunConfig(
+            ecfg, SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=1024, prefill_steps=8), total_steps=20, chunk_steps=10
+        )
+    if name == "cpu":
+        return SACRunConfig(
+            ecfg,
+            SACConfig(hidden=(64, 64), num_envs=16, batch_size=256, replay_size=64_000, prefill_steps=50),
+            total_steps=4000,
+            chunk_steps=500,
+        )
+    return SACRunConfig(
+        ecfg,
+        SACConfig(hidden=(256, 256), num_envs=128, batch_size=512, replay_size=1_024_000, prefill_steps=100, grad_updates_per_step=8),
+        50_000,
+        1000,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    def add(p):
+        p.add_argument("--env", default="simplified", choices=ALL_ENVS)
+
+    run, cfg, _ = parse(argv, "sac_train.py", lambda ns: preset(ns.preset, ns.env), add)
+    if cfg.total_steps % cfg.chunk_steps:
+        raise SystemExit(f"error: total_steps={cfg.total_steps} must be a multiple of chunk_steps={cfg.chunk_steps}")
+    out = Path(run.out)
+    rd = RunDir(out, cfg, resume=run.resume)
+    hp = SACHParams.default()
+    init, run_chunk, _, evaluate = make_train(cfg.env, cfg.sac)
+    init, chunk, evaluate = jax.jit(init), jax.jit(run_chunk, static_argnums=2), jax.jit(evaluate)
+    state = init(jax.random.PRNGKey(run.seed), hp)
+    ck = Checkpointer(out / "checkpoints")
+    done_steps = 0
+    if run.resume and ck.latest_step() is not None:
+        state, meta = ck.restore(state, expect_config=to_dict(cfg))
+        done_steps = meta["step"]
+    t0 = time.perf_counter()
+    n_chunks = cfg.total_steps // cfg.chunk_steps
+    with Progress() as progress:
+        bar = progress.add_task("SAC", total=n_chunks, completed=done_steps // cfg.chunk_steps)
+        for c in range(done_steps // cfg.chunk_steps, n_chunks):
+            state, m = chunk(state, hp, cfg.chunk_steps)
+            done_steps = (c + 1) * cfg.chunk_steps
+            ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
+            finite = bool(jnp.isfinite(m["critic_loss"]))
+            rd.log(done_steps, env_steps=int(state.env_steps), grad_steps=int(state.grad_steps), wall_s=time.perf_counter() - t0,
+                   eval_return=float(ev["return"]), eval_tracking_error_final=float(ev["tracking_error_per_step"][-1]),
+                   **{k: float(v) for k, v in m.items()})  # fmt: skip
+            progress.advance(bar)
+            if not finite:
+                rd.close()
+                raise FloatingPointError(f"SAC diverged (critic loss NaN) at step {done_steps}; last good checkpoint: {ck.latest_step()}")
+            out_of_time = run.max_wall_s is not None and time.perf_counter() - t0 > run.max_wall_s
+            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks or out_of_time:
+                ck.save(done_steps, state, config=to_dict(cfg), env_steps=int(state.env_steps))
+            if out_of_time:
+                break
+    rd.close()
+    ev = evaluate(state, jax.random.PRNGKey(99))
+    return {
+        "steps": done_steps,
+        "env_steps": int(state.env_steps),
+        "eval_return": float(ev["return"]),
+        "eval_tracking_error": [float(e) for e in ev["tracking_error_per_step"]],
+    }
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)
