@@ -35,11 +35,12 @@ class ConfigMismatchError(CheckpointError):
     """Resuming with a config that differs from the one the checkpoint was made with."""
 
 
-def _json_ready(x: Any) -> Any:
+def json_ready(x: Any) -> Any:
+    """A JSON-serialisable copy of ``x`` (arrays to lists, tuples to lists, keys to str)."""
     if isinstance(x, dict):
-        return {str(k): _json_ready(v) for k, v in x.items()}
+        return {str(k): json_ready(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_json_ready(v) for v in x]
+        return [json_ready(v) for v in x]
     if isinstance(x, (np.ndarray, jax.Array)):
         return np.asarray(x).tolist()
     if isinstance(x, np.generic):
@@ -82,7 +83,7 @@ class Checkpointer:
         step = int(step)
         if step in self.steps():
             raise CheckpointError(f"checkpoint step {step} already exists in {self.directory}; refusing to overwrite it")
-        meta = _json_ready({"step": step, "config": config or {}, **extra})
+        meta = json_ready({"step": step, "config": config or {}, **extra})
         self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
         self._mngr.wait_until_finished()
         return self.directory / str(step)
@@ -108,7 +109,7 @@ class Checkpointer:
                 f"checkpoint {where} is unreadable (its metadata): {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
             ) from e
         if expect_config is not None:
-            diffs = _diff(meta.get("config", {}), _json_ready(expect_config))
+            diffs = _diff(meta.get("config", {}), json_ready(expect_config))
             if diffs:
                 raise ConfigMismatchError(f"checkpoint {where} was made with another config: " + "; ".join(diffs[:10]))
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
@@ -141,5 +142,5 @@ def write_json(path: str | Path, obj: Any) -> None:
     """Write JSON atomically (temporary file then rename), so a crash leaves the old file."""
     path = Path(path)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_json_ready(obj), indent=2, sort_keys=True))
+    tmp.write_text(json.dumps(json_ready(obj), indent=2, sort_keys=True))
     tmp.replace(path)

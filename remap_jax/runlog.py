@@ -8,6 +8,7 @@ A run directory that already holds a run is never overwritten: start a new ``--o
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 import time
@@ -18,7 +19,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from remap_jax.checkpoint import _json_ready, write_json
+from remap_jax.checkpoint import json_ready, write_json
 
 PACKAGES = ("jax", "jaxlib", "brax", "mujoco", "mujoco-mjx", "flax", "optax", "distrax", "orbax-checkpoint", "numpy", "scikit-learn")
 
@@ -61,8 +62,6 @@ def device_name() -> str:
     """A short name of the device that produced a number (e.g. 'NVIDIA H100 80GB HBM3', 'cpu x2')."""
     d = jax.devices()[0]
     if d.platform == "cpu":
-        import os
-
         return f"cpu ({os.cpu_count()} cores)"
     return d.device_kind
 
@@ -81,7 +80,7 @@ class RunDir:
         self.config = to_dict(config)
         if resume and cfg_file.exists():
             saved = json.loads(cfg_file.read_text()).get("config")
-            if saved is not None and saved != _json_ready(self.config):
+            if saved is not None and saved != json_ready(self.config):
                 raise RunDirError(f"--resume with a config that differs from {cfg_file}; use the same preset and overrides")
         else:
             write_json(
@@ -103,7 +102,7 @@ class RunDir:
 
     def log(self, step: int, **metrics: Any) -> None:
         """Append one JSON line and TensorBoard scalars for the numeric entries."""
-        row = {"step": int(step), **_json_ready(metrics)}
+        row = {"step": int(step), **json_ready(metrics)}
         self._metrics.write(json.dumps(row) + "\n")
         self._metrics.flush()
         if self._tb is not None:
