@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.scipy.special import betaln, digamma, gammaln, logsumexp
+from jax.scipy.special import betaln, digamma, gammaln
 
 from remap_jax.config import DPMMConfig, DPMMHParams, validate
 
@@ -157,11 +157,20 @@ def _stats_from_features(r: jax.Array, log_r: jax.Array, f: jax.Array, w: jax.Ar
     return SuffStats(N=s[:, -1], S1=s[:, d : 2 * d], S2=s[:, :d], H=ent)
 
 
+def _safe_log(r: jax.Array) -> jax.Array:
+    # the floor is a normal float32: a denormal one is flushed to 0 on CPU, and 0 * log 0 is NaN
+    return jnp.log(jnp.maximum(r, 1e-30))
+
+
+def _entropy(r: jax.Array, w: jax.Array) -> jax.Array:
+    """``-sum_n w_n r_nk log r_nk`` per column of ``r`` (N, K)."""
+    return -jnp.sum(r * w[:, None] * _safe_log(r), axis=0)
+
+
 def suff_stats(r: jax.Array, x: jax.Array, w: jax.Array | None = None) -> SuffStats:
     """Statistics (eq. `sufficient_stats_dpmm`) of responsibilities ``r`` (N, K) for points ``x``
     (N, D) with weights ``w``: ``N_k``, ``S1_k``, ``S2_k`` and the entropy ``-sum r log r``."""
-    # the floor is a normal float32: a denormal one is flushed to 0 on CPU, and 0 * log 0 is NaN
-    return _stats_from_features(r, jnp.log(jnp.maximum(r, 1e-30)), _features(x), w)
+    return _stats_from_features(r, _safe_log(r), _features(x), w)
 
 
 def local_stats(post: Posterior, active: jax.Array, x: jax.Array, w: jax.Array | None = None, dirichlet: bool = False) -> SuffStats:
@@ -300,6 +309,11 @@ def _sum_stats(batch_stats: SuffStats) -> SuffStats:
     return jax.tree_util.tree_map(lambda s: jnp.sum(s, axis=0), batch_stats)
 
 
+def _where_tree(cond: jax.Array, a: Any, b: Any) -> Any:
+    """``a`` where the scalar ``cond`` holds, else ``b``, leaf by leaf (a move kept or undone)."""
+    return jax.tree_util.tree_map(lambda u, v: jnp.where(cond, u, v), a, b)
+
+
 def _batch_stats_of(r: jax.Array, xs: jax.Array, ws: jax.Array) -> SuffStats:
     """Per-batch statistics of full responsibilities ``r`` (B*M, K)."""
     rb = r.reshape(xs.shape[0], xs.shape[1], -1)
@@ -390,10 +404,9 @@ def birth(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, ja
     ell = expected_log_lik(state.post, flat)
     fit_per_mass = jnp.sum(r * wflat[:, None] * ell, axis=0) / jnp.maximum(cur.N, 1e-12)
     target = jnp.argmin(jnp.where(state.active & (cur.N > 2.0), fit_per_mass, jnp.inf))
-    free_rank = jnp.cumsum(~state.active) * (~state.active)  # 1, 2, ... on free slots
+    free_rank = jnp.cumsum(~state.active) * (~state.active)  # 1, 2, ... on free slots, 0 elsewhere
     n_new = jnp.minimum(cfg.birth_components, jnp.sum(~state.active))
-    pieces = jnp.where(free_rank > 0, free_rank, 0)  # piece index of each slot (0: none)
-    pieces = jnp.where((pieces > 0) & (pieces <= n_new), pieces, 0)
+    pieces = jnp.where(free_rank <= n_new, free_rank, 0)  # piece index of each slot (0: none)
     is_piece = (pieces > 0) | (jnp.arange(cfg.k_max) == target)
     piece_of_slot = jnp.where(jnp.arange(cfg.k_max) == target, 0, pieces)  # target -> 0, new -> 1..n_new
     p_max = cfg.birth_components + 1
@@ -407,24 +420,20 @@ def birth(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, ja
         st = suff_stats(s, flat, rt)
         post = global_step(st, piece_ok, jnp.asarray(1.0), cfg)
         logw = jnp.where(piece_ok, jnp.log(jnp.maximum(st.N, 1e-12) / jnp.maximum(jnp.sum(st.N), 1e-12)), -jnp.inf)
-        logits = expected_log_lik(post, flat) + logw
-        return jnp.exp(logits - logsumexp(logits, axis=1, keepdims=True)), ()
+        return _normalize(expected_log_lik(post, flat) + logw)[0], ()
 
     s, _ = jax.lax.scan(restricted, s, None, length=cfg.birth_iters)
     # proposal responsibilities: the target's column split among the pieces
     split = r[:, target][:, None] * s  # (N, p_max)
-    cols = jnp.where(is_piece[None, :], split[:, jnp.clip(piece_of_slot, 0, p_max - 1)], r)
+    cols = jnp.where(is_piece[None, :], split[:, piece_of_slot], r)
     new_active = state.active | (pieces > 0)
     prop_batches = _batch_stats_of(cols, xs, ws)
     prop = _sum_stats(prop_batches)
     gain = elbo_of_stats(prop, new_active, state.alpha, cfg) - elbo_of_stats(cur, state.active, state.alpha, cfg)
     accept = (gain > 0) & (n_new > 0) & jnp.isfinite(gain)
 
-    def pick(a, b):
-        return jax.tree_util.tree_map(lambda u, v: jnp.where(accept, u, v), a, b)
-
     active = jnp.where(accept, new_active, state.active)
-    stats, batch_stats = pick(prop, cur), pick(prop_batches, cur_batches)
+    stats, batch_stats = _where_tree(accept, prop, cur), _where_tree(accept, prop_batches, cur_batches)
     post = global_step(stats, active, state.alpha, cfg)
     return state.replace(post=post, stats=stats, batch_stats=batch_stats, active=active, key=key), accept
 
@@ -451,7 +460,7 @@ def merge(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, ja
         i, j = idx // k, idx % k
         valid = jnp.isfinite(flat_d[idx]) & ~touched[i] & ~touched[j] & active[i] & active[j]
         rij = r[:, :, i] + r[:, :, j]
-        h_ij = -jnp.sum(jnp.where(rij > 0, ws * rij * jnp.log(jnp.where(rij > 0, rij, 1.0)), 0.0), axis=1)  # (B,)
+        h_ij = jax.vmap(_entropy)(rij[..., None], ws)[:, 0]  # (B,)
 
         def merged_col(c, extra_h):
             n = c.N.at[:, i].add(c.N[:, j]).at[:, j].set(0.0)
@@ -466,7 +475,7 @@ def merge(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, ja
             _sum_stats(cache), active, state.alpha, cfg
         )
         ok = valid & (gain > 0) & jnp.isfinite(gain)
-        cache = jax.tree_util.tree_map(lambda p, c: jnp.where(ok, p, c), prop_cache, cache)
+        cache = _where_tree(ok, prop_cache, cache)
         active = jnp.where(ok, prop_active, active)
         touched = jnp.where(ok, touched.at[i].set(True).at[j].set(True), touched)
         return (cache, active, touched, acc + ok, tried + valid), ()
@@ -495,10 +504,10 @@ def update(state: DPMMState, data: jax.Array) -> tuple[DPMMState, dict[str, jax.
     if cfg.prior == "dpmm":
         state, b = birth(state, xs, ws)
         births = b.astype(jnp.int32)
-        ms, acc, tried = merge(state, xs, ws)
-        do_merge = state.passes > cfg.merge_from_pass
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(do_merge, a, b), ms, state)
-        merges, merges_tried = jnp.where(do_merge, acc, 0), jnp.where(do_merge, tried, 0)
+        # merges only from pass `merge_from_pass` on: the cond skips the work before that
+        state, merges, merges_tried = jax.lax.cond(
+            state.passes > cfg.merge_from_pass, lambda s: merge(s, xs, ws), lambda s: (s, jnp.int32(0), jnp.int32(0)), state
+        )
     info = {
         "elbo": elbo(state.stats, state.post, state.active, state.alpha, cfg),
         "n_active": jnp.sum(state.active).astype(jnp.int32),
