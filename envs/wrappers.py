@@ -176,6 +176,21 @@ class AutoResetWrapper(Wrapper):
         return switched.replace(metrics=s.metrics)
 
 
+def random_action_scan(step, state, key: jax.Array, action_shape: tuple[int, ...], steps: int, record=None):
+    """``steps`` calls of ``step(state, action)`` with uniform random actions in ``[-1, 1]``, as
+    one ``lax.scan``; ``record(old, new)`` picks what to stack per step.  Returns
+    ``(final_state, records)``."""
+
+    def body(carry, _):
+        s, k = carry
+        k, k_act = jax.random.split(k)
+        ns = step(s, jax.random.uniform(k_act, action_shape, minval=-1.0, maxval=1.0))
+        return (ns, k), (() if record is None else record(s, ns))
+
+    (state, _), out = jax.lax.scan(body, (state, key), None, length=steps)
+    return state, out
+
+
 def wrap(env: TaskEnv, num_envs: int, horizon: int | None = None, auto_reset: bool = True, reset_mode: str = "cached") -> Wrapper:
     """The batched training stack around ``env``; ``horizon`` defaults to ``env.cfg.horizon``."""
     wrapped: Wrapper = VmapWrapper(EpisodeWrapper(env, env.cfg.horizon if horizon is None else horizon), num_envs)

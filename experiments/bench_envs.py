@@ -22,6 +22,7 @@ import jax.numpy as jnp
 
 import envs
 from envs.simplified import PointState, point_step
+from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import ALL_ENVS, ConfigError
@@ -34,13 +35,7 @@ DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 def _timed_scan(step_fn, state0, action_size: int, batch: int, steps: int, repeats: int) -> tuple[float, float]:
     """(compile seconds, best seconds per scan of ``steps`` steps)."""
 
-    def body(carry, _):
-        state, key = carry
-        key, k = jax.random.split(key)
-        a = jax.random.uniform(k, (batch, action_size), minval=-1.0, maxval=1.0)
-        return (step_fn(state, a), key), ()
-
-    run = jax.jit(lambda s, k: jax.lax.scan(body, (s, k), None, length=steps)[0])
+    run = jax.jit(lambda s, k: random_action_scan(step_fn, s, k, (batch, action_size), steps)[0])
     t0 = time.perf_counter()
     out = run(state0, jax.random.PRNGKey(1))
     jax.block_until_ready(out)
@@ -48,7 +43,7 @@ def _timed_scan(step_fn, state0, action_size: int, batch: int, steps: int, repea
     best = float("inf")
     for r in range(repeats):
         t0 = time.perf_counter()
-        out = run(out[0], jax.random.PRNGKey(2 + r))
+        out = run(out, jax.random.PRNGKey(2 + r))
         jax.block_until_ready(out)
         best = min(best, time.perf_counter() - t0)
     return compile_s, best

@@ -28,6 +28,7 @@ import numpy as np
 from rich.progress import Progress
 
 import envs
+from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, PipelineConfig, get_preset
@@ -45,14 +46,10 @@ def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:
     env = envs.make(name)
     stack = envs.wrap(env, num_envs)
 
-    def body(carry, _):
-        s, key = carry
-        key, k = jax.random.split(key)
-        a = jax.random.uniform(k, (num_envs, env.action_size), minval=-1.0, maxval=1.0)
-        s2 = stack.step(s, a)
-        return (s2, key), (s2.reward, s.info["task_id"], s2.done)
+    def record(s, s2):
+        return s2.reward, s.info["task_id"], s2.done
 
-    run = jax.jit(lambda key: jax.lax.scan(body, (stack.reset(key), key), None, length=steps)[1])
+    run = jax.jit(lambda key: random_action_scan(stack.step, stack.reset(key), key, (num_envs, env.action_size), steps, record)[1])
     t0 = time.perf_counter()
     jax.block_until_ready(run(jax.random.PRNGKey(seed)))
     compile_s = time.perf_counter() - t0
