@@ -1,7 +1,7 @@
-"""Train SAC alone on any registered env with its task reward.
+"""Train SAC alone on any registered env, with its task reward or the standard forward reward.
 
     python experiments/sac_train.py --env simplified --preset cpu --out runs/sac_simplified
-    python experiments/sac_train.py --env halfcheetah --preset paper --out runs/sac_cheetah --resume
+    python experiments/sac_train.py --env halfcheetah --reward forward --preset paper --out runs/sac_cheetah --resume
 
 The loop is :func:`remap_jax.sac.train.make_train`; this driver runs it in jitted chunks,
 writing ``metrics.jsonl`` / TensorBoard after each, an orbax checkpoint every
@@ -13,17 +13,15 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
-from rich.progress import Progress
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import ALL_ENVS, EnvConfig, SACConfig, SACHParams, env_config, to_dict
+from remap_jax.driver import resume_state, run_chunks
 from remap_jax.runlog import RunDir
 from remap_jax.sac.train import make_train
 
@@ -37,9 +35,9 @@ class SACRunConfig:
     checkpoint_every: int = 10  # chunks
 
 
-def preset(name: str, env: str) -> SACRunConfig:
+def preset(name: str, env: str, reward: str = "task") -> SACRunConfig:
     horizon = {"smoke": 16, "cpu": 100}.get(name)
-    ecfg = env_config(env) if horizon is None else env_config(env, horizon=horizon)
+    ecfg = env_config(env, reward=reward) if horizon is None else env_config(env, horizon=horizon, reward=reward)
     if name == "smoke":
         return SACRunConfig(
             ecfg, SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=1024, prefill_steps=8), total_steps=20, chunk_steps=10
@@ -62,42 +60,33 @@ def preset(name: str, env: str) -> SACRunConfig:
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--env", default="simplified", choices=ALL_ENVS)
+        p.add_argument("--reward", default="task", choices=("task", "forward"), help="task reward or brax's forward-running reward")
 
-    run, cfg, _ = parse(argv, "sac_train.py", lambda ns: preset(ns.preset, ns.env), add)
+    run, cfg, _ = parse(argv, "sac_train.py", lambda ns: preset(ns.preset, ns.env, ns.reward), add)
     if cfg.total_steps % cfg.chunk_steps:
         raise SystemExit(f"error: total_steps={cfg.total_steps} must be a multiple of chunk_steps={cfg.chunk_steps}")
     out = Path(run.out)
     rd = RunDir(out, cfg, resume=run.resume)
     hp = SACHParams.default()
-    init, run_chunk, _, evaluate = make_train(cfg.env, cfg.sac)
-    init, chunk, evaluate = jax.jit(init), jax.jit(run_chunk, static_argnums=2), jax.jit(evaluate)
+    prog = make_train(cfg.env, cfg.sac)
+    init, chunk, evaluate = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2), jax.jit(prog.evaluate)
     state = init(jax.random.PRNGKey(run.seed), hp)
     ck = Checkpointer(out / "checkpoints")
-    done_steps = 0
-    if run.resume and ck.latest_step() is not None:
-        state, meta = ck.restore(state, expect_config=to_dict(cfg))
-        done_steps = meta["step"]
-    t0 = time.perf_counter()
-    n_chunks = cfg.total_steps // cfg.chunk_steps
-    with Progress() as progress:
-        bar = progress.add_task("SAC", total=n_chunks, completed=done_steps // cfg.chunk_steps)
-        for c in range(done_steps // cfg.chunk_steps, n_chunks):
-            state, m = chunk(state, hp, cfg.chunk_steps)
-            done_steps = (c + 1) * cfg.chunk_steps
-            ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
-            finite = bool(jnp.isfinite(m["critic_loss"]))
-            rd.log(done_steps, env_steps=int(state.env_steps), grad_steps=int(state.grad_steps), wall_s=time.perf_counter() - t0,
-                   eval_return=float(ev["return"]), eval_tracking_error_final=float(ev["tracking_error_per_step"][-1]),
-                   **{k: float(v) for k, v in m.items()})  # fmt: skip
-            progress.advance(bar)
-            if not finite:
-                rd.close()
-                raise FloatingPointError(f"SAC diverged (critic loss NaN) at step {done_steps}; last good checkpoint: {ck.latest_step()}")
-            out_of_time = run.max_wall_s is not None and time.perf_counter() - t0 > run.max_wall_s
-            if (c + 1) % cfg.checkpoint_every == 0 or c + 1 == n_chunks or out_of_time:
-                ck.save(done_steps, state, config=to_dict(cfg), env_steps=int(state.env_steps))
-            if out_of_time:
-                break
+    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+
+    def chunk_fn(state, c):
+        state, m = chunk(state, hp, cfg.chunk_steps)
+        ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
+        return state, {"env_steps": int(state.env_steps), "grad_steps": int(state.agent.grad_steps), "eval_return": float(ev["return"]),
+                       "eval_tracking_error_final": float(ev["tracking_error_per_step"][-1]), **{k: float(v) for k, v in m.items()}}  # fmt: skip
+
+    state, chunks = run_chunks(
+        state, chunk_fn, n_chunks=cfg.total_steps // cfg.chunk_steps, start=start // cfg.chunk_steps,
+        steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck, config=to_dict(cfg),
+        max_wall_s=run.max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"SAC {cfg.env.name}", finite_keys=("critic_loss",),
+        extra=lambda st: {"env_steps": int(st.env_steps)},
+    )  # fmt: skip
+    done_steps = chunks * cfg.chunk_steps
     rd.close()
     ev = evaluate(state, jax.random.PRNGKey(99))
     return {

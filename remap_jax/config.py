@@ -98,6 +98,9 @@ class EnvConfig:
     # MJX bodies: brax's defaults where None
     reset_noise_scale: float | None = None
     terminate_when_unhealthy: bool = True
+    # "task": -|target - Phi_u(s)|; "forward": the body's own brax reward (forward velocity +
+    # healthy bonus - control cost), to check SAC on the standard locomotion benchmark
+    reward: Literal["task", "forward"] = "task"
     simplified: SimplifiedConfig = field(default_factory=SimplifiedConfig)
 
 
@@ -318,6 +321,9 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
         raise ConfigError(f"{prefix}.horizon", cfg.horizon, "an integer > 0")
     _one_of(f"{prefix}.abstract_state", cfg.abstract_state, ("com", "root"))
     validate_tasks(cfg.tasks, f"{prefix}.tasks")
+    _one_of(f"{prefix}.reward", cfg.reward, ("task", "forward"))
+    if cfg.reward == "forward" and cfg.name == "simplified":
+        raise ConfigError(f"{prefix}.reward", cfg.reward, "'task' for the simplified agent (it has no body reward)")
     if cfg.reset_noise_scale is not None:
         _nonneg(f"{prefix}.reset_noise_scale", cfg.reset_noise_scale)
     s = cfg.simplified

@@ -3,6 +3,7 @@
 import json
 
 import bench_envs  # experiments/ is put on sys.path by conftest.py
+import numpy as np
 import pipeline
 import pytest
 
@@ -92,3 +93,23 @@ def test_sac_train_smoke_checkpoints_and_resumes(tmp_path):
     assert [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()] == [10, 20]
     with pytest.raises(RunDirError, match="differs"):
         sac_train.main([*argv, "--resume", "--total-steps", "40"])
+
+
+def test_sweep_isolates_a_nan_member(tmp_path):
+    """A member whose learning rate is NaN is reported diverged; the finite member's numbers are
+    exactly those of a sweep without the NaN member (lanes of a vmap do not interact)."""
+    import sweep
+
+    base = ["--preset", "smoke", "--env", "simplified", "--seeds", "1"]
+    mixed = sweep.main([*base, "--out", str(tmp_path / "a"), "--grid", "lr_critic=nan,1e-3"])
+    clean = sweep.main([*base, "--out", str(tmp_path / "b"), "--grid", "lr_critic=1e-3"])
+    assert [r["status"] for r in mixed] == ["diverged (NaN)", "ok"] and mixed[0]["eval_return"] is None
+    assert clean[0]["status"] == "ok"
+    np.testing.assert_allclose(mixed[1]["eval_return"], clean[0]["eval_return"], rtol=1e-5)
+    saved = json.loads((tmp_path / "a" / "sweep.json").read_text())
+    assert saved["members"] == json.loads(json.dumps(mixed))
+    assert "diverged (NaN)" in (tmp_path / "a" / "sweep.md").read_text()
+    rows = [json.loads(line) for line in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["members_diverged"] for r in rows] == [1, 1]
+    with pytest.raises(ConfigError, match="grid"):
+        sweep.main([*base, "--out", str(tmp_path / "c"), "--grid", "learning_rate=1e-3"])

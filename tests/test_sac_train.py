@@ -16,8 +16,8 @@ HP = SACHParams.default(lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3)
 
 @pytest.fixture(scope="module")
 def sac():
-    init, run_chunk, train, evaluate = make_train(ENV, CFG)
-    return jax.jit(init), jax.jit(run_chunk, static_argnums=2), train, jax.jit(evaluate)
+    prog = make_train(ENV, CFG)
+    return jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2), prog.train, jax.jit(prog.evaluate)
 
 
 def test_learns_fixed_goal_on_simplified_agent(sac):
@@ -31,7 +31,7 @@ def test_learns_fixed_goal_on_simplified_agent(sac):
     final_err = float(jnp.mean(after["tracking_error_per_step"][-10:]))
     assert final_err < 0.15, final_err
     assert final_err < 0.1 * float(jnp.mean(before["tracking_error_per_step"][-10:]))
-    assert int(st.env_steps) == 16 * (50 + 2000) and int(st.grad_steps) == 2000
+    assert int(st.env_steps) == 16 * (50 + 2000) and int(st.agent.grad_steps) == 2000
 
 
 def test_vmapped_sweep_equals_members_alone(sac):
@@ -39,12 +39,14 @@ def test_vmapped_sweep_equals_members_alone(sac):
     hps = jax.tree_util.tree_map(lambda *v: jnp.stack(v), SACHParams.default(lr_critic=1e-3), SACHParams.default(lr_critic=3e-4, tau=0.01))
 
     def run(h):
-        return train(jax.random.PRNGKey(1), h, 20)
+        return train(jax.random.PRNGKey(1), h, 2, 10)
 
     swept, _ = jax.jit(jax.vmap(run))(hps)
     for i in range(2):
         alone, _ = jax.jit(run)(jax.tree_util.tree_map(lambda v, i=i: v[i], hps))
-        for a, b in zip(jax.tree_util.tree_leaves(alone.critic_params), jax.tree_util.tree_leaves(swept.critic_params), strict=True):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(alone.agent.critic_params), jax.tree_util.tree_leaves(swept.agent.critic_params), strict=True
+        ):
             np.testing.assert_allclose(a, b[i], rtol=2e-4, atol=2e-6)
 
 
@@ -60,3 +62,19 @@ def test_resume_from_checkpoint_equals_uninterrupted_run(sac, tmp_path):
     resumed, _ = run_chunk(restored, HP, 15)
     for a, b in zip(jax.tree_util.tree_leaves(straight), jax.tree_util.tree_leaves(resumed), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_observation_normalisation_tracks_running_moments():
+    """With ``normalize_observations`` the agent's statistics are the running mean / std of every
+    observation it acted on (prefill included), and the networks see standardised inputs."""
+    cfg = SACConfig(hidden=(8,), num_envs=4, batch_size=8, replay_size=256, prefill_steps=5, normalize_observations=True)
+    prog = make_train(env_config("simplified", horizon=7), cfg)
+    st = jax.jit(prog.init)(jax.random.PRNGKey(3), HP)
+    st2, _ = jax.jit(prog.run_chunk, static_argnums=2)(st, HP, 6)
+    # replay rows hold every observation acted on, in order (the buffer has not wrapped)
+    obs = np.asarray(st2.buffer.data.obs[: int(st2.buffer.size)])
+    np.testing.assert_allclose(np.asarray(st2.agent.obs_stats.mean), obs.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(st2.agent.obs_stats.std), obs.std(0), rtol=1e-4, atol=1e-6)
+    z = np.asarray(prog.agent.normalize(st2.agent, jnp.asarray(obs)))
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
+    assert int(st2.env_steps) == 4 * 11

@@ -1,0 +1,175 @@
+"""Our SAC beside brax's own SAC (``brax.training.agents.sac``) on the same MJX env, the same
+device, the same settings, in one process.
+
+    python experiments/bench_sac.py --preset paper --out runs/bench_sac --envs halfcheetah hopper
+
+For each env and each ``grad_updates_per_step`` both trainers run ``env_steps`` env steps with
+128 envs, batch 512, (256, 256) networks, Adam 3e-4, gamma 0.99, tau 0.005, target entropy
+``-0.5 |A|`` (brax's), observation normalisation on, brax's forward-running reward
+(``EnvConfig.reward = "forward"``), ``evals`` deterministic evaluations of 128 episodes of
+1000 steps.  Reported: steady-state env steps/s and gradient updates/s (evaluations and the
+first, compiling epoch excluded, as brax's ``training/sps`` does), compile + prefill time,
+and the evaluation return at equal env steps.  Our env keeps the x position in the observation
+(goal tracking needs it); brax's drops it, as its default.
+
+brax 0.14.2 calls ``jax.device_put_replicated``, which current jax has removed; this script
+installs a drop-in (``jax.device_put`` of the stacked value onto a one-axis mesh, the
+replacement jax's pmap migration guide gives) before brax is imported, and says so in its output.
+Rows are written to ``OUT/bench_sac.json`` as each finishes; the table goes to
+``docs/benchmarks.md``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from remap_jax.checkpoint import write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import BODIES, SACConfig, SACHParams, env_config
+from remap_jax.runlog import device_name, markdown_table, update_markdown_section
+from remap_jax.sac.train import make_train
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
+SIZES = {"smoke": dict(prefill=8, num_envs=4, batch=32, env_steps=256, evals=2, horizon=16, updates=(1,), hidden=(16, 16)),
+         "cpu": dict(prefill=16, num_envs=16, batch=128, env_steps=4096, evals=2, horizon=100, updates=(1,), hidden=(64, 64)),
+         "paper": dict(prefill=64, num_envs=128, batch=512, env_steps=1_000_000, evals=5, horizon=1000, updates=(8, 64), hidden=(256, 256))}  # fmt: skip
+
+
+def install_device_put_replicated() -> bool:
+    """Give jax back ``device_put_replicated`` if it lacks it (brax 0.14.2 needs it)."""
+    if hasattr(jax, "device_put_replicated"):
+        return False
+
+    def device_put_replicated(x, devices):
+        mesh = jax.sharding.Mesh(np.array(devices), ("d",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("d"))
+        return jax.tree_util.tree_map(lambda a: jax.device_put(jnp.stack([jnp.asarray(a)] * len(devices)), sharding), x)
+
+    jax.device_put_replicated = device_put_replicated
+    return True
+
+
+def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dict:
+    from brax import envs as brax_envs
+    from brax.training.agents.sac import networks as brax_networks
+    from brax.training.agents.sac import train as brax_sac
+
+    env = brax_envs.get_environment(name, backend="mjx")
+    prefill = s["prefill"] * s["num_envs"]
+    evals: list[tuple[int, float]] = []
+    sps: list[float] = []
+    t0 = time.perf_counter()
+
+    def progress(step, metrics):
+        evals.append((int(step), float(metrics["eval/episode_reward"])))
+        if "training/sps" in metrics:
+            sps.append(float(metrics["training/sps"]))
+            stamps.append(time.perf_counter() - t0)
+
+    stamps: list[float] = []
+    brax_sac.train(
+        environment=env, num_timesteps=env_steps, episode_length=s["horizon"], num_envs=s["num_envs"], num_eval_envs=128,
+        learning_rate=3e-4, discounting=0.99, tau=0.005, batch_size=s["batch"], grad_updates_per_step=updates,
+        min_replay_size=prefill, max_replay_size=env_steps, num_evals=s["evals"], normalize_observations=True,
+        deterministic_eval=True, seed=seed, progress_fn=progress,
+        network_factory=functools.partial(brax_networks.make_sac_networks, hidden_layer_sizes=s["hidden"]),
+    )  # fmt: skip
+    steady = float(np.median(sps[1:])) if len(sps) > 1 else sps[0]
+    return {"env_steps_per_s": steady, "grad_updates_per_s": steady * updates / s["num_envs"], "evals": evals,
+            "first_epoch_s": stamps[0] if stamps else None, "total_s": time.perf_counter() - t0}  # fmt: skip
+
+
+def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dict:
+    prefill_steps = s["prefill"]
+    n_rounds = s["evals"] - 1
+    per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
+    cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
+                    replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
+                    normalize_observations=True)  # fmt: skip
+    prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
+    hp = SACHParams.default(target_entropy_scale=0.5)
+    t0 = time.perf_counter()
+    init, chunk, evaluate = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2, donate_argnums=0), jax.jit(prog.evaluate)
+    state = jax.block_until_ready(init(jax.random.PRNGKey(seed), hp))
+    ev = evaluate(state, jax.random.PRNGKey(seed + 100))
+    evals = [(int(state.env_steps), float(ev["return"]))]
+    times, stamps = [], []
+    for r in range(n_rounds):
+        t = time.perf_counter()
+        state, m = chunk(state, hp, per_round)
+        jax.block_until_ready(state.agent.actor_params)
+        times.append(time.perf_counter() - t)
+        stamps.append(time.perf_counter() - t0)
+        ev = evaluate(state, jax.random.PRNGKey(seed + 101 + r))
+        evals.append((int(state.env_steps), float(ev["return"])))
+    steady = per_round * s["num_envs"] / (float(np.median(times[1:])) if len(times) > 1 else times[0])
+    return {"env_steps_per_s": steady, "grad_updates_per_s": steady * updates / s["num_envs"], "evals": evals,
+            "first_epoch_s": stamps[0], "total_s": time.perf_counter() - t0, "finite": bool(np.isfinite(float(m["critic_loss"])))}  # fmt: skip
+
+
+def write_docs(rows: list[dict], preset: str) -> str:
+    table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"],
+              "brax env steps/s": r["brax"]["env_steps_per_s"], "ours env steps/s": r["ours"]["env_steps_per_s"],
+              "speed-up": r["ours"]["env_steps_per_s"] / r["brax"]["env_steps_per_s"],
+              "brax grad updates/s": r["brax"]["grad_updates_per_s"], "ours grad updates/s": r["ours"]["grad_updates_per_s"],
+              "brax 1st epoch s": r["brax"]["first_epoch_s"], "ours 1st epoch s": r["ours"]["first_epoch_s"],
+              "env steps": r["brax"]["evals"][-1][0], "brax return": r["brax"]["evals"][-1][1], "ours return": r["ours"]["evals"][-1][1]}
+             for r in rows]  # fmt: skip
+    body = (f"`experiments/bench_sac.py --preset {preset}`: both trainers in one process, same env, same settings "
+            "(128 envs, batch 512, (256, 256) networks, Adam 3e-4, gamma 0.99, tau 0.005, target entropy -0.5|A|, "
+            "observation normalisation, forward-running reward). Steady-state throughput excludes evaluations and the "
+            "first (compiling) epoch; '1st epoch s' is the wall time to the end of the first training epoch, compile "
+            "and prefill included. Returns are deterministic 128-episode evaluations at the last evaluation.\n\n"
+            + markdown_table(table, list(table[0])))  # fmt: skip
+    update_markdown_section(DOCS, f"bench_sac_{preset}", body, title="Benchmarks")
+    return body
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    def add(p):
+        p.add_argument("--envs", nargs="+", default=["halfcheetah"], choices=BODIES)
+        p.add_argument("--updates", nargs="+", type=int, default=None, help="grad updates per env step (default: the preset's)")
+        p.add_argument("--env-steps", type=int, default=None)
+        p.add_argument("--no-brax", action="store_true", help="our trainer only")
+        p.add_argument("--no-docs", action="store_true")
+        p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
+
+    run, _, ns = parse(argv, "bench_sac.py", None, add)
+    out = Path(run.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if ns.docs_from:
+        rows = json.loads(Path(ns.docs_from).read_text())
+        print(write_docs(rows, run.preset))
+        return rows
+    patched = install_device_put_replicated()
+    print(f"device: {device_name()}; jax {jax.__version__}; jax.device_put_replicated drop-in installed for brax: {patched}")
+    s = SIZES[run.preset]
+    rows = []
+    for name in ns.envs:
+        for u in ns.updates or s["updates"]:
+            steps = ns.env_steps or (s["env_steps"] if u <= 8 else s["env_steps"] // 10)
+            row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "drop_in_device_put_replicated": patched,
+                   "ours": run_ours(name, s, u, steps, run.seed)}  # fmt: skip
+            print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
+            if not ns.no_brax:
+                row["brax"] = run_brax(name, s, u, steps, run.seed)
+                print(json.dumps({"env": name, "updates": u, "brax": row["brax"]}), flush=True)
+            rows.append(row)
+            write_json(out / "bench_sac.json", rows)
+    if not ns.no_docs and not ns.no_brax:
+        print(write_docs(rows, run.preset))
+    return rows
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)

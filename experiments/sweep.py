@@ -1,0 +1,146 @@
+"""A hyperparameter grid times seeds as one vmapped, jitted SAC program.
+
+    python experiments/sweep.py --env simplified --preset cpu --out runs/sweep \\
+        --grid lr_critic=1e-3,3e-4 tau=0.005,0.02 --seeds 3
+
+Every member (grid point x seed) is one lane of ``jax.vmap`` over
+:func:`remap_jax.sac.train.make_train`'s ``run_chunk`` + ``evaluate``: one compile, one program
+per round, all members on the GPU together.  Grid names are fields of
+:class:`remap_jax.config.SACHParams`.  Members do not interact, so a member that diverges to
+NaN only marks its own row ``diverged``; the others go on and are reported as usual.
+
+Writes ``OUT/sweep.json`` (one row per member: its hyperparameters, seed, final evaluation
+return and tracking error, status) and ``OUT/sweep.md`` (the same table plus the mean and
+std over seeds per grid point), with ``metrics.jsonl``, checkpoints and ``--resume`` as every
+training program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from sac_train import preset as sac_preset
+
+from remap_jax.checkpoint import Checkpointer, write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import ALL_ENVS, ConfigError, EnvConfig, SACConfig, SACHParams, to_dict
+from remap_jax.driver import resume_state, run_chunks
+from remap_jax.runlog import RunDir, device_name, markdown_table
+from remap_jax.sac.train import make_train
+
+HPARAM_NAMES = tuple(f.name for f in dataclasses.fields(SACHParams))
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    env: EnvConfig
+    sac: SACConfig
+    grid: tuple[str, ...] = ("lr_critic=1e-3,3e-4", "tau=0.005,0.02")  # name=v1,v2,...
+    seeds: int = 2
+    rounds: int = 4  # evaluations; the state is checkpointed after each
+    steps_per_round: int = 500  # vectorized env steps between evaluations
+
+
+def parse_grid(grid: Sequence[str]) -> dict[str, list[float]]:
+    """``["lr_critic=1e-3,3e-4", ...] -> {"lr_critic": [1e-3, 3e-4], ...}`` with clear errors."""
+    out: dict[str, list[float]] = {}
+    for item in grid:
+        name, sep, values = item.partition("=")
+        if not sep or name not in HPARAM_NAMES:
+            raise ConfigError("grid", item, f"name=v1,v2,... with name one of {HPARAM_NAMES}")
+        if name in out:
+            raise ConfigError("grid", item, f"each name once ({name} repeats)")
+        try:
+            out[name] = [float(v) for v in values.split(",")]
+        except ValueError:
+            raise ConfigError("grid", item, "comma-separated numbers after '='") from None
+    return out
+
+
+def members(cfg: SweepConfig) -> tuple[list[dict[str, float]], list[int]]:
+    """Grid points (one dict per point, cartesian product) and, per member, its seed; members
+    are ordered point-major: point 0 seed 0, point 0 seed 1, ..."""
+    grid = parse_grid(cfg.grid)
+    points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())] or [{}]
+    return points, list(range(cfg.seeds))
+
+
+def preset(name: str, env: str) -> SweepConfig:
+    base = sac_preset(name, env)
+    rounds, steps = {"smoke": (2, 10), "cpu": (4, 500)}.get(name, (10, 5000))
+    return SweepConfig(base.env, base.sac, rounds=rounds, steps_per_round=steps)
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    def add(p):
+        p.add_argument("--env", default="simplified", choices=ALL_ENVS)
+
+    run, cfg, _ = parse(argv, "sweep.py", lambda ns: preset(ns.preset, ns.env), add)
+    points, seeds = members(cfg)
+    rows = [(p, s) for p in points for s in seeds]
+    hps = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[SACHParams.default(**p) for p, _ in rows])
+    keys = jnp.stack([jax.random.PRNGKey(run.seed + s) for _, s in rows])
+    out = Path(run.out)
+    rd = RunDir(out, cfg, resume=run.resume)
+    prog = make_train(cfg.env, cfg.sac)
+
+    def round_(state, hp, key):
+        state, m = prog.run_chunk(state, hp, cfg.steps_per_round)
+        ev = prog.evaluate(state, key)
+        return state, {**m, "eval_return": ev["return"], "eval_tracking_error": ev["tracking_error_per_step"][-1]}
+
+    init_v, round_v = jax.jit(jax.vmap(prog.init)), jax.jit(jax.vmap(round_))
+    state = init_v(keys, hps)
+    ck = Checkpointer(out / "checkpoints")
+    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+    last: dict[str, np.ndarray] = {}
+
+    def chunk_fn(state, r):
+        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1_000 + r))(keys)
+        state, m = round_v(state, hps, eval_keys)
+        last.update({k: np.asarray(v) for k, v in m.items()})
+        ok = np.isfinite(last["eval_return"]) & np.isfinite(last["critic_loss"])
+        return state, {"env_steps": int(state.env_steps[0]), "members_diverged": int((~ok).sum()),
+                       "eval_return_mean": float(last["eval_return"][ok].mean()) if ok.any() else float("nan"),
+                       "eval_return_best": float(last["eval_return"][ok].max()) if ok.any() else float("nan")}  # fmt: skip
+
+    state, _ = run_chunks(
+        state, chunk_fn, n_chunks=cfg.rounds, start=start, rd=rd, ck=ck, config=to_dict(cfg), max_wall_s=run.max_wall_s,
+        checkpoint_every=1, desc=f"sweep {cfg.env.name} x{len(rows)}", extra=lambda st: {"env_steps": int(st.env_steps[0])},
+    )  # fmt: skip
+    rd.close()
+    if not last:  # resumed a finished sweep: evaluate once more for the table
+        _, m = round_v(state, hps, jax.vmap(lambda k: jax.random.fold_in(k, 99))(keys))
+        last = {k: np.asarray(v) for k, v in m.items()}
+    table = []
+    for i, (p, s) in enumerate(rows):
+        finite = bool(np.isfinite(last["eval_return"][i]) and np.isfinite(last["critic_loss"][i]))
+        table.append({**p, "seed": s, "status": "ok" if finite else "diverged (NaN)",
+                      "eval_return": float(last["eval_return"][i]) if finite else None,
+                      "eval_tracking_error": float(last["eval_tracking_error"][i]) if finite else None,
+                      "env_steps": int(state.env_steps[i])})  # fmt: skip
+    write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "members": table})
+    names = list(points[0])
+    summary = []
+    for p in points:
+        rets = [r["eval_return"] for r in table if all(r[n] == p[n] for n in names) and r["status"] == "ok"]
+        summary.append({**p, "seeds_ok": f"{len(rets)}/{len(seeds)}", "return_mean": float(np.mean(rets)) if rets else None,
+                        "return_std": float(np.std(rets)) if rets else None})  # fmt: skip
+    md = (f"# Sweep on {cfg.env.name} ({device_name()})\n\n## Per grid point (over seeds)\n\n"
+          + markdown_table(summary, [*names, "seeds_ok", "return_mean", "return_std"])
+          + "\n\n## Per member\n\n" + markdown_table(table, [*names, "seed", "status", "eval_return", "eval_tracking_error", "env_steps"]) + "\n")  # fmt: skip
+    (out / "sweep.md").write_text(md)
+    print(md)
+    return table
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)

@@ -1,0 +1,81 @@
+"""The Python side of every training program: run a jitted chunk function over and over,
+log each chunk to ``metrics.jsonl`` / TensorBoard, show progress, checkpoint with orbax, stop
+(after a checkpoint) before ``--max-wall-s`` runs out, and resume from the newest checkpoint.
+
+The jitted programs themselves stay pure (``make_train(cfg) -> train(key, hparams)``); this
+module only decides how often Python gets control back.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any
+
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from remap_jax.checkpoint import Checkpointer
+from remap_jax.runlog import RunDir
+
+
+class DivergedError(FloatingPointError):
+    """A training chunk produced a non-finite loss; the last good checkpoint is kept."""
+
+
+def resume_state(ck: Checkpointer, state: Any, config: dict, resume: bool) -> tuple[Any, int]:
+    """``(state, step)``: the newest checkpoint when resuming (it must have been written
+    by the same config), else the fresh ``state`` and 0."""
+    if resume and ck.latest_step() is not None:
+        state, meta = ck.restore(state, expect_config=config)
+        return state, int(meta["step"])
+    return state, 0
+
+
+def run_chunks(
+    state: Any,
+    chunk_fn: Callable[[Any, int], tuple[Any, dict[str, float]]],
+    *,
+    n_chunks: int,
+    start: int,
+    rd: RunDir,
+    ck: Checkpointer,
+    config: dict,
+    steps_per_chunk: int = 1,
+    max_wall_s: float | None = None,
+    checkpoint_every: int = 10,
+    desc: str = "train",
+    finite_keys: tuple[str, ...] = (),
+    extra: Callable[[Any], dict[str, Any]] | None = None,
+) -> tuple[Any, int]:
+    """Chunks ``start .. n_chunks - 1`` of ``chunk_fn(state, chunk_index) -> (state, metrics)``.
+
+    Steps (the log's and the checkpoints') count ``steps_per_chunk`` per chunk; ``start`` is a
+    chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
+    to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every`` chunks, at the end, and
+    before ``max_wall_s``.  A non-finite value under ``finite_keys`` raises
+    :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds values
+    (e.g. env steps) to the checkpoint's metadata.  Returns ``(state, chunks_done)``.
+    """
+    t0 = time.perf_counter()
+    done = start
+    columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
+               TimeRemainingColumn())  # fmt: skip
+    with Progress(*columns) as progress:
+        bar = progress.add_task(desc, total=n_chunks, completed=start)
+        for c in range(start, n_chunks):
+            state, metrics = chunk_fn(state, c)
+            done = c + 1
+            rd.log(done * steps_per_chunk, wall_s=time.perf_counter() - t0, **metrics)
+            progress.advance(bar)
+            bad = [k for k in finite_keys if not math.isfinite(float(metrics[k]))]
+            if bad:
+                raise DivergedError(
+                    f"{desc}: {bad[0]} is {metrics[bad[0]]} at step {done * steps_per_chunk}; last good checkpoint: {ck.latest_step()}"
+                )
+            out_of_time = max_wall_s is not None and time.perf_counter() - t0 > max_wall_s
+            if done % checkpoint_every == 0 or done == n_chunks or out_of_time:
+                ck.save(done * steps_per_chunk, state, config=config, **(extra(state) if extra else {}))
+            if out_of_time:
+                break
+    return state, done

@@ -1,0 +1,113 @@
+"""The SAC learner without an environment: ``make_agent(obs_size, act_size, cfg) -> Agent``.
+
+Three users share it: :mod:`remap_jax.sac.train` (SAC on a vmapped env: the low-level
+controllers and ``sac_train.py``), the high-level policy of :mod:`remap_jax.meta` (observations
+``(s, sg(z))`` built from the encoder) and the stride predictor of :mod:`remap_jax.deploy`.
+
+``Agent`` is a set of pure functions over an :class:`AgentState` pytree:
+``init(key, hp)``, ``update(state, batch, hp, key) -> (state, info)`` (one gradient step of the
+critic, actor and temperature, then the Polyak target update), ``observe(state, obs)`` (the
+running observation statistics, a no-op unless ``cfg.normalize_observations``), ``act`` and
+``act_deterministic``.  Replay holds raw observations; they are normalised with the current
+statistics when sampled, as brax's SAC does.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.training.acme import running_statistics, specs
+
+from remap_jax.config import SACConfig, SACHParams
+from remap_jax.sac import losses as L
+from remap_jax.sac.networks import Actor, TwinCritic, mean_action, sample_action
+
+
+class AgentState(NamedTuple):
+    actor_params: dict
+    critic_params: dict
+    target_params: dict
+    log_alpha: jax.Array
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    alpha_opt: optax.OptState
+    obs_stats: running_statistics.RunningStatisticsState
+    grad_steps: jax.Array  # int32
+
+
+class Agent(NamedTuple):
+    init: Callable[[jax.Array, SACHParams], AgentState]
+    update: Callable[[AgentState, L.Transition, SACHParams, jax.Array], tuple[AgentState, dict]]
+    observe: Callable[[AgentState, jax.Array], AgentState]
+    act: Callable[[AgentState, jax.Array, jax.Array], jax.Array]
+    act_deterministic: Callable[[AgentState, jax.Array], jax.Array]
+    normalize: Callable[[AgentState, jax.Array], jax.Array]
+    actor: Actor
+    critic: TwinCritic
+
+
+def optimizers(hp: SACHParams) -> tuple[optax.GradientTransformation, ...]:
+    """Adam for the actor, the critics and the temperature (learning rates are sweepable)."""
+    return optax.adam(hp.lr_actor), optax.adam(hp.lr_critic), optax.adam(hp.lr_alpha)
+
+
+def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
+    actor, critic = Actor(cfg.hidden, act_size), TwinCritic(cfg.hidden)
+
+    def normalize(state: AgentState, obs: jax.Array) -> jax.Array:
+        if not cfg.normalize_observations:
+            return obs
+        return running_statistics.normalize(obs, state.obs_stats)
+
+    def observe(state: AgentState, obs: jax.Array) -> AgentState:
+        if not cfg.normalize_observations:
+            return state
+        return state._replace(obs_stats=running_statistics.update(state.obs_stats, obs))
+
+    def init(key: jax.Array, hp: SACHParams) -> AgentState:
+        k_a, k_c = jax.random.split(key)
+        actor_params = actor.init(k_a, jnp.zeros(obs_size))
+        critic_params = critic.init(k_c, jnp.zeros(obs_size), jnp.zeros(act_size))
+        log_alpha = jnp.log(hp.init_alpha)
+        o_a, o_c, o_al = optimizers(hp)
+        stats = running_statistics.init_state(specs.Array((obs_size,), jnp.dtype("float32")))
+        return AgentState(
+            actor_params, critic_params, critic_params, log_alpha, o_a.init(actor_params), o_c.init(critic_params), o_al.init(log_alpha),
+            stats, jnp.int32(0),
+        )  # fmt: skip
+
+    def update(state: AgentState, batch: L.Transition, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
+        k_c, k_a, k_al = jax.random.split(key, 3)
+        o_a, o_c, o_al = optimizers(hp)
+        batch = batch._replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
+        (_, c_info), g = jax.value_and_grad(L.critic_loss, has_aux=True)(
+            state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic
+        )
+        upd, critic_opt = o_c.update(g, state.critic_opt)
+        critic_params = optax.apply_updates(state.critic_params, upd)
+        (_, a_info), g = jax.value_and_grad(L.actor_loss, has_aux=True)(
+            state.actor_params, critic_params, state.log_alpha, batch, k_a, actor, critic
+        )
+        upd, actor_opt = o_a.update(g, state.actor_opt)
+        actor_params = optax.apply_updates(state.actor_params, upd)
+        target_entropy = -hp.target_entropy_scale * act_size
+        (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(state.log_alpha, actor_params, batch, k_al, target_entropy, actor)
+        upd, alpha_opt = o_al.update(g, state.alpha_opt)
+        log_alpha = optax.apply_updates(state.log_alpha, upd)
+        state = state._replace(
+            actor_params=actor_params, critic_params=critic_params, target_params=L.polyak(state.target_params, critic_params, hp.tau),
+            log_alpha=log_alpha, actor_opt=actor_opt, critic_opt=critic_opt, alpha_opt=alpha_opt, grad_steps=state.grad_steps + 1,
+        )  # fmt: skip
+        return state, {**c_info, **a_info, **al_info}
+
+    def act(state: AgentState, obs: jax.Array, key: jax.Array) -> jax.Array:
+        return sample_action(actor, state.actor_params, normalize(state, obs), key)[0]
+
+    def act_deterministic(state: AgentState, obs: jax.Array) -> jax.Array:
+        return mean_action(actor, state.actor_params, normalize(state, obs))
+
+    return Agent(init, update, observe, act, act_deterministic, normalize, actor, critic)
