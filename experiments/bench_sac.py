@@ -139,6 +139,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--envs", nargs="+", default=["halfcheetah"], choices=BODIES)
         p.add_argument("--updates", nargs="+", type=int, default=None, help="grad updates per env step (default: the preset's)")
         p.add_argument("--env-steps", type=int, default=None)
+        p.add_argument("--evals", type=int, default=None, help="evaluations per run (default: the preset's)")
         p.add_argument("--no-brax", action="store_true", help="our trainer only")
         p.add_argument("--no-docs", action="store_true")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
@@ -152,7 +153,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         return rows
     patched = install_device_put_replicated()
     print(f"device: {device_name()}; jax {jax.__version__}; jax.device_put_replicated drop-in installed for brax: {patched}")
-    s = SIZES[run.preset]
+    s = {**SIZES[run.preset], **({"evals": ns.evals} if ns.evals else {})}
     rows = []
     for name in ns.envs:
         for u in ns.updates or s["updates"]:
