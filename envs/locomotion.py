@@ -85,6 +85,17 @@ class Locomotion(TaskEnv):
         pos, vel = com_position_velocity(ps, self._body_mass, self._body_rootid)
         return pos[0] - self._com_x0, vel[0]
 
+    def perturb_start(self, state: State, key: jax.Array, dx: float, dv: float) -> State:
+        """The same episode start with the root's x position and x velocity shifted by
+        ``U(-dx, dx)`` and ``U(-dv, dv)`` (the curriculum's widened reset distribution
+        ``p_rand``); the physics is re-initialised from the shifted ``(q, qd)``."""
+        k_x, k_v = jax.random.split(key)
+        ps = state.pipeline_state
+        q = ps.q.at[0].add(jax.random.uniform(k_x, (), minval=-dx, maxval=dx))
+        qd = ps.qd.at[0].add(jax.random.uniform(k_v, (), minval=-dv, maxval=dv))
+        ps = self.brax_env.pipeline_init(q, qd)
+        return self._with_task_metrics(state.replace(pipeline_state=ps, obs=self.brax_env._get_obs(ps)))
+
     @property
     def can_fall(self) -> bool:
         return CAN_FALL[self.cfg.name] and self.cfg.terminate_when_unhealthy

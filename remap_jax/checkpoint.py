@@ -57,6 +57,12 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [f"{prefix}: saved {a!r}, now {b!r}"]
 
 
+def _fill_empty(tree: Any) -> Any:
+    """Zero-size leaves (e.g. MJX's actuator activations of a body without any) as one-element
+    placeholders: orbax refuses to write empty arrays; they are restored from the target."""
+    return jax.tree_util.tree_map(lambda x: np.zeros((1,), np.asarray(x).dtype) if np.size(x) == 0 else x, tree)
+
+
 class Checkpointer:
     """Saves and restores ``(state, meta)`` checkpoints in one folder."""
 
@@ -84,7 +90,7 @@ class Checkpointer:
         if step in self.steps():
             raise CheckpointError(f"checkpoint step {step} already exists in {self.directory}; refusing to overwrite it")
         meta = json_ready({"step": step, "config": config or {}, **extra})
-        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)))
+        self._mngr.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_fill_empty(state)), meta=ocp.args.JsonSave(meta)))
         self._mngr.wait_until_finished()
         return self.directory / str(step)
 
@@ -112,13 +118,14 @@ class Checkpointer:
             diffs = _diff(meta.get("config", {}), json_ready(expect_config))
             if diffs:
                 raise ConfigMismatchError(f"checkpoint {where} was made with another config: " + "; ".join(diffs[:10]))
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
+        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _fill_empty(target))
         try:
             state = self._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
         except Exception as e:
             raise CheckpointCorruptError(
                 f"checkpoint {where} cannot be restored into the expected state: {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
             ) from e
+        state = jax.tree_util.tree_map(lambda r, t: t if np.size(t) == 0 else r, state, target)
         bad = [
             jax.tree_util.keystr(p)
             for (p, a), b in zip(jax.tree_util.tree_leaves_with_path(state), jax.tree_util.tree_leaves(target), strict=True)

@@ -239,6 +239,8 @@ class CurriculumConfig:
     switches: tuple[int, ...] = (0, 2, 3, 6)  # C(e) command switches per rollout
     switch_epochs: tuple[int, ...] = (100, 200, 300)
     wide_reset_from: int = -1  # E_rand, -1: never
+    wide_reset_x: float = 1.0  # p_rand: root x shifted by U(-x, x) at episode start
+    wide_reset_v: float = 0.5  # and its x velocity by U(-v, v)
     perf_switch_prob: float = 0.2
     perf_switch_threshold: float = 0.1
 
@@ -249,8 +251,15 @@ class LowLevelConfig:
 
     env: EnvConfig = field(default_factory=lambda: env_config("halfcheetah"))
     epochs: int = 300
-    rollouts_per_epoch: int = 20
+    rollouts_per_epoch: int = 20  # an epoch = this many finished episodes over all envs
+    # paper eq. `low_level_reward`: -(Phi_u(s) - m)^2 - action_cost |a|^2; "absolute" uses
+    # -|Phi_u(s) - m| (the authors' code).  Bodies that can fall add `healthy_bonus` per step
+    # alive in both forms (without it, ending the episode early would pay).
     reward: Literal["squared", "absolute"] = "squared"
+    action_cost: float = 0.05
+    healthy_bonus: float = 1.0
+    chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
+    checkpoint_every: int = 10  # chunks
     sac: SACConfig = field(default_factory=lambda: SACConfig(hidden=(300, 300, 300, 300)))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
@@ -415,6 +424,8 @@ def validate_curriculum(cfg: CurriculumConfig, prefix: str = "curriculum") -> No
     if not 0.0 <= cfg.perf_switch_prob <= 1.0:
         raise ConfigError(f"{prefix}.perf_switch_prob", cfg.perf_switch_prob, "a probability in [0, 1]")
     _nonneg(f"{prefix}.perf_switch_threshold", cfg.perf_switch_threshold)
+    _nonneg(f"{prefix}.wide_reset_x", cfg.wide_reset_x)
+    _nonneg(f"{prefix}.wide_reset_v", cfg.wide_reset_v)
 
 
 def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
@@ -425,6 +436,14 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
         if not isinstance(v, int) or v <= 0:
             raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
     _one_of(f"{prefix}.reward", cfg.reward, ("squared", "absolute"))
+    for n in ("action_cost", "healthy_bonus"):
+        _nonneg(f"{prefix}.{n}", getattr(cfg, n))
+    for n in ("chunk_steps", "checkpoint_every"):
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    if cfg.env.horizon < max(cfg.curriculum.horizons):
+        raise ConfigError(f"{prefix}.env.horizon", cfg.env.horizon, f">= the longest curriculum horizon {max(cfg.curriculum.horizons)}")
     validate_sac(cfg.sac, f"{prefix}.sac")
     validate_curriculum(cfg.curriculum, f"{prefix}.curriculum")
 
@@ -535,7 +554,9 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
         return LowLevelConfig(
             env=env_config(agent, horizon=max(horizons)),
             epochs=2,
-            rollouts_per_epoch=1,
+            rollouts_per_epoch=4,
+            chunk_steps=10,
+            checkpoint_every=1,
             sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=1024, prefill_steps=8, grad_updates_per_step=1),
             curriculum=small,
         )

@@ -47,15 +47,17 @@ def run_chunks(
     desc: str = "train",
     finite_keys: tuple[str, ...] = (),
     extra: Callable[[Any], dict[str, Any]] | None = None,
+    stop: Callable[[Any], bool] | None = None,
 ) -> tuple[Any, int]:
     """Chunks ``start .. n_chunks - 1`` of ``chunk_fn(state, chunk_index) -> (state, metrics)``.
 
-    Steps (the log's and the checkpoints') count ``steps_per_chunk`` per chunk; ``start`` is a
-    chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
-    to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every`` chunks, at the end, and
-    before ``max_wall_s``.  A non-finite value under ``finite_keys`` raises
-    :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds values
-    (e.g. env steps) to the checkpoint's metadata.  Returns ``(state, chunks_done)``.
+        Steps (the log's and the checkpoints') count ``steps_per_chunk`` per chunk; ``start`` is a
+        chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
+        to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every`` chunks, at the end, and
+        before ``max_wall_s``.  A non-finite value under ``finite_keys`` raises
+        :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds values
+        (e.g. env steps) to the checkpoint's metadata; ``stop(state)`` ends the run early (after
+    a checkpoint), e.g. once a curriculum has run its epochs.  Returns ``(state, chunks_done)``.
     """
     t0 = time.perf_counter()
     done = start
@@ -74,8 +76,9 @@ def run_chunks(
                     f"{desc}: {bad[0]} is {metrics[bad[0]]} at step {done * steps_per_chunk}; last good checkpoint: {ck.latest_step()}"
                 )
             out_of_time = max_wall_s is not None and time.perf_counter() - t0 > max_wall_s
-            if done % checkpoint_every == 0 or done == n_chunks or out_of_time:
+            finished = stop is not None and stop(state)
+            if done % checkpoint_every == 0 or done == n_chunks or out_of_time or finished:
                 ck.save(done * steps_per_chunk, state, config=config, **(extra(state) if extra else {}))
-            if out_of_time:
+            if out_of_time or finished:
                 break
     return state, done

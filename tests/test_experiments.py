@@ -113,3 +113,30 @@ def test_sweep_isolates_a_nan_member(tmp_path):
     assert [r["members_diverged"] for r in rows] == [1, 1]
     with pytest.raises(ConfigError, match="grid"):
         sweep.main([*base, "--out", str(tmp_path / "c"), "--grid", "learning_rate=1e-3"])
+
+
+@pytest.mark.mjx
+@pytest.mark.xdist_group("halfcheetah")
+def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
+    import low_level_train
+
+    from remap_jax.config import low_level_preset
+    from remap_jax.lowlevel import load_controller
+
+    out = tmp_path / "low"
+    argv = ["--agent", "halfcheetah", "--preset", "smoke", "--out", str(out)]
+    first = low_level_train.main([*argv, "--max-wall-s", "1e-6"])  # stopped after one chunk
+    assert not first["finished"] and (out / "checkpoints").exists() and not (out / "controller").exists()
+    res = low_level_train.main([*argv, "--resume"])
+    assert res["finished"] and res["epochs_done"] >= 2
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [10 * (i + 1) for i in range(len(rows))] and len(rows) >= 2
+    assert {"reward", "tracking_error", "epoch", "horizon_mean", "critic_loss", "env_steps", "wall_s"} <= set(rows[-1])
+    for f in ("reward_curve.png", "command_tracking.png", "eval_commands.json", "controller/controller.json", "config.json"):
+        assert (out / f).exists(), f
+    saved = json.loads((out / "eval_commands.json").read_text())
+    assert set(saved["fixed_commands"]["abs_error_mean"]) == {"goal_forward", "goal_backward", "velocity_forward", "velocity_backward"}
+    assert all(v is not None and v >= 0 for v in saved["switching_commands"]["abs_error_mean"].values())
+    meta = json.loads((out / "controller" / "controller.json").read_text())
+    ctl = load_controller(out / "controller", low_level_preset("smoke", "halfcheetah"), meta["obs_size"], meta["act_size"])
+    assert ctl.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"].shape[0] == meta["obs_size"] == 18 + 4

@@ -9,8 +9,9 @@ is the whole run in one pure function: ``n_evals`` rounds of ``eval_every`` step
 by a deterministic evaluation, so seeds and hyperparameter sweeps are ``jax.vmap(train)``.
 ``evaluate(state, key)`` rolls the deterministic policy for one episode per env.
 
-``wrap_stack`` lets a caller put a wrapper around the batched training and evaluation stacks
-(the low-level controllers add the SMAI command and the curriculum that way); it must keep
+``wrap_stack(stack, training)`` lets a caller put a wrapper around the batched training
+(``training=True``) and evaluation stacks (the low-level controllers add the SMAI command and
+the curriculum that way); it must keep
 ``info["last_obs"]``, ``info["truncation"]`` and the metric ``tracking_error``.
 """
 
@@ -57,9 +58,9 @@ def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None =
     validate(env_cfg)
     validate(cfg)
     env = envs.make_from_config(env_cfg)
-    wrap_stack = wrap_stack or (lambda s: s)
-    stack = wrap_stack(envs.wrap(env, cfg.num_envs))
-    eval_stack = wrap_stack(envs.wrap(env, cfg.num_envs, auto_reset=False))
+    wrap_stack = wrap_stack or (lambda s, training: s)
+    stack = wrap_stack(envs.wrap(env, cfg.num_envs), True)
+    eval_stack = wrap_stack(envs.wrap(env, cfg.num_envs, auto_reset=False), False)
     obs_size, act_size = stack.observation_size, env.action_size
     agent = make_agent(obs_size, act_size, cfg)
 

@@ -1,0 +1,128 @@
+"""Train one body's SMAI controller under the curriculum (paper section `lowlevelpretrain`).
+
+    python experiments/low_level_train.py --agent halfcheetah --preset paper --out runs/low_halfcheetah
+    python experiments/low_level_train.py --agent halfcheetah --preset paper --out runs/low_halfcheetah --resume
+
+The program is :func:`remap_jax.lowlevel.make_low_level` (SAC on the SMAI-wrapped, vmapped MJX
+body), run in jitted chunks of ``chunk_steps`` vectorized env steps until the curriculum has
+run ``epochs`` epochs.  Writes ``config.json``, ``metrics.jsonl`` (reward, tracking error,
+epoch, horizon, losses, env steps, wall time), TensorBoard events, orbax checkpoints
+(``--resume`` continues from the newest), and at the end: ``controller/`` (what deployment
+loads), ``eval_commands.json`` (per-channel tracking error on fixed commands and on a schedule
+with switches), ``reward_curve.png`` and ``command_tracking.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from remap_jax import plots
+from remap_jax.checkpoint import Checkpointer, write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import BODIES, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
+from remap_jax.driver import resume_state, run_chunks
+from remap_jax.lowlevel import CommandSchedule, evaluate_commands, make_low_level, save_controller
+from remap_jax.runlog import RunDir
+
+# fixed evaluation commands per channel (goal fwd, goal bwd, vel fwd, vel bwd)
+FIXED_TARGETS = (3.0, -3.0, 2.0, -2.0)
+
+
+def fixed_schedule(num_envs: int, steps: int) -> CommandSchedule:
+    """Env ``i`` holds channel ``i % 4`` at its fixed target for the whole episode (four equal
+    phases, so it shares the compiled rollout of :func:`switching_schedule`)."""
+    ch = jnp.tile((jnp.arange(num_envs) % 4)[:, None], (1, 4)).astype(jnp.int32)
+    return CommandSchedule(ch, jnp.asarray(FIXED_TARGETS)[ch], (jnp.arange(4) * (steps // 4)).astype(jnp.int32))
+
+
+def switching_schedule(num_envs: int, steps: int) -> CommandSchedule:
+    """Four phases per env cycling through the channels (goal 2 -> vel 1.5 -> goal -1 -> vel -1.5
+    for env 0, shifted by one channel per env)."""
+    order = jnp.array([0, 2, 1, 3])
+    targets = jnp.array([2.0, -1.0, 1.5, -1.5])
+    ch = order[(jnp.arange(num_envs)[:, None] + jnp.arange(4)[None]) % 4]
+    return CommandSchedule(ch.astype(jnp.int32), targets[ch], (jnp.arange(4) * (steps // 4)).astype(jnp.int32))
+
+
+def max_chunks(cfg: LowLevelConfig) -> int:
+    """Chunks the curriculum needs at most (no episode ends early)."""
+    steps = cfg.epochs * cfg.rollouts_per_epoch * max(cfg.curriculum.horizons)
+    return max(1, math.ceil(steps / (cfg.sac.num_envs * cfg.chunk_steps)))
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    def add(p):
+        p.add_argument("--agent", required=True, choices=BODIES)
+
+    run, cfg, _ = parse(argv, "low_level_train.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
+    out = Path(run.out)
+    rd = RunDir(out, cfg, resume=run.resume)
+    hp = SACHParams.default()
+    prog = make_low_level(cfg)
+    init, chunk = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2)
+    state = init(jax.random.PRNGKey(run.seed), hp)
+    ck = Checkpointer(out / "checkpoints")
+    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+
+    def epoch_of(st) -> int:
+        return int(st.env_state.info["epoch"][0])
+
+    def chunk_fn(st, c):
+        st, m = chunk(st, hp, cfg.chunk_steps)
+        return st, {"env_steps": int(st.env_steps), "grad_steps": int(st.agent.grad_steps), "epoch": epoch_of(st),
+                    "episodes": int(st.episodes), "horizon_mean": float(jnp.mean(st.env_state.info["horizon"])),
+                    **{k: float(v) for k, v in m.items()}}  # fmt: skip
+
+    if epoch_of(state) < cfg.epochs:
+        state, _ = run_chunks(
+            state, chunk_fn, n_chunks=max_chunks(cfg), start=start // cfg.chunk_steps, steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
+            config=to_dict(cfg), max_wall_s=run.max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
+            finite_keys=("critic_loss",), extra=lambda st: {"env_steps": int(st.env_steps), "epoch": epoch_of(st)},
+            stop=lambda st: epoch_of(st) >= cfg.epochs,
+        )  # fmt: skip
+    rd.close()
+    finished = epoch_of(state) >= cfg.epochs
+    result = {"agent": cfg.env.name, "epochs_done": epoch_of(state), "finished": finished, "env_steps": int(state.env_steps)}
+    if not finished:
+        return result
+    steps = min(cfg.env.horizon, 400)
+    ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
+    fixed = ev(state.agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))
+    switching = ev(state.agent, jax.random.PRNGKey(8), switching_schedule(cfg.sac.num_envs, steps))
+
+    def per_channel(o):
+        return {
+            n: (None if not np.isfinite(v) else float(v)) for n, v in zip(TASK_NAMES, np.asarray(o["abs_error_per_channel"]), strict=True)
+        }
+
+    def final_error(o):
+        err = np.abs(np.asarray(o["quantity"]) - np.asarray(o["target"]))[-20:]
+        ch = np.asarray(o["channel"])[-20:]
+        return {n: float(err[ch == i].mean()) if np.any(ch == i) else None for i, n in enumerate(TASK_NAMES)}
+
+    dt = float(prog.stack.unwrapped.dt)
+    result.update(
+        fixed_commands={"targets": dict(zip(TASK_NAMES, FIXED_TARGETS, strict=True)), "abs_error_mean": per_channel(fixed),
+                        "abs_error_last20": final_error(fixed), "fall_rate": float(1.0 - np.asarray(fixed["alive"])[-1].mean())},
+        switching_commands={"abs_error_mean": per_channel(switching), "fall_rate": float(1.0 - np.asarray(switching["alive"])[-1].mean())},
+        steps=steps, dt=dt,
+    )  # fmt: skip
+    write_json(out / "eval_commands.json", result)
+    save_controller(out / "controller", cfg, state.agent, env_steps=int(state.env_steps), epochs=epoch_of(state),
+                    obs_size=int(prog.stack.observation_size), act_size=int(prog.stack.unwrapped.action_size))  # fmt: skip
+    plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["reward", "tracking_error", "epoch"], title=cfg.env.name)
+    plots.command_tracking(jax.tree_util.tree_map(np.asarray, switching), out / "command_tracking.png", dt=dt,
+                           title=f"{cfg.env.name}: commands with switches")  # fmt: skip
+    return result
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)

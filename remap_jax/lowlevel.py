@@ -1,0 +1,219 @@
+"""Low-level SMAI controllers (paper section `lowlevelpretrain`): SAC on a vmapped MJX body whose
+observation carries the command ``g = m * onehot(u)`` (eq. `smai_signal`), trained under the
+curriculum of :mod:`remap_jax.curriculum`.
+
+:class:`SMAIWrapper` goes around the batched training stack of :func:`envs.wrap`.  Per env and
+inside the jitted step (``jnp.where``, never Python) it
+
+* draws commands ``(u, m*)`` from the task suite, with velocity magnitudes scaled by
+  ``alpha_e`` (eq. `curriculum_magnitude_scaling`), at every episode start, every ``Delta(e)``
+  steps (eq. `curriculum_task_switch`) and, with probability ``perf_switch_prob``, as soon as
+  ``|Phi_u(s) - m|`` is under ``perf_switch_threshold``;
+* gives new episodes the horizon ``H(e)`` and, from ``E_rand`` on, a widened start ``p_rand``;
+* pays ``-(Phi_u(s) - m)^2`` (or ``-|Phi_u(s) - m|``) ``- action_cost |a|^2``, plus
+  ``healthy_bonus`` per step alive for bodies that can fall (eq. `low_level_reward`).
+
+The epoch is ``episodes finished // rollouts_per_epoch``, counted by the wrapper itself.  The
+replay's next observation carries the command that was in force during the step; the new
+observation carries the command of the next step.
+
+:func:`evaluate_commands` runs a trained controller on explicit commands with switches and
+reports per-channel tracking errors (used by ``low_level_train.py`` and deployment);
+:func:`save_controller` / :func:`load_controller` store what deployment needs.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from brax.envs.base import State, Wrapper
+
+from envs import tasks as T
+from remap_jax import curriculum as C
+from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
+from remap_jax.config import LowLevelConfig, SACHParams, to_dict, validate
+from remap_jax.sac.agent import AgentState, make_agent
+from remap_jax.sac.train import SACProgram, make_train
+
+NUM_CHANNELS = T.NUM_TASKS
+
+
+def smai(task_id: jax.Array, magnitude: jax.Array) -> jax.Array:
+    """``g = m * e(u)`` over the ``K_g = 4`` channels (eq. `smai_signal`)."""
+    return jax.nn.one_hot(task_id, NUM_CHANNELS, dtype=jnp.float32) * jnp.asarray(magnitude, jnp.float32)[..., None]
+
+
+def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool) -> jax.Array:
+    """Eq. `low_level_reward` (``squared``) or the authors' absolute-error form, minus the action
+    cost, plus the healthy bonus for bodies that can fall."""
+    err = quantity - magnitude
+    track = -(err**2) if cfg.reward == "squared" else -jnp.abs(err)
+    r = track - cfg.action_cost * jnp.sum(jnp.square(action), axis=-1)
+    if can_fall:
+        r = r + cfg.healthy_bonus * (1.0 - terminated)
+    return r.astype(jnp.float32)
+
+
+class SMAIWrapper(Wrapper):
+    """SMAI command + curriculum around a batched stack (see the module docstring).
+
+    ``training=False`` (evaluation): commands at the episode start only, full velocity range,
+    default resets; :func:`set_command` sets them explicitly.
+    """
+
+    def __init__(self, env: Wrapper, cfg: LowLevelConfig, training: bool = True):
+        super().__init__(env)
+        self.cfg, self.cur, self.training = cfg, cfg.curriculum, training
+        self.num_envs = env.num_envs
+        base = env.unwrapped
+        self.base = base
+        self.can_fall = bool(getattr(base, "can_fall", False))
+        self.auto_reset = hasattr(env, "reset_mode")
+
+    @property
+    def observation_size(self) -> int:
+        return int(self.env.observation_size) + NUM_CHANNELS
+
+    def _epoch(self, episodes: jax.Array) -> jax.Array:
+        if not self.training:
+            return jnp.full_like(episodes, self.cfg.epochs)
+        return episodes // self.cfg.rollouts_per_epoch
+
+    def _draw(self, key: jax.Array, epoch: jax.Array) -> T.Task:
+        """Per env a command from the task suite, velocity magnitudes scaled by ``alpha_e``."""
+        task = jax.vmap(lambda k: T.sample_task(k, self.base.cfg.tasks))(key)
+        scale = jnp.where(T.IS_VELOCITY[task.task_id], C.velocity_scale(self.cur, epoch), 1.0)
+        return T.Task(task.task_id, task.target * scale)
+
+    def _with_obs(self, s: State) -> State:
+        return s.replace(obs=jnp.concatenate([s.info["body_obs"], smai(s.info["task_id"], s.info["target"])], axis=-1))
+
+    def set_command(self, state: State, task: T.Task) -> State:
+        """Switch every env's command (``task`` fields of shape ``(num_envs,)``)."""
+        inner = self.env.set_task(state.replace(obs=state.info["body_obs"]), task)
+        return self._with_obs(inner.replace(info={**inner.info, "body_obs": state.info["body_obs"]}))
+
+    def reset(self, rng: jax.Array) -> State:
+        k_env, k_cmd, k_next = jax.random.split(rng, 3)
+        s = self.env.reset(k_env)
+        zeros = jnp.zeros((self.num_envs,), jnp.int32)
+        epoch = self._epoch(zeros)
+        s = self.env.set_task(s, self._draw(jax.random.split(k_cmd, self.num_envs), epoch))
+        info = {**s.info, "body_obs": s.obs, "episodes_total": zeros, "epoch": epoch,
+                "smai_key": jax.random.split(k_next, self.num_envs)}  # fmt: skip
+        if self.training:
+            info["horizon"] = C.horizon(self.cur, epoch)
+        s = self._with_obs(s.replace(info=info))
+        return s.replace(info={**s.info, "last_obs": s.obs}) if "last_obs" in s.info else s
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cmd_old = smai(state.info["task_id"], state.info["target"])
+        m_old = state.info["target"]
+        ns = self.env.step(state.replace(obs=state.info["body_obs"]), action)
+        q = ns.metrics["task_quantity"]  # of the finished step, under the old command
+        terminated = ns.done * (1.0 - ns.info["truncation"])
+        reward = tracking_reward(self.cfg, q, m_old, action, terminated, self.can_fall)
+        done = ns.done > 0
+        episodes = state.info["episodes_total"] + jnp.sum(ns.done).astype(jnp.int32)
+        epoch = self._epoch(episodes)
+        keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.info["smai_key"])
+        info = {**ns.info, "episodes_total": episodes, "epoch": epoch, "smai_key": keys[:, 0]}
+        if self.training:
+            tau = ns.info["steps"]  # steps taken in the current episode (0 after a restart)
+            due = C.is_switch_step(self.cur, epoch, tau) & (tau > 0)
+            close = jnp.abs(q - m_old) < self.cur.perf_switch_threshold
+            lucky = jax.vmap(lambda k: jax.random.uniform(k))(keys[:, 1]) < self.cur.perf_switch_prob
+            redraw = done | due | (close & lucky)
+            info["horizon"] = jnp.where(done, C.horizon(self.cur, epoch), ns.info["horizon"])
+        else:
+            redraw = done
+        new = self._draw(keys[:, 2], epoch)
+        old = T.Task(ns.info["task_id"], ns.info["target"])
+        task = jax.tree_util.tree_map(lambda n, o: jnp.where(redraw, n, o), new, old)
+        ns = self.env.set_task(ns.replace(info=info), task).replace(metrics=ns.metrics)
+        if self.training and self.auto_reset and self.cur.wide_reset_from >= 0:
+            widen = done & C.wide_reset(self.cur, epoch)
+            ns = jax.lax.cond(jnp.any(widen), lambda s: self._widen(s, widen, keys[:, 3]), lambda s: s, ns)
+        info = {**ns.info, "body_obs": ns.obs}
+        if "last_obs" in info:  # the training stack's (auto-reset) record for the replay
+            info["last_obs"] = jnp.concatenate([info["last_obs"], cmd_old], axis=-1)
+        ns = ns.replace(reward=reward, info=info)
+        return self._with_obs(ns)
+
+    def _widen(self, s: State, mask: jax.Array, keys: jax.Array) -> State:
+        moved = jax.vmap(lambda st, k: self.base.perturb_start(st, k, self.cur.wide_reset_x, self.cur.wide_reset_v))(s, keys)
+
+        def sel(n, o):
+            return jnp.where(mask.reshape(mask.shape + (1,) * (o.ndim - 1)), n, o)
+
+        return s.replace(pipeline_state=jax.tree_util.tree_map(sel, moved.pipeline_state, s.pipeline_state), obs=sel(moved.obs, s.obs))
+
+
+def make_low_level(cfg: LowLevelConfig) -> SACProgram:
+    """SAC on the SMAI-wrapped body (:func:`remap_jax.sac.train.make_train`)."""
+    validate(cfg)
+    return make_train(cfg.env, cfg.sac, wrap_stack=lambda stack, training: SMAIWrapper(stack, cfg, training))
+
+
+class CommandSchedule(NamedTuple):
+    """Explicit commands for evaluation: phase ``p`` holds ``(task_ids[..., p], targets[..., p])``
+    from step ``starts[p]`` on (``starts[0] = 0``); leading axes are envs."""
+
+    task_ids: jax.Array  # (num_envs, P) int32
+    targets: jax.Array  # (num_envs, P) float32
+    starts: jax.Array  # (P,) int32
+
+
+def evaluate_commands(prog: SACProgram, agent_state: AgentState, key: jax.Array, schedule: CommandSchedule, steps: int) -> dict:
+    """Deterministic rollout of the controller on ``schedule`` (no auto-reset; a fallen body
+    keeps its last state).  Returns per step ``(steps, num_envs)`` arrays ``quantity``,
+    ``target``, ``channel``, ``alive``, ``x``, ``vx`` and ``abs_error_per_channel`` (4,): the
+    mean ``|Phi_u(s) - m|`` over alive steps of each channel (NaN for an unused channel)."""
+    stack = prog.eval_stack
+
+    def command_at(t):
+        phase = jnp.sum(t >= schedule.starts) - 1
+        return T.Task(schedule.task_ids[:, phase].astype(jnp.int32), schedule.targets[:, phase].astype(jnp.float32))
+
+    def one(carry, t):
+        s, alive = carry
+        s = stack.set_command(s, command_at(t))
+        ns = stack.step(s, prog.agent.act_deterministic(agent_state, s.obs))
+        x, vx = stack.abstract_state(ns)
+        out = {"quantity": ns.metrics["task_quantity"], "target": s.info["target"], "channel": s.info["task_id"], "alive": alive,
+               "x": x, "vx": vx}  # fmt: skip
+        return (ns, alive * (1.0 - ns.done)), out
+
+    s0 = stack.reset(key)
+    _, out = jax.lax.scan(one, (s0, jnp.ones(s0.done.shape)), jnp.arange(steps))
+    err = jnp.abs(out["quantity"] - out["target"])
+    per = []
+    for c in range(NUM_CHANNELS):
+        w = out["alive"] * (out["channel"] == c)
+        per.append(jnp.where(jnp.sum(w) > 0, jnp.sum(w * err) / jnp.maximum(jnp.sum(w), 1.0), jnp.nan))
+    out["abs_error_per_channel"] = jnp.stack(per)
+    return out
+
+
+def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: AgentState, **meta) -> Path:
+    """The trained controller as deployment loads it: the agent state (orbax, a new step each
+    save, older ones kept) and ``controller.json`` (its config and ``meta``: env steps, ...)."""
+    d = Path(directory)
+    ck = Checkpointer(d / "params", max_to_keep=2)
+    ck.save((ck.latest_step() or 0) + 1, agent_state, config=to_dict(cfg))
+    ck.close()
+    write_json(d / "controller.json", {"config": to_dict(cfg), **meta})
+    return d
+
+
+def load_controller(directory: str | Path, cfg: LowLevelConfig, obs_size: int, act_size: int) -> AgentState:
+    """The agent state saved by :func:`save_controller` for ``cfg`` (checked against it)."""
+    d = Path(directory)
+    if not (d / "controller.json").exists():
+        raise CheckpointNotFoundError(f"no trained controller in {d} (controller.json missing)")
+    template = make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
+    state, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg))
+    return state

@@ -1,0 +1,119 @@
+"""Curriculum schedules against hand-computed values; SMAI commands inside a jitted rollout."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs import tasks as T
+from remap_jax import curriculum as C
+from remap_jax.config import CurriculumConfig, LowLevelConfig, env_config
+from remap_jax.lowlevel import SMAIWrapper, smai, tracking_reward
+
+# Walker2d's schedule from the authors' code (SPEC section 7)
+WALKER = CurriculumConfig(horizons=(300, 500, 700), horizon_epochs=(350, 700), vel_half_until=200, switches=(0, 2, 4),
+                          switch_epochs=(250, 400), wide_reset_from=1200)  # fmt: skip
+
+
+def test_horizon_switches_interval_scale_and_reset_by_hand():
+    e = jnp.array([0, 199, 200, 249, 250, 349, 350, 399, 400, 699, 700, 1199, 1200, 5000])
+    np.testing.assert_array_equal(C.horizon(WALKER, e), [300, 300, 300, 300, 300, 300, 500, 500, 500, 500, 700, 700, 700, 700])
+    np.testing.assert_array_equal(C.switches(WALKER, e), [0, 0, 0, 0, 2, 2, 2, 2, 4, 4, 4, 4, 4, 4])
+    # Delta = floor(H / C); C = 0: the episode length (a command at the start only)
+    np.testing.assert_array_equal(C.switch_interval(WALKER, e), [300, 300, 300, 300, 150, 150, 250, 250, 125, 125, 175, 175, 175, 175])
+    np.testing.assert_array_equal(C.velocity_scale(WALKER, e), [0.5, 0.5, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(C.wide_reset(WALKER, e), [False] * 12 + [True, True])
+    assert not bool(C.wide_reset(dataclasses.replace(WALKER, wide_reset_from=-1), jnp.int32(10**6)))
+    tau = jnp.arange(0, 700)
+    hits = np.nonzero(np.asarray(C.is_switch_step(WALKER, jnp.int32(700), tau)))[0]
+    np.testing.assert_array_equal(hits, [0, 175, 350, 525])
+    # jittable with a traced epoch (no recompilation per stage)
+    assert int(jax.jit(lambda x: C.horizon(WALKER, x))(jnp.int32(360))) == 500
+
+
+def test_smai_signal_and_reward_by_hand():
+    np.testing.assert_array_equal(smai(jnp.array([1, 2]), jnp.array([-4.0, 2.5])), [[0, -4.0, 0, 0], [0, 0, 2.5, 0]])
+    cfg = LowLevelConfig(action_cost=0.1, healthy_bonus=1.0)
+    a = jnp.array([[0.5, -1.0]])
+    # squared: -(q - m)^2 - 0.1 * (0.25 + 1) (+ 1 alive for a body that can fall)
+    r = tracking_reward(cfg, jnp.array([1.5]), jnp.array([3.0]), a, jnp.array([0.0]), can_fall=True)
+    np.testing.assert_allclose(r, [-(1.5**2) - 0.125 + 1.0], rtol=1e-6)
+    r = tracking_reward(dataclasses.replace(cfg, reward="absolute"), jnp.array([1.5]), jnp.array([3.0]), a, jnp.array([1.0]), can_fall=True)
+    np.testing.assert_allclose(r, [-1.5 - 0.125], rtol=1e-6)  # terminated: no bonus
+    r = tracking_reward(cfg, jnp.array([1.5]), jnp.array([3.0]), a, jnp.array([0.0]), can_fall=False)
+    np.testing.assert_allclose(r, [-(1.5**2) - 0.125], rtol=1e-6)
+
+
+def _smai_stack(cur: CurriculumConfig, num_envs: int = 3, horizon: int = 40, **kw):
+    """The SMAI wrapper around the simplified agent's training stack (cheap to compile; the
+    wrapper only needs a task env)."""
+    env = envs.make("simplified", horizon=horizon)
+    cfg = dataclasses.replace(LowLevelConfig(), env=env_config("simplified", horizon=horizon), curriculum=cur, **kw)
+    return SMAIWrapper(envs.wrap(env, num_envs), cfg, training=True)
+
+
+def _rollout(stack, steps: int, seed: int = 0):
+    def body(s, k):
+        ns = stack.step(s, jax.random.uniform(k, (stack.num_envs, 1), minval=-1, maxval=1))
+        return ns, (s.obs, ns.info["last_obs"], ns.obs, ns.info["steps"], ns.done, ns.info["epoch"], ns.info["horizon"])
+
+    s0 = stack.reset(jax.random.PRNGKey(seed))
+    return s0, jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(seed + 1), steps)))(s0)[1]
+
+
+def test_command_switches_exactly_at_scheduled_steps():
+    """Horizon 40, C = 4: Delta = 10, so g changes after steps 10, 20, 30 of each episode and at
+    each restart, never in between; the replay's next observation keeps the old command."""
+    cur = CurriculumConfig(horizons=(40,), horizon_epochs=(), vel_half_until=0, switches=(4,), switch_epochs=(), perf_switch_prob=0.0)
+    stack = _smai_stack(cur, rollouts_per_epoch=1000)
+    s0, (obs, last, nobs, steps, done, _, _) = _rollout(stack, 80)
+    g, g_last, g_next = obs[..., 2:], last[..., 2:], nobs[..., 2:]
+    changed = np.any(np.asarray(g_next) != np.asarray(g), axis=-1)  # (T, envs)
+    due = np.asarray(steps) % 10 == 0  # steps after the step: 10, 20, 30 and 0 at a restart
+    # a redraw may by chance keep the same channel but never the same float target
+    np.testing.assert_array_equal(changed, due)
+    np.testing.assert_array_equal(np.asarray(g_last), np.asarray(g))  # the next obs of a transition: old command
+    assert np.asarray(done)[39].all() and not np.asarray(done)[:39].any()
+    np.testing.assert_array_equal(np.asarray(s0.obs[:, 2:]), smai(s0.info["task_id"], s0.info["target"]))
+
+
+def test_velocity_halving_horizon_stages_and_performance_switch():
+    """Epochs count finished episodes (2 per epoch over 3 envs): velocity commands are halved
+    before E_vel and restarted episodes take the staged horizon; a performance switch with
+    probability 1 and a huge threshold redraws the command at every step."""
+    cur = CurriculumConfig(horizons=(5, 10), horizon_epochs=(2,), vel_half_until=3, switches=(0,), switch_epochs=(), perf_switch_prob=0.0)
+    stack = _smai_stack(cur, horizon=10, rollouts_per_epoch=2)
+    _, (obs, _, nobs, _steps, done, epoch, horizon) = _rollout(stack, 30)
+    g = np.asarray(obs[..., 2:])
+    mag = g.sum(-1)
+    epoch, horizon, done = np.asarray(epoch), np.asarray(horizon), np.asarray(done)
+    vel = np.abs(g[..., 2:]).sum(-1) > 0
+    ep_before = np.concatenate([np.zeros((1, 3), int), epoch[:-1]])
+    early = vel & (ep_before < 3)
+    assert early.any() and np.all(np.abs(mag[early]) <= 1.5 + 1e-6) and np.all(np.abs(mag[early]) >= 0.5 - 1e-6)
+    assert (vel & (ep_before >= 4)).sum() == 0 or np.all(np.abs(mag[vel & (ep_before >= 4)]) >= 1.0 - 1e-6)
+    # episodes restarted at epoch >= 2 run 10 steps, before: 5
+    np.testing.assert_array_equal(horizon[done > 0], np.where(epoch[done > 0] >= 2, 10, 5))
+    eager = _smai_stack(dataclasses.replace(cur, perf_switch_prob=1.0, perf_switch_threshold=1e9), horizon=10, rollouts_per_epoch=2)
+    _, (obs, _, nobs, *_rest) = _rollout(eager, 6)
+    assert np.all(np.any(np.asarray(nobs[..., 2:]) != np.asarray(obs[..., 2:]), axis=-1))
+
+
+@pytest.mark.parametrize("bad", [dict(horizons=(300, 200), horizon_epochs=(5,)), dict(switches=(0, 2), switch_epochs=())])
+def test_curriculum_config_errors(bad):
+    from remap_jax.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="curriculum"):
+        validate(LowLevelConfig(curriculum=dataclasses.replace(WALKER, **bad)))
+
+
+def test_task_targets_unchanged_by_goal_scaling():
+    cur = dataclasses.replace(WALKER, vel_half_until=10**6)
+    stack = _smai_stack(cur, horizon=300)
+    task = stack._draw(jax.random.split(jax.random.PRNGKey(0), 200), jnp.zeros(200, jnp.int32))
+    goal = np.asarray(~T.IS_VELOCITY[task.task_id])
+    tgt = np.abs(np.asarray(task.target))
+    assert tgt[goal].max() > 5.0 and tgt[~goal].max() <= 1.5 + 1e-6
