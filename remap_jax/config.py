@@ -208,6 +208,8 @@ class MetaConfig:
     rec_steps_per_epoch: int = 128
     rec_batch_size: int = 4096
     latent_buffer_size: int = 4096
+    epochs_per_chunk: int = 10  # epochs per jitted chunk (one log line; the checkpoint unit)
+    eval_rounds: int = 4  # deterministic evaluation episodes per env on held-out task instances
     sac: SACConfig = field(default_factory=SACConfig)
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
 
@@ -391,6 +393,8 @@ def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
         "rec_steps_per_epoch",
         "rec_batch_size",
         "latent_buffer_size",
+        "epochs_per_chunk",
+        "eval_rounds",
     ):
         v = getattr(cfg, n)
         if not isinstance(v, int) or v <= 0:
@@ -589,6 +593,8 @@ def meta_preset(preset: str) -> MetaConfig:
             rec_steps_per_epoch=2,
             rec_batch_size=32,
             latent_buffer_size=64,
+            epochs_per_chunk=1,
+            eval_rounds=1,
             sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=512, prefill_steps=8),
             dpmm=DPMMConfig(k_max=8, num_batches=2, passes=1, birth_components=2),
         )

@@ -140,3 +140,41 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     meta = json.loads((out / "controller" / "controller.json").read_text())
     ctl = load_controller(out / "controller", low_level_preset("smoke", "halfcheetah"), meta["obs_size"], meta["act_size"])
     assert ctl.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"].shape[0] == meta["obs_size"] == 18 + 4
+
+
+def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
+    import meta_train
+
+    from remap_jax.config import meta_preset
+    from remap_jax.meta import load_module
+
+    out = tmp_path / "meta"
+    argv = ["--preset", "smoke", "--out", str(out)]
+    first = meta_train.main([*argv, "--max-wall-s", "1e-6"])
+    assert first == {"epochs_done": 1, "finished": False, "env_steps": first["env_steps"]}
+    res = meta_train.main([*argv, "--resume"])
+    assert res["finished"] and res["epochs_done"] == 2
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    keys = {
+        "episode_return",
+        "reward",
+        "rec_loss",
+        "mse_state",
+        "mse_reward",
+        "ce_task",
+        "kl",
+        "critic_loss",
+        "components",
+        "elbo",
+        "env_steps",
+        "wall_s",
+    }
+    assert keys <= set(rows[-1])
+    assert rows[-1]["env_steps"] == res["env_steps"] == 4 * 32 * (1 + 2)  # prefill episode + 2 epochs of 4 envs x 32 steps
+    for f in ("eval.json", "reward_curve.png", "latent_tsne.png", "confusion.png", "tracking.png", "meta_module/meta_module.json"):
+        assert (out / f).exists(), f
+    saved = json.loads((out / "eval.json").read_text())
+    assert 0 <= saved["task_accuracy"] <= 1 and -1 <= saved["dpmm_ari"] <= 1 and saved["dpmm_components"] >= 1
+    module = load_module(out / "meta_module", meta_preset("smoke"))
+    assert module.prior.active.shape == (8,)

@@ -1,0 +1,138 @@
+"""Meta-knowledge acquisition on the simplified agent (GRU VAE + DPMM prior + high-level SAC).
+
+    python experiments/meta_train.py --preset cpu --out runs/meta
+    python experiments/meta_train.py --preset paper --out runs/meta --resume
+    python experiments/meta_train.py --preset cpu --out runs/meta_gmm --meta.dpmm.prior gmm   # ablation
+
+The program is :func:`remap_jax.meta.make_meta`, run ``epochs_per_chunk`` epochs per jitted
+chunk.  Writes ``config.json``, ``metrics.jsonl`` (episode return, reward, every loss term,
+DPMM components and ELBO, env steps, wall time), TensorBoard events, orbax checkpoints
+(``--resume``), and at the end: ``meta_module/`` (the frozen module deployment loads),
+``eval.json`` (decoder task accuracy on held-out task instances, DPMM components and ARI
+against the four tasks, tracking error per task) and the plots ``reward_curve.png``,
+``latent_tsne.png``, ``confusion.png``, ``tracking.png``.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+from sklearn.metrics import adjusted_rand_score
+
+from remap_jax import dpmm, plots
+from remap_jax import vae as V
+from remap_jax.checkpoint import Checkpointer, write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import TASK_NAMES, MetaConfig, meta_preset, to_dict
+from remap_jax.driver import resume_state, run_chunks
+from remap_jax.meta import MetaProgram, MetaState, MetaSweep, make_meta, save_module
+from remap_jax.runlog import RunDir
+
+
+def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Array) -> dict:
+    """Deterministic episodes on fresh task instances: per step the true task, the decoder's
+    prediction, the latent, and the tracked quantity; summary numbers."""
+
+    def one(k):
+        _, (row, z, info, _) = prog.rollout(state.vae_params, state.agent, k, True)
+        logits = prog.vae.apply(state.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)[2]
+        return row, z, info, jnp.argmax(logits, -1)
+
+    outs = [jax.jit(one)(k) for k in jax.random.split(key, cfg.eval_rounds)]
+    row = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *[o[0] for o in outs])
+    z = np.concatenate([np.asarray(o[1]) for o in outs], axis=1)  # (T, E, D)
+    info = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *[o[2] for o in outs])
+    pred = np.concatenate([np.asarray(o[3]) for o in outs], axis=1)
+    y = row["task_id"]
+    warm = min(10, cfg.context_len)  # steps of context before the prediction is judged
+    acc_all, acc_warm = float(np.mean(pred[1:] == y[1:])), float(np.mean(pred[warm:] == y[warm:]))
+    zs, ys = z[warm:].reshape(-1, z.shape[-1]), y[warm:].reshape(-1)
+    labels = np.asarray(dpmm.predict(state.prior, jnp.asarray(zs)))
+    quantity = np.where(np.isin(y, (2, 3)), info["v"], info["x"])
+    err = np.abs(quantity - info["target"])
+    last = max(1, min(20, err.shape[0] // 4))
+    per_task = {n: float(err[-last:][y[-last:] == i].mean()) if np.any(y[-last:] == i) else None for i, n in enumerate(TASK_NAMES)}
+    return {
+        "summary": {
+            "task_accuracy": acc_all,
+            f"task_accuracy_after_{warm}_steps": acc_warm,
+            "dpmm_components": float(dpmm.n_effective(state.prior)),
+            "dpmm_ari": float(adjusted_rand_score(ys, labels)),
+            "tracking_error_final_per_task": per_task,
+            "episode_return": float(np.mean(np.sum(row["reward"], axis=0))),
+            "episodes": int(y.shape[1]),
+        },
+        "z": zs,
+        "y": ys,
+        "pred": pred[warm:].reshape(-1),
+        "info": info,
+        "task": y,
+    }
+
+
+def tracking_figure(ev: dict, out: Path, dt: float, per_task: int = 4) -> None:
+    """The simplified agent's position (goal tasks) or velocity (velocity tasks) over an episode
+    for several targets of each task; targets dashed."""
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.4))
+    task, info = ev["task"], ev["info"]
+    t = np.arange(task.shape[0]) * dt
+    for i, (ax, name) in enumerate(zip(axes, TASK_NAMES, strict=True)):
+        envs_i = np.nonzero(task[0] == i)[0][:per_task]
+        q = info["v"] if i >= 2 else info["x"]
+        for e in envs_i:
+            (line,) = ax.plot(t, q[:, e])
+            ax.plot(t, info["target"][:, e], "--", color=line.get_color())
+        ax.set_title(name)
+        ax.set_xlabel("time (s)")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("position / velocity")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    run, cfg, _ = parse(argv, "meta_train.py", lambda ns: meta_preset(ns.preset))
+    out = Path(run.out)
+    rd = RunDir(out, cfg, resume=run.resume)
+    hp = MetaSweep.default()
+    prog = make_meta(cfg)
+    state = jax.jit(prog.init)(jax.random.PRNGKey(run.seed), hp)
+    chunk = jax.jit(prog.run_epochs, static_argnums=2)
+    ck = Checkpointer(out / "checkpoints")
+    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+    n_chunks = -(-cfg.epochs // cfg.epochs_per_chunk)
+
+    def chunk_fn(st, c):
+        st, m = chunk(st, hp, cfg.epochs_per_chunk)
+        return st, {k: float(v) for k, v in m.items()}
+
+    state, done = run_chunks(
+        state, chunk_fn, n_chunks=n_chunks, start=start // cfg.epochs_per_chunk, steps_per_chunk=cfg.epochs_per_chunk, rd=rd, ck=ck,
+        config=to_dict(cfg), max_wall_s=run.max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
+        extra=lambda st: {"env_steps": int(st.env_steps)},
+    )  # fmt: skip
+    rd.close()
+    result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
+    if not result["finished"]:
+        return result
+    ev = evaluate(prog, cfg, state, jax.random.PRNGKey(run.seed + 1_000))
+    result.update(ev["summary"])
+    write_json(out / "eval.json", result)
+    save_module(out / "meta_module", cfg, state, env_steps=int(state.env_steps), epochs=int(state.epoch), eval=ev["summary"])
+    plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["episode_return", "task_accuracy", "components"], title="meta")
+    plots.latent_tsne(ev["z"], ev["y"], out / "latent_tsne.png", title=f"latents (ARI {ev['summary']['dpmm_ari']:.2f})")
+    plots.confusion(ev["y"], ev["pred"], out / "confusion.png", title="decoder task prediction")
+    tracking_figure(ev, out / "tracking.png", cfg.env.simplified.dt)
+    return result
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)

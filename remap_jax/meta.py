@@ -1,0 +1,263 @@
+"""Meta-knowledge acquisition on the simplified agent (paper section `meta_knowledge_acquisition`,
+SPEC sections 4 and 7): ``make_meta(cfg) -> MetaProgram(init, run_epochs, evaluate)``.
+
+One epoch, all inside one jit:
+
+1. **collect + high-level SAC**: ``trajectories_per_epoch`` episodes on sampled tasks (one task
+   per episode), ``sac.num_envs`` at a time.  At every step the policy sees
+   ``(s, stop_gradient(z))`` with ``z`` the encoder mean of the last ``context_len``
+   transitions, never the task; each step is followed by ``grad_updates_per_step`` SAC updates.
+   Replay rows keep the context, so the latent of every sampled row (and of its next state)
+   is recomputed with the *current* encoder: SAC never learns from stale latents.
+2. **task inference**: ``rec_steps_per_epoch`` Adam steps on ``L_I = L_rec + beta_KL KL`` with
+   the DPMM frozen (:func:`remap_jax.vae.inference_loss`).
+3. **DPMM**: one :func:`remap_jax.dpmm.update` (MemoVB passes, birth, merge) on a buffer of
+   ``latent_buffer_size`` fresh latents with the encoder frozen; the first epoch initialises the
+   mixture from that buffer, until then the KL is to ``N(0, I)``.
+
+``run_epochs(state, hp, n)`` runs ``n`` epochs as a ``lax.scan``; ``hp = MetaSweep(meta, sac)``
+is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task reward
+``-|target - Phi_u(s)|`` per step; ``episode_return`` sums it over the ``env.horizon`` steps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+import envs
+from remap_jax import dpmm, replay
+from remap_jax import vae as V
+from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
+from remap_jax.config import ConfigError, DPMMHParams, MetaConfig, MetaHParams, SACHParams, to_dict, validate
+from remap_jax.sac import losses as L
+from remap_jax.sac.agent import AgentState, make_agent
+
+
+class MetaSweep(NamedTuple):
+    """Sweepable hyperparameters of the stage: task inference, high-level SAC, DPMM."""
+
+    meta: MetaHParams
+    sac: SACHParams
+    dpmm: DPMMHParams
+
+    @classmethod
+    def default(cls) -> MetaSweep:
+        return cls(MetaHParams.default(), SACHParams.default(), DPMMHParams.default())
+
+
+class MetaState(NamedTuple):
+    vae_params: dict
+    vae_opt: optax.OptState
+    agent: AgentState
+    prior: dpmm.DPMMState
+    fitted: jax.Array  # bool: the DPMM has been fitted at least once
+    buffer: replay.ReplayState
+    key: jax.Array
+    env_steps: jax.Array  # int32
+    epoch: jax.Array  # int32
+
+
+class MetaProgram(NamedTuple):
+    init: object
+    run_epochs: object
+    rollout: object
+    vae: V.VAE
+    agent: object
+    env: object
+
+
+def make_meta(cfg: MetaConfig) -> MetaProgram:
+    validate(cfg)
+    env = envs.make_from_config(cfg.env)
+    n_env, horizon, H = cfg.sac.num_envs, cfg.env.horizon, cfg.context_len
+    if cfg.trajectories_per_epoch % n_env:
+        raise ConfigError("meta.trajectories_per_epoch", cfg.trajectories_per_epoch, f"a multiple of meta.sac.num_envs={n_env}")
+    rounds = cfg.trajectories_per_epoch // n_env
+    stack = envs.wrap(env, n_env, auto_reset=False)
+    obs_dim, act_dim = env.observation_size, env.action_size
+    vae = V.VAE(cfg.gru_hidden, cfg.latent_dim, cfg.decoder_hidden)
+    agent = make_agent(obs_dim + cfg.latent_dim, act_dim, cfg.sac)
+
+    def vae_opt(hp: MetaHParams):
+        return optax.adam(hp.lr_vae)
+
+    def latent(params, ctx, mask):
+        """The policy's latent: the encoder mean, with no gradient to the encoder."""
+        return jax.lax.stop_gradient(vae.apply(params, ctx, mask, method=V.VAE.encode)[0])
+
+    def example_row():
+        z = jnp.zeros
+        return {"ctx": z((H, 5)), "mask": z((H,)), "obs": z((obs_dim,)), "action": z((act_dim,)), "reward": z(()),
+                "next_obs": z((obs_dim,)), "done": z(()), "truncation": z(()), "task_id": jnp.zeros((), jnp.int32)}  # fmt: skip
+
+    def sac_batch(params, rows) -> L.Transition:
+        """Replay rows -> SAC transitions with latents from the current encoder."""
+        nctx, nmask = V.push(rows["ctx"], rows["mask"], V.context_row(rows["obs"], rows["reward"], rows["next_obs"]))
+        obs = jnp.concatenate([rows["obs"], latent(params, rows["ctx"], rows["mask"])], -1)
+        nobs = jnp.concatenate([rows["next_obs"], latent(params, nctx, nmask)], -1)
+        return L.Transition(obs, rows["action"], rows["reward"], nobs, rows["done"], rows["truncation"])
+
+    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, carry_extra=None):
+        """One episode of ``n_env`` envs; ``on_step(extra, row, key) -> (extra, metrics)`` runs
+        after every env step (SAC updates during collection).  Returns the final extra and per
+        step ``(row, z, metrics)``."""
+        k_reset, k_scan = jax.random.split(key)
+        s0 = stack.reset(k_reset) if task is None else stack.reset_with_task(k_reset, task)
+        ctx0, mask0 = jnp.zeros((n_env, H, 5)), jnp.zeros((n_env, H))
+
+        def body(carry, k):
+            s, ctx, mask, ag, extra = carry
+            k_act, k_upd = jax.random.split(k)
+            z = latent(params, ctx, mask)
+            o = jnp.concatenate([s.obs, z], -1)
+            a = agent.act_deterministic(ag, o) if deterministic else agent.act(ag, o, k_act)
+            ns = stack.step(s, a)
+            row = {"ctx": ctx, "mask": mask, "obs": s.obs, "action": a, "reward": ns.reward, "next_obs": ns.obs, "done": ns.done,
+                   "truncation": ns.info["truncation"], "task_id": s.info["task_id"]}  # fmt: skip
+            ctx2, mask2 = V.push(ctx, mask, V.context_row(s.obs, ns.reward, ns.obs))
+            metrics = {}
+            if on_step is not None:
+                extra, metrics = on_step(extra, row, k_upd)
+            out = (row, z, {"target": s.info["target"], "x": ns.obs[:, 0], "v": ns.obs[:, 1]}, metrics)
+            return (ns, ctx2, mask2, ag if on_step is None else extra[0], extra), out
+
+        init_carry = (s0, ctx0, mask0, agent_state, carry_extra)
+        carry, out = jax.lax.scan(body, init_carry, jax.random.split(k_scan, horizon))
+        return carry[4], out
+
+    def init(key: jax.Array, hp: MetaSweep) -> MetaState:
+        k_vae, k_agent, k_prior, k_pre, key = jax.random.split(key, 5)
+        ex = example_row()
+        params = vae.init(k_vae, ex["ctx"][None], ex["mask"][None], ex["action"][None], ex["obs"][None], k_vae)
+        template = jax.random.normal(k_prior, (cfg.latent_buffer_size, cfg.latent_dim))
+        prior = dpmm.init(k_prior, cfg.dpmm, template, hp.dpmm)
+        ag = agent.init(k_agent, hp.sac)
+        buf = replay.init(ex, cfg.sac.replay_size)
+
+        n_pre = max(1, -(-cfg.sac.prefill_steps // horizon))  # whole episodes with the initial policy
+        buf = _prefill(params, ag, buf, k_pre, n_pre)
+        return MetaState(params, vae_opt(hp.meta).init(params), ag, prior, jnp.array(False), buf, key,
+                         jnp.int32(n_pre * horizon * n_env), jnp.int32(0))  # fmt: skip
+
+    def _prefill(params, ag, buf, key, n_rounds):
+        def one(buf, k):
+            (_, buf), _ = rollout(
+                params, ag, k, False, on_step=lambda e, row, _k: ((e[0], replay.add(e[1], row)), {}), carry_extra=(ag, buf)
+            )
+            return buf, None
+
+        return jax.lax.scan(one, buf, jax.random.split(key, n_rounds))[0]
+
+    def epoch(state: MetaState, hp: MetaSweep) -> tuple[MetaState, dict]:
+        key, k_col, k_rec, k_lat, k_prior = jax.random.split(state.key, 5)
+
+        # 1. collect with SAC updates after every env step
+        def on_step(extra, row, k):
+            ag, buf = extra
+            buf = replay.add(buf, row)
+
+            def upd(ag, kk):
+                k_s, k_u = jax.random.split(kk)
+                rows = replay.sample(buf, k_s, cfg.sac.batch_size)
+                return agent.update(ag, sac_batch(state.vae_params, rows), hp.sac, k_u)
+
+            ag, info = jax.lax.scan(upd, ag, jax.random.split(k, cfg.sac.grad_updates_per_step))
+            return (ag, buf), jax.tree_util.tree_map(jnp.mean, info)
+
+        def collect(carry, k):
+            ag, buf = carry
+            (ag, buf), (row, _, _, m) = rollout(state.vae_params, ag, k, False, on_step=on_step, carry_extra=(ag, buf))
+            ret = jnp.mean(jnp.sum(row["reward"], axis=0))
+            return (ag, buf), {**jax.tree_util.tree_map(jnp.mean, m), "episode_return": ret, "reward": jnp.mean(row["reward"])}
+
+        (ag, buf), col = jax.lax.scan(collect, (state.agent, state.buffer), jax.random.split(k_col, rounds))
+        col = jax.tree_util.tree_map(jnp.mean, col)
+
+        # 2. task inference with the DPMM frozen
+        opt = vae_opt(hp.meta)
+
+        def rec_step(carry, k):
+            params, opt_state = carry
+            k_s, k_z = jax.random.split(k)
+            rows = replay.sample(buf, k_s, cfg.rec_batch_size)
+            (_, info), g = jax.value_and_grad(V.inference_loss, has_aux=True)(params, vae, rows, state.prior, state.fitted, hp.meta, k_z)
+            upd, opt_state = opt.update(g, opt_state)
+            return (optax.apply_updates(params, upd), opt_state), info
+
+        (params, vae_opt_state), rec = jax.lax.scan(
+            rec_step, (state.vae_params, state.vae_opt), jax.random.split(k_rec, cfg.rec_steps_per_epoch)
+        )
+        rec = jax.tree_util.tree_map(jnp.mean, rec)
+
+        # 3. the DPMM on fresh latents with the encoder frozen
+        rows = replay.sample(buf, k_lat, cfg.latent_buffer_size)
+        z = latent(params, rows["ctx"], rows["mask"])
+        fresh = dpmm.init(k_prior, cfg.dpmm, z, hp.dpmm)
+        prior, p_info = dpmm.update(jax.tree_util.tree_map(lambda a, b: jnp.where(state.fitted, a, b), state.prior, fresh), z)
+        labels = dpmm.predict(prior, z)
+        acc_prior = _label_agreement(labels, rows["task_id"], cfg.dpmm.k_max)
+        steps = rounds * horizon * n_env
+        state = MetaState(params, vae_opt_state, ag, prior, jnp.array(True), buf, key, state.env_steps + steps, state.epoch + 1)
+        metrics = {**col, **rec, "components": p_info["n_effective"], "elbo": p_info["elbo"], "births": p_info["births_accepted"],
+                   "merges": p_info["merges_accepted"], "prior_purity": acc_prior, "env_steps": state.env_steps, "epoch": state.epoch}  # fmt: skip
+        return state, metrics
+
+    def run_epochs(state: MetaState, hp: MetaSweep, n: int) -> tuple[MetaState, dict]:
+        state, m = jax.lax.scan(lambda s, _: epoch(s, hp), state, None, length=n)
+        return state, jax.tree_util.tree_map(lambda v: v[-1], m)
+
+    return MetaProgram(init, run_epochs, rollout, vae, agent, env)
+
+
+def _label_agreement(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:
+    """Purity of a clustering against the task labels: the fraction of points whose cluster's
+    majority task is their own (1 when every cluster holds one task)."""
+    counts = jnp.zeros((k_max, V.NUM_TASKS)).at[labels, truth].add(1.0)
+    return jnp.sum(jnp.max(counts, axis=1)) / jnp.maximum(jnp.sum(counts), 1.0)
+
+
+# --------------------------------------------------------------------------- the frozen module
+
+
+class MetaModule(NamedTuple):
+    """What deployment reuses, frozen: encoder + decoder parameters, the DPMM prior and the
+    high-level policy."""
+
+    vae_params: dict
+    prior: dpmm.DPMMState
+    policy: AgentState
+
+
+def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
+    """``directory/params`` (orbax) + ``directory/meta_module.json`` (config and ``meta``)."""
+    d = Path(directory)
+    ck = Checkpointer(d / "params", max_to_keep=2)
+    ck.save((ck.latest_step() or 0) + 1, MetaModule(state.vae_params, state.prior, state.agent), config=to_dict(cfg))
+    ck.close()
+    write_json(d / "meta_module.json", {"config": to_dict(cfg), **meta})
+
+
+def load_module(directory, cfg: MetaConfig) -> MetaModule:
+    """The module saved by :func:`save_module` for ``cfg`` (clear errors when it is missing, made
+    with another config, or unreadable)."""
+    d = Path(directory)
+    if not (d / "meta_module.json").exists():
+        raise CheckpointNotFoundError(f"no meta-knowledge module in {d} (meta_module.json missing)")
+    prog = make_meta(cfg)
+    ex = {
+        "ctx": jnp.zeros((1, cfg.context_len, 5)),
+        "mask": jnp.zeros((1, cfg.context_len)),
+        "a": jnp.zeros((1, 1)),
+        "s": jnp.zeros((1, 2)),
+    }
+    key = jax.random.PRNGKey(0)
+    params = prog.vae.init(key, ex["ctx"], ex["mask"], ex["a"], ex["s"], key)
+    prior = dpmm.init(key, cfg.dpmm, jax.random.normal(key, (cfg.latent_buffer_size, cfg.latent_dim)))
+    template = MetaModule(params, prior, prog.agent.init(key, SACHParams.default()))
+    module, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg))
+    return module

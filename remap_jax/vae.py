@@ -1,0 +1,134 @@
+"""Task inference (paper section `meta_knowledge_acquisition`, eqs. `rec_loss` and the KL term):
+a GRU encoder over a context window of transitions ``(s, r, s')`` gives ``q(z | c)``, a
+diagonal Gaussian; the decoder ``(z, a_high, s) -> (s'_hat, r_hat, task logits)``.
+
+Contexts are ``(H, 5)`` arrays (``x, v, r, x', v'``, oldest first) with a mask ``(H,)`` that is
+0 on padded steps (fewer than ``H`` transitions since the episode began).  Padded steps leave
+the GRU state untouched, so they cannot change ``z``.  Inputs are divided by
+:data:`CONTEXT_SCALE` (positions and rewards of order 10, velocities of order 3) so the GRU's
+gates start in their linear range; the same scaling serves the simplified agent and the
+remapped bodies.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from remap_jax import dpmm
+from remap_jax.config import MetaHParams
+
+CONTEXT_SCALE = jnp.array([10.0, 3.0, 10.0, 10.0, 3.0], jnp.float32)  # x, v, r, x', v'
+NUM_TASKS = 4
+
+
+def context_row(s: jax.Array, r: jax.Array, s_next: jax.Array) -> jax.Array:
+    """One context entry ``(s, r, s')`` (..., 5)."""
+    return jnp.concatenate([s, jnp.asarray(r)[..., None], s_next], axis=-1).astype(jnp.float32)
+
+
+def push(ctx: jax.Array, mask: jax.Array, row: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The window after appending ``row`` (drops the oldest entry)."""
+    return jnp.concatenate([ctx[..., 1:, :], row[..., None, :]], axis=-2), jnp.concatenate(
+        [mask[..., 1:], jnp.ones_like(mask[..., :1])], axis=-1
+    )
+
+
+class Encoder(nn.Module):
+    """GRU over the (masked) context -> mean and log-variance of ``q(z | c)``."""
+
+    hidden: int
+    latent_dim: int
+
+    @nn.compact
+    def __call__(self, ctx: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        cell = nn.GRUCell(self.hidden)
+        x = ctx / CONTEXT_SCALE
+        h0 = jnp.zeros((*x.shape[:-2], self.hidden), jnp.float32)
+
+        def step(cell, h, inp):
+            xt, mt = inp
+            h_new, _ = cell(h, xt)
+            h = jnp.where(mt[..., None] > 0, h_new, h)
+            return h, None
+
+        scan = nn.scan(step, variable_broadcast="params", split_rngs={"params": False}, in_axes=0, out_axes=0)
+        h, _ = scan(cell, h0, (jnp.moveaxis(x, -2, 0), jnp.moveaxis(mask, -1, 0)))
+        out = nn.Dense(2 * self.latent_dim)(h)
+        mean, logvar = jnp.split(out, 2, axis=-1)
+        return mean, jnp.clip(logvar, -10.0, 5.0)
+
+
+class Decoder(nn.Module):
+    """``(z, a_high, s) -> (s'_hat, r_hat, task logits)``: one MLP per head."""
+
+    hidden: int
+    obs_dim: int = 2
+
+    @nn.compact
+    def __call__(self, z: jax.Array, a: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        x = jnp.concatenate([z, a, s / CONTEXT_SCALE[:2]], axis=-1)
+
+        def mlp(out, name):
+            h = nn.relu(nn.Dense(self.hidden, name=f"{name}_0")(x))
+            h = nn.relu(nn.Dense(self.hidden, name=f"{name}_1")(h))
+            return nn.Dense(out, name=f"{name}_out")(h)
+
+        return mlp(self.obs_dim, "state"), mlp(1, "reward")[..., 0], mlp(NUM_TASKS, "task")
+
+
+class VAE(nn.Module):
+    """Encoder + decoder; ``__call__`` encodes, samples ``z`` by reparameterisation, decodes."""
+
+    hidden: int
+    latent_dim: int
+    decoder_hidden: int
+
+    def setup(self):
+        self.encoder = Encoder(self.hidden, self.latent_dim)
+        self.decoder = Decoder(self.decoder_hidden)
+
+    def encode(self, ctx, mask):
+        return self.encoder(ctx, mask)
+
+    def decode(self, z, a, s):
+        return self.decoder(z, a, s)
+
+    def __call__(self, ctx, mask, a, s, key):
+        mean, logvar = self.encoder(ctx, mask)
+        z = mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
+        return (mean, logvar, z), self.decoder(z, a, s)
+
+
+def reconstruction_loss(pred: tuple, s_next: jax.Array, r: jax.Array, y: jax.Array, hp: MetaHParams) -> tuple[jax.Array, dict]:
+    """``L_rec = l_s MSE(s') + l_r MSE(r) + l_y CE(task)`` (eq. `rec_loss`); states and rewards in
+    the context's scaled units, MSE averaged over the batch (and state dimensions)."""
+    s_hat, r_hat, logits = pred
+    mse_s = jnp.mean(jnp.square((s_hat - s_next) / CONTEXT_SCALE[:2]))
+    mse_r = jnp.mean(jnp.square((r_hat - r) / CONTEXT_SCALE[2]))
+    ce = jnp.mean(-jnp.take_along_axis(jax.nn.log_softmax(logits), y[..., None].astype(jnp.int32), axis=-1)[..., 0])
+    loss = hp.lambda_s * mse_s + hp.lambda_r * mse_r + hp.lambda_y * ce
+    acc = jnp.mean(jnp.argmax(logits, -1) == y)
+    return loss, {"rec_loss": loss, "mse_state": mse_s, "mse_reward": mse_r, "ce_task": ce, "task_accuracy": acc}
+
+
+def kl_standard_normal(mean: jax.Array, logvar: jax.Array) -> jax.Array:
+    """``KL(N(mean, diag e^logvar) || N(0, I))`` per point (the prior before the first DPMM fit)."""
+    return 0.5 * jnp.sum(jnp.exp(logvar) + mean**2 - 1.0 - logvar, axis=-1)
+
+
+def prior_kl(mean: jax.Array, logvar: jax.Array, state: dpmm.DPMMState, fitted: jax.Array) -> jax.Array:
+    """The KL term of ``L_I``: to the DPMM mixture (responsibility-weighted, no gradient into the
+    DPMM) once it has been fitted, to ``N(0, I)`` before."""
+    return jnp.where(fitted, dpmm.mixture_kl(mean, logvar, state), kl_standard_normal(mean, logvar))
+
+
+def inference_loss(params, vae: VAE, batch: dict, state: dpmm.DPMMState, fitted: jax.Array, hp: MetaHParams, key: jax.Array):
+    """``L_I = L_rec + beta_KL * KL`` on a batch of replay rows (``ctx, mask, action, obs,
+    next_obs, reward, task_id``)."""
+    (mean, logvar, _), pred = vae.apply(params, batch["ctx"], batch["mask"], batch["action"], batch["obs"], key)
+    rec, info = reconstruction_loss(pred, batch["next_obs"], batch["reward"], batch["task_id"], hp)
+    kl = jnp.mean(prior_kl(mean, logvar, state, fitted))
+    loss = rec + hp.beta_kl * kl
+    return loss, {**info, "kl": kl, "inference_loss": loss}

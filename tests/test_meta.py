@@ -1,0 +1,84 @@
+"""Task inference: loss terms by hand, the encoder mask, no SAC gradient into the encoder."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from remap_jax import dpmm
+from remap_jax import vae as V
+from remap_jax.config import DPMMConfig, MetaHParams, SACConfig, SACHParams
+from remap_jax.sac import losses as L
+from remap_jax.sac.agent import make_agent
+
+HP = MetaHParams.default(lambda_s=0.5, lambda_r=0.25, lambda_y=0.1, beta_kl=0.01)
+
+
+def test_reconstruction_loss_by_hand():
+    s_hat, s_next = jnp.array([[1.0, 0.0]]), jnp.array([[0.0, 3.0]])
+    r_hat, r = jnp.array([2.0]), jnp.array([-3.0])
+    logits, y = jnp.array([[0.0, 0.0, jnp.log(2.0), 0.0]]), jnp.array([2])
+    loss, info = V.reconstruction_loss((s_hat, r_hat, logits), s_next, r, y, HP)
+    mse_s = ((1.0 / 10) ** 2 + (3.0 / 3) ** 2) / 2  # scaled by CONTEXT_SCALE (10 for x, 3 for v)
+    mse_r = (5.0 / 10) ** 2
+    ce = -np.log(2.0 / 5.0)
+    np.testing.assert_allclose([info["mse_state"], info["mse_reward"], info["ce_task"]], [mse_s, mse_r, ce], rtol=1e-6)
+    np.testing.assert_allclose(loss, 0.5 * mse_s + 0.25 * mse_r + 0.1 * ce, rtol=1e-6)
+    assert float(info["task_accuracy"]) == 1.0
+
+
+def test_kl_terms_by_hand_and_prior_switch():
+    mean, logvar = jnp.array([[1.0, -2.0]]), jnp.log(jnp.array([[0.5, 2.0]]))
+    by_hand = 0.5 * ((0.5 + 1 - 1 - np.log(0.5)) + (2.0 + 4 - 1 - np.log(2.0)))
+    np.testing.assert_allclose(V.kl_standard_normal(mean, logvar), [by_hand], rtol=1e-6)
+    z = jnp.concatenate(
+        [jax.random.normal(jax.random.PRNGKey(0), (200, 2)) * 0.1 + 3, jax.random.normal(jax.random.PRNGKey(1), (200, 2)) * 0.1 - 3]
+    )
+    state, _ = dpmm.fit(jax.random.PRNGKey(2), z, DPMMConfig(k_max=6))
+    np.testing.assert_allclose(V.prior_kl(mean, logvar, state, jnp.array(False)), [by_hand], rtol=1e-6)
+    np.testing.assert_allclose(V.prior_kl(mean, logvar, state, jnp.array(True)), dpmm.mixture_kl(mean, logvar, state), rtol=1e-6)
+
+
+def test_encoder_mask_ignores_padded_steps_and_push_shifts():
+    enc = V.Encoder(hidden=8, latent_dim=3)
+    ctx = jax.random.normal(jax.random.PRNGKey(0), (2, 6, 5))
+    mask = jnp.array([[0, 0, 0, 1, 1, 1], [1, 1, 1, 1, 1, 1]], jnp.float32)
+    params = enc.init(jax.random.PRNGKey(1), ctx, mask)
+    junk = ctx.at[0, :3].set(1e3)  # padded entries of env 0 changed
+    a, b = enc.apply(params, ctx, mask), enc.apply(params, junk, mask)
+    np.testing.assert_array_equal(a[0][0], b[0][0])
+    np.testing.assert_array_equal(a[1][0], b[1][0])
+    assert not np.allclose(a[0][1], enc.apply(params, ctx.at[1, :3].set(1e3), mask)[0][1])  # unmasked steps matter
+    # all-padded context = the GRU's initial state: every env gets the same latent
+    empty = enc.apply(params, ctx, jnp.zeros_like(mask))[0]
+    np.testing.assert_array_equal(empty[0], empty[1])
+    c2, m2 = V.push(ctx, mask, jnp.ones((2, 5)))
+    np.testing.assert_array_equal(c2[:, :-1], ctx[:, 1:])
+    np.testing.assert_array_equal(c2[:, -1], 1.0)
+    np.testing.assert_array_equal(m2, [[0, 0, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1]])
+
+
+def test_no_gradient_from_sac_losses_reaches_the_encoder():
+    """The high-level SAC sees ``(s, sg(z))``: the gradient of its critic and actor losses with
+    respect to the encoder parameters is exactly zero."""
+    vae = V.VAE(hidden=8, latent_dim=3, decoder_hidden=8)
+    ctx, mask = jax.random.normal(jax.random.PRNGKey(0), (4, 6, 5)), jnp.ones((4, 6))
+    s, a = jax.random.normal(jax.random.PRNGKey(1), (4, 2)), jnp.zeros((4, 1))
+    params = vae.init(jax.random.PRNGKey(2), ctx, mask, a, s, jax.random.PRNGKey(3))
+    agent = make_agent(2 + 3, 1, SACConfig(hidden=(8,)))
+    ag = agent.init(jax.random.PRNGKey(4), SACHParams.default())
+
+    def sac_losses(p):
+        z = jax.lax.stop_gradient(vae.apply(p, ctx, mask, method=V.VAE.encode)[0])
+        obs = jnp.concatenate([s, z], -1)
+        t = L.Transition(obs, a, jnp.ones(4), obs, jnp.zeros(4), jnp.zeros(4))
+        c, _ = L.critic_loss(
+            ag.critic_params, ag.target_params, ag.actor_params, ag.log_alpha, t, jax.random.PRNGKey(5), 0.99, agent.actor, agent.critic
+        )
+        act, _ = L.actor_loss(ag.actor_params, ag.critic_params, ag.log_alpha, t, jax.random.PRNGKey(6), agent.actor, agent.critic)
+        return c + act
+
+    g = jax.grad(sac_losses)(params)
+    assert all(float(jnp.max(jnp.abs(x))) == 0.0 for x in jax.tree_util.tree_leaves(g))
+    # and without the stop-gradient it would not be zero: the check can fail
+    g_enc = jax.grad(lambda p: jnp.sum(vae.apply(p, ctx, mask, method=V.VAE.encode)[0]))(params)
+    assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree_util.tree_leaves(g_enc))
