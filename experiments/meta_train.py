@@ -10,7 +10,8 @@ DPMM components and ELBO, env steps, wall time), TensorBoard events, orbax check
 (``--resume``), and at the end: ``meta_module/`` (the frozen module deployment loads),
 ``eval.json`` (decoder task accuracy on held-out task instances, DPMM components and ARI
 against the four tasks, tracking error per task) and the plots ``reward_curve.png``,
-``latent_tsne.png``, ``confusion.png``, ``tracking.png``.
+``latent_tsne.png``, ``confusion.png``, ``tracking.png`` (also after a stop by ``--max-wall-s``,
+with ``finished: false``; ``--resume`` then continues and rewrites them).
 """
 
 from __future__ import annotations
@@ -119,9 +120,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
         extra=lambda st: {"env_steps": int(st.env_steps)},
     )  # fmt: skip
     rd.close()
+    # the module and its evaluation are written also when the run stopped early (--max-wall-s):
+    # a partly trained module is inspectable and deployable; "finished" says which it is
     result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
-    if not result["finished"]:
-        return result
     ev = evaluate(prog, cfg, state, jax.random.PRNGKey(run.seed + 1_000))
     result.update(ev["summary"])
     write_json(out / "eval.json", result)

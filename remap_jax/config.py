@@ -275,7 +275,16 @@ class DeployConfig:
     max_stride: int = 20
     seeds: int = 5
     target_source: Literal["task", "inferred"] = "task"
-    adaptation_episodes: int = 50
+    adaptation_episodes: int = 50  # per task, on targets apart from the evaluation ones
+    adaptation_rounds: int = 1  # passes over the adaptation episodes
+    # stride predictor: a small SAC agent, tanh output -> integer stride 1..max_stride, one
+    # update per low-level step on which some episode finished a stride; reward per stride
+    # -|m_t - Phi_u(s_{t+k})| - stride_cost * k (the authors' form, SPEC section 7)
+    stride_cost: float = 0.02
+    stride_hidden: tuple[int, ...] = (32, 32)
+    stride_batch: int = 64
+    stride_replay: int = 20_000
+    velocity_limit: float = 3.0  # |m_t| on velocity channels is clipped to this
 
 
 @dataclass(frozen=True)
@@ -453,11 +462,15 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
 
 
 def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
-    for n in ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes"):
+    for n in ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes", "adaptation_rounds", "stride_batch"):
         v = getattr(cfg, n)
         if not isinstance(v, int) or v <= 0:
             raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
     _one_of(f"{prefix}.target_source", cfg.target_source, ("task", "inferred"))
+    _nonneg(f"{prefix}.stride_cost", cfg.stride_cost)
+    _positive(f"{prefix}.velocity_limit", cfg.velocity_limit)
+    if cfg.stride_replay < cfg.stride_batch:
+        raise ConfigError(f"{prefix}.stride_replay", cfg.stride_replay, f">= {prefix}.stride_batch={cfg.stride_batch}")
 
 
 def validate_pipeline(cfg: PipelineConfig) -> None:
@@ -612,7 +625,9 @@ def meta_preset(preset: str) -> MetaConfig:
 def deploy_preset(preset: str) -> DeployConfig:
     _one_of("preset", preset, PRESETS)
     if preset == "smoke":
-        return DeployConfig(episodes_per_task=2, high_level_steps=8, max_stride=4, seeds=2, adaptation_episodes=2)
+        return DeployConfig(
+            episodes_per_task=2, high_level_steps=8, max_stride=4, seeds=2, adaptation_episodes=2, stride_batch=8, stride_hidden=(8,)
+        )
     if preset == "cpu":
         return DeployConfig(episodes_per_task=10, high_level_steps=100, seeds=5, adaptation_episodes=10)
     return DeployConfig()
@@ -640,3 +655,25 @@ def to_dict(cfg: Any) -> Any:
     if hasattr(cfg, "item") and getattr(cfg, "shape", None) == ():
         return cfg.item()
     return cfg
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """The config of type ``cls`` that :func:`to_dict` turned into ``data`` (a saved
+    ``config.json``); unknown keys are an error, missing keys keep the defaults."""
+    base = cls()
+    known = {f.name for f in fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise ConfigError(f"{cls.__name__}.{sorted(unknown)[0]}", data[sorted(unknown)[0]], f"a field of {cls.__name__} {sorted(known)}")
+    values = {}
+    for f in fields(cls):
+        if f.name not in data:
+            continue
+        default, v = getattr(base, f.name), data[f.name]
+        if is_dataclass(default):
+            values[f.name] = from_dict(type(default), v)
+        elif isinstance(default, tuple) or (isinstance(v, list) and f.name in ("hidden", "stride_hidden")):
+            values[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        else:
+            values[f.name] = v
+    return dataclasses.replace(base, **values)

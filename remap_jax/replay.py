@@ -47,3 +47,15 @@ def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
     """``batch_size`` transitions drawn uniformly (with replacement) from the filled rows."""
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
     return jax.tree_util.tree_map(lambda d: d[idx], state.data)
+
+
+def add_masked(state: ReplayState, batch: Any, mask: jax.Array) -> ReplayState:
+    """Write only the rows of ``batch`` where ``mask`` is true, packed in order at the insert
+    position (rows left out are dropped, not written); jittable with a traced mask."""
+    cap = capacity(state)
+    mask = jnp.asarray(mask, bool)
+    offset = jnp.cumsum(mask) - 1
+    idx = jnp.where(mask, (state.insert_pos + offset) % cap, cap)  # index `cap` is out of bounds: dropped
+    n = jnp.sum(mask).astype(jnp.int32)
+    data = jax.tree_util.tree_map(lambda d, x: d.at[idx].set(x.astype(d.dtype), mode="drop"), state.data, batch)
+    return ReplayState(data, (state.insert_pos + n) % cap, jnp.minimum(state.size + n, cap))

@@ -151,7 +151,7 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     out = tmp_path / "meta"
     argv = ["--preset", "smoke", "--out", str(out)]
     first = meta_train.main([*argv, "--max-wall-s", "1e-6"])
-    assert first == {"epochs_done": 1, "finished": False, "env_steps": first["env_steps"]}
+    assert first["epochs_done"] == 1 and not first["finished"] and json.loads((out / "eval.json").read_text())["finished"] is False
     res = meta_train.main([*argv, "--resume"])
     assert res["finished"] and res["epochs_done"] == 2
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]

@@ -122,3 +122,15 @@ def test_critic_probe_converges_to_discounted_constant_reward():
     assert float(jnp.mean(q)) == pytest.approx(10.0, rel=0.05)
     q_term = jax.jit(run)(jnp.ones(256))
     assert float(jnp.mean(q_term)) == pytest.approx(1.0, rel=0.05)
+
+
+def test_replay_add_masked_packs_valid_rows_and_wraps():
+    buf = replay.init({"x": jnp.zeros(())}, 4)
+    buf = replay.add_masked(buf, {"x": jnp.array([1.0, 2.0, 3.0])}, jnp.array([True, False, True]))
+    np.testing.assert_array_equal(buf.data["x"], [1, 3, 0, 0])
+    assert int(buf.size) == 2 and int(buf.insert_pos) == 2
+    buf = replay.add_masked(buf, {"x": jnp.array([4.0, 5.0, 6.0])}, jnp.array([True, True, True]))
+    np.testing.assert_array_equal(buf.data["x"], [6, 3, 4, 5])
+    assert int(buf.size) == 4 and int(buf.insert_pos) == 1
+    same = replay.add_masked(buf, {"x": jnp.array([7.0, 8.0, 9.0])}, jnp.zeros(3, bool))
+    np.testing.assert_array_equal(same.data["x"], buf.data["x"])

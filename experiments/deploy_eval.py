@@ -1,0 +1,176 @@
+"""Deployment evaluation on one body: frozen meta-knowledge + frozen controller + an online
+stride predictor (paper section `metareuse`, the protocol of its Experiments section).
+
+    python experiments/deploy_eval.py --agent halfcheetah --meta runs/meta --low runs/low_halfcheetah --out runs/deploy
+    python experiments/deploy_eval.py --agent ant --meta checkpoints/meta --low checkpoints/ant --out runs/deploy \\
+        --targets 5 -5 2 -2          # one explicit target per task instead of sampled ones
+
+For each ``target_source`` (``--modes``, both by default) and each of ``deploy.seeds`` seeds
+(vmapped): the stride predictor adapts on ``adaptation_episodes`` episodes per task (targets
+apart from the evaluation ones), then ``episodes_per_task`` episodes per task run with it
+frozen.  Writes ``OUT/<agent>/<target_source>/eval.json`` (SPEC section 3) and the figures:
+``mse_per_step.png``, ``tracking.png``, ``latent_tsne.png``, ``confusion.png``,
+``encoding_regression.png``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+
+from remap_jax import plots
+from remap_jax.checkpoint import CheckpointNotFoundError, write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import BODIES, TASK_NAMES, ConfigError, DeployConfig, LowLevelConfig, MetaConfig, deploy_preset, from_dict
+from remap_jax.deploy import Modules, episode_tasks, make_deploy, summarize
+from remap_jax.lowlevel import load_controller
+from remap_jax.meta import load_module
+from remap_jax.runlog import device_name
+
+
+def find(directory: str | Path, marker: str, what: str) -> Path:
+    """``directory`` or its sub-folder holding ``marker`` (a run dir or the module dir itself)."""
+    d = Path(directory)
+    for c in (d, d / marker.split("/")[0]):
+        if (c / marker.split("/")[-1]).exists():
+            return c
+    raise CheckpointNotFoundError(f"no {what} in {d} (looked for {marker})")
+
+
+def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple[MetaConfig, LowLevelConfig, Modules, dict]:
+    m_dir = find(meta_dir, "meta_module/meta_module.json", "meta-knowledge module")
+    c_dir = find(low_dir, "controller/controller.json", "low-level controller")
+    m_json = json.loads((m_dir / "meta_module.json").read_text())
+    c_json = json.loads((c_dir / "controller.json").read_text())
+    meta_cfg = from_dict(MetaConfig, m_json["config"])
+    low_cfg = from_dict(LowLevelConfig, c_json["config"])
+    if low_cfg.env.name != agent:
+        raise ConfigError("agent", agent, f"the body the controller in {c_dir} was trained for ({low_cfg.env.name!r})")
+    mods = Modules(load_module(m_dir, meta_cfg), load_controller(c_dir, low_cfg, c_json["obs_size"], c_json["act_size"]))
+    steps = {"meta": int(m_json.get("env_steps", 0)), "low_level": int(c_json.get("env_steps", 0))}
+    return meta_cfg, low_cfg, mods, steps
+
+
+def evaluate_mode(meta_cfg, low_cfg, dcfg: DeployConfig, mods: Modules, key: jax.Array, targets: np.ndarray | None) -> tuple[dict, int]:
+    """Adaptation then evaluation for every seed (vmapped); records with a leading seed axis."""
+    prog = make_deploy(meta_cfg, low_cfg, dcfg)
+    tasks_cfg = low_cfg.env.tasks
+
+    def one_seed(k):
+        k_init, k_ad_t, k_ad, k_ev_t, k_ev = jax.random.split(k, 5)
+        st, buf = prog.init_stride(k_init)
+        adapt_steps = jnp.int32(0)
+        for r in range(dcfg.adaptation_rounds):
+            task = episode_tasks(jax.random.fold_in(k_ad_t, r), tasks_cfg, dcfg.adaptation_episodes)
+            st, buf, _, n = prog.run(mods, st, buf, jax.random.fold_in(k_ad, r), task, True)
+            adapt_steps = adapt_steps + n
+        tgt = None if targets is None else jnp.broadcast_to(jnp.asarray(targets, jnp.float32)[:, None], (4, dcfg.episodes_per_task))
+        _, _, rec, _ = prog.run(mods, st, buf, k_ev, episode_tasks(k_ev_t, tasks_cfg, dcfg.episodes_per_task, tgt), False)
+        return rec, adapt_steps
+
+    rec, steps = jax.jit(jax.vmap(one_seed))(jax.random.split(key, dcfg.seeds))
+    return jax.tree_util.tree_map(np.asarray, rec), int(np.sum(steps))
+
+
+def figures(rec: dict, out: Path, title: str) -> dict:
+    """The deployment figures; returns the encoding-vs-target regression R^2 per task."""
+    hl = rec["sq_error"].shape[-1]
+    tid = rec["task_id"][0]
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.3))
+    for i, (ax, name) in enumerate(zip(axes, TASK_NAMES, strict=True)):
+        eps = rec["sq_error"][:, tid == i].reshape(-1, hl)
+        mu, sd = eps.mean(0), eps.std(0)
+        ax.plot(mu)
+        ax.fill_between(np.arange(hl), np.maximum(mu - sd, 0), mu + sd, alpha=0.3)
+        ax.set_yscale("log")
+        ax.set_title(name)
+        ax.set_xlabel("high-level step")
+    axes[0].set_ylabel("squared error")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out / "mse_per_step.png", dpi=110)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.3))
+    for i, (ax, name) in enumerate(zip(axes, TASK_NAMES, strict=True)):
+        q = rec["vx"][0] if i >= 2 else rec["x"][0]
+        for e in np.nonzero(tid == i)[0][:4]:
+            (line,) = ax.plot(q[e])
+            ax.axhline(rec["target"][0, e], ls="--", color=line.get_color())
+        ax.set_title(name)
+        ax.set_xlabel("high-level step")
+    axes[0].set_ylabel("position / velocity")
+    fig.tight_layout()
+    fig.savefig(out / "tracking.png", dpi=110)
+    plt.close(fig)
+    warm = min(10, hl - 1)
+    z = rec["z"][:, :, warm:].reshape(-1, rec["z"].shape[-1])
+    labels = np.broadcast_to(rec["task_id"][:, :, None], rec["z"].shape[:3])[:, :, warm:].reshape(-1)
+    plots.latent_tsne(z, labels, out / "latent_tsne.png", title=f"{title}: deployed latents")
+    pred = rec["channel"].reshape(-1)
+    true = np.broadcast_to(rec["task_id"][:, :, None], rec["channel"].shape).reshape(-1)
+    plots.confusion(true, pred, out / "confusion.png", title=f"{title}: channel")
+    from sklearn.linear_model import LinearRegression
+
+    r2 = {}
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for i, name in enumerate(TASK_NAMES):
+        m = tid == i
+        zi = rec["z"][:, m, warm:].mean(axis=2).reshape(-1, rec["z"].shape[-1])
+        ti = np.broadcast_to(rec["target"][:, m], rec["z"].shape[:1] + (int(m.sum()),)).reshape(-1)
+        if len(np.unique(ti)) < 2:
+            r2[name] = None
+            continue
+        reg = LinearRegression().fit(zi, ti)
+        r2[name] = float(reg.score(zi, ti))
+        ax.scatter(ti, reg.predict(zi), s=6, label=f"{name} (R2 {r2[name]:.2f})")
+    ax.set_xlabel("target")
+    ax.set_ylabel("linear read-out of z")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "encoding_regression.png", dpi=110)
+    plt.close(fig)
+    return r2
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    def add(p):
+        p.add_argument("--agent", required=True, choices=BODIES)
+        p.add_argument("--meta", required=True, help="meta_train run dir (or its meta_module/)")
+        p.add_argument("--low", required=True, help="low_level_train run dir (or its controller/)")
+        p.add_argument("--modes", nargs="+", default=["task", "inferred"], choices=("task", "inferred"))
+        p.add_argument("--targets", nargs=4, type=float, default=None, help="one target per task (goal fwd, goal bwd, vel fwd, vel bwd)")
+
+    run, dcfg, ns = parse(argv, "deploy_eval.py", lambda ns: deploy_preset(ns.preset), add)
+    meta_cfg, low_cfg, mods, steps = load_modules(ns.meta, ns.low, ns.agent)
+    results = {}
+    for mode in ns.modes:
+        cfg = dataclasses.replace(dcfg, target_source=mode)
+        out = Path(run.out) / ns.agent / mode
+        out.mkdir(parents=True, exist_ok=True)
+        rec, adapt_steps = evaluate_mode(meta_cfg, low_cfg, cfg, mods, jax.random.PRNGKey(run.seed), ns.targets)
+        summary = summarize(rec)
+        r2 = figures(rec, out, f"{ns.agent} ({mode})")
+        ev = {"agent": ns.agent, "target_source": mode, "seeds": cfg.seeds, "episodes_per_task": cfg.episodes_per_task,
+              "horizon": cfg.high_level_steps, **summary,
+              "env_steps": {**steps, "deploy_adaptation": adapt_steps},
+              "mean_stride": float(rec["stride"].mean()), "encoding_regression_r2": r2, "device": device_name(),
+              "targets_given": ns.targets is not None}  # fmt: skip
+        write_json(out / "eval.json", ev)
+        results[mode] = ev
+        print(f"{ns.agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "
+              f"{ev['vel_mse_mean']:.3g} first10 {ev['vel_mse_first10']:.3g} final {ev['vel_mse_final']:.3g}; "
+              f"task accuracy {ev['task_accuracy']:.3f}; fall rate {ev['fall_rate']:.3f}")  # fmt: skip
+    return results
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)

@@ -1,0 +1,257 @@
+"""Deployment / meta-knowledge reutilization on a body (paper section `metareuse`, SPEC section 4).
+
+The closed loop of one episode, vectorized over episodes (and over seeds by ``jax.vmap``) as
+one ``lax.while_loop`` over *low-level* steps with a hold counter:
+
+* at a high-level decision: ``s_bar = R(s)``; the frozen encoder maps the context of
+  ``(s_bar, r, s_bar')`` tuples (one per high-level step) to ``z``; the frozen high-level policy
+  gives ``a_high``, ``alpha = (a_high + 1)/2``; the frozen decoder's task logits at
+  ``(z, a_high, s_bar)`` give the channel ``u`` (argmax; never the true label);
+  :func:`residual_magnitude` gives ``m_t``; the SMAI command ``g = m_t e(u)`` is held for
+  ``k_t`` low-level steps chosen by the stride predictor;
+* every low-level step: the frozen controller acts on ``(s, g)``;
+* at the end of a stride: the context gets ``(s_bar, r, s_bar')`` with ``r = -|target - Phi(s)|``
+  (the plain task reward), the step's squared error is recorded, and (during adaptation) the
+  stride predictor gets the transition ``(obs, k, -|m_t - Phi_u(s)| - stride_cost k)``.
+
+The stride predictor is the only learner (a small SAC agent; each stride is a one-step episode,
+a contextual bandit); everything else is an argument of the jitted program and cannot change.
+``target_source``: ``task`` feeds the episode's true target as ``m*``; ``inferred`` estimates
+it from the context (:func:`infer_target`).  Falls freeze the body at its last state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs import tasks as T
+from remap_jax import replay
+from remap_jax import vae as V
+from remap_jax.config import TASK_NAMES, DeployConfig, LowLevelConfig, MetaConfig, SACConfig, SACHParams, TaskConfig, validate
+from remap_jax.lowlevel import smai
+from remap_jax.meta import MetaModule
+from remap_jax.sac import losses as L
+from remap_jax.sac.agent import AgentState, make_agent
+
+STRIDE_OBS = 6  # g (4), Phi_u(s), m_t - Phi_u(s)
+
+
+def residual_magnitude(m_prev: jax.Array, m_star: jax.Array, a_high: jax.Array, is_velocity: jax.Array, v_lim: float) -> jax.Array:
+    """``m_t = m_{t-1} + alpha (m*_t - m_{t-1})``, ``alpha = (a_high + 1)/2``; velocity commands
+    clipped to ``[-v_lim, v_lim]``."""
+    alpha = (jnp.clip(a_high, -1.0, 1.0) + 1.0) / 2.0
+    m = m_prev + alpha * (m_star - m_prev)
+    return jnp.where(is_velocity, jnp.clip(m, -v_lim, v_lim), m)
+
+
+def stride_of(action: jax.Array, max_stride: int) -> jax.Array:
+    """tanh output in ``[-1, 1]`` -> integer stride in ``1..max_stride``."""
+    return (1 + jnp.round((jnp.clip(action[..., 0], -1, 1) + 1) / 2 * (max_stride - 1))).astype(jnp.int32)
+
+
+def infer_target(ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: jax.Array) -> jax.Array:
+    """``target_source = "inferred"``: the target magnitude from the context alone.  The reward
+    ``r = -|m* - Phi|`` at the newest entry leaves two candidates ``Phi' +- |r|``; the one that
+    also explains the entry before it (``||Phi_prev - c| - |r_prev||`` smallest) is taken.  With
+    one entry the channel's direction decides (forward: ``+``, backward: ``-``); with none the
+    current quantity is returned (no move)."""
+    is_vel = T.IS_VELOCITY[channel]
+    q_last = jnp.where(is_vel, ctx[..., -1, 4], ctx[..., -1, 3])
+    q_prev = jnp.where(is_vel, ctx[..., -2, 4], ctx[..., -2, 3])
+    d_last, d_prev = jnp.abs(ctx[..., -1, 2]), jnp.abs(ctx[..., -2, 2])
+    plus, minus = q_last + d_last, q_last - d_last
+    fit_plus, fit_minus = jnp.abs(jnp.abs(q_prev - plus) - d_prev), jnp.abs(jnp.abs(q_prev - minus) - d_prev)
+    forward = (channel == T.GOAL_FORWARD) | (channel == T.VELOCITY_FORWARD)
+    two = jnp.where(fit_plus <= fit_minus, plus, minus)
+    one = jnp.where(forward, plus, minus)
+    return jnp.where(mask[..., -2] > 0, two, jnp.where(mask[..., -1] > 0, one, quantity))
+
+
+class Carry(NamedTuple):
+    s: object  # body env state (batched)
+    ctx: jax.Array
+    mask: jax.Array
+    m: jax.Array
+    u: jax.Array
+    g: jax.Array
+    k_left: jax.Array
+    hl: jax.Array
+    sbar0: jax.Array
+    p_obs: jax.Array
+    p_act: jax.Array
+    alive: jax.Array
+    records: dict
+    stride: AgentState
+    buffer: replay.ReplayState
+    key: jax.Array
+    t: jax.Array
+    env_steps: jax.Array
+
+
+class DeployProgram(NamedTuple):
+    init_stride: object
+    run: object  # run(modules, stride_state, buffer, key, tasks, adapt) -> (stride_state, buffer, records, env_steps)
+    num_envs_eval: int
+    num_envs_adapt: int
+    body: object
+
+
+class Modules(NamedTuple):
+    """The frozen parts deployment is given."""
+
+    meta: MetaModule
+    controller: AgentState
+
+
+def episode_tasks(key: jax.Array, tasks: TaskConfig, per_task: int, targets: jax.Array | None = None) -> T.Task:
+    """``per_task`` episodes of each of the four tasks (task-major), targets drawn from the task
+    ranges or given as ``targets`` ``(4, per_task)``."""
+    ids = jnp.repeat(jnp.arange(4, dtype=jnp.int32), per_task)
+    if targets is None:
+        targets = jax.vmap(lambda k, i: T.sample_target(k, i, tasks))(jax.random.split(key, ids.shape[0]), ids)
+    return T.Task(ids, jnp.asarray(targets, jnp.float32).reshape(-1))
+
+
+def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig) -> DeployProgram:
+    validate(cfg)
+    HL, K = cfg.high_level_steps, cfg.max_stride
+    max_low = HL * K
+    body = envs.make_from_config(dataclasses.replace(low_cfg.env, horizon=max_low + 1))
+    vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
+    policy = make_agent(2 + meta_cfg.latent_dim, 1, meta_cfg.sac)
+    controller = make_agent(body.observation_size + 4, body.action_size, low_cfg.sac)
+    s_cfg = SACConfig(hidden=cfg.stride_hidden, num_envs=1, batch_size=cfg.stride_batch, replay_size=cfg.stride_replay)
+    stride = make_agent(STRIDE_OBS, 1, s_cfg)
+    s_hp = SACHParams.default(gamma=0.0, lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3, target_entropy_scale=1.0)
+    H = meta_cfg.context_len
+    n_eval, n_adapt = 4 * cfg.episodes_per_task, 4 * cfg.adaptation_episodes
+    v_lim = cfg.velocity_limit
+    example = L.Transition(jnp.zeros(STRIDE_OBS), jnp.zeros(1), jnp.zeros(()), jnp.zeros(STRIDE_OBS), jnp.zeros(()), jnp.zeros(()))
+
+    def init_stride(key: jax.Array) -> tuple[AgentState, replay.ReplayState]:
+        return stride.init(key, s_hp), replay.init(example, cfg.stride_replay)
+
+    def run(mods: Modules, st: AgentState, buf: replay.ReplayState, key: jax.Array, task: T.Task, adapt: bool):
+        n = task.task_id.shape[0]
+        stack = envs.wrap(body, n, horizon=max_low + 1, auto_reset=False)
+        k_reset, key = jax.random.split(key)
+        s0 = stack.reset_with_task(k_reset, task)
+        rec = {"sq_error": jnp.zeros((n, HL)), "correct": jnp.zeros((n, HL)), "z": jnp.zeros((n, HL, meta_cfg.latent_dim)),
+               "stride": jnp.zeros((n, HL), jnp.int32), "x": jnp.zeros((n, HL)), "vx": jnp.zeros((n, HL)), "command": jnp.zeros((n, HL)),
+               "channel": jnp.zeros((n, HL), jnp.int32), "fell": jnp.zeros((n,))}  # fmt: skip
+        zf, zi = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32)
+        c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, jnp.zeros((n, 4)), zi, zi, jnp.zeros((n, 2)),
+                   jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key, jnp.int32(0), jnp.int32(0))  # fmt: skip
+        true_id, true_target = task.task_id, task.target
+
+        def abstract(s):
+            x, vx = stack.abstract_state(s)
+            return jnp.stack([x, vx], -1)
+
+        def decide(c: Carry, k_act) -> Carry:
+            sbar = abstract(c.s)
+            z = vae.apply(mods.meta.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
+            a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
+            logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
+            u = jnp.argmax(logits, -1).astype(jnp.int32)
+            q_u = stack.task_quantity(c.s, u)
+            m_prev = jnp.where((c.hl == 0) | (u != c.u), q_u, c.m)
+            m_star = true_target if cfg.target_source == "task" else infer_target(c.ctx, c.mask, u, q_u)
+            m = residual_magnitude(m_prev, m_star, a_high[:, 0], T.IS_VELOCITY[u], v_lim)
+            g = smai(u, m)
+            p_obs = jnp.concatenate([g, q_u[:, None], (m - q_u)[:, None]], -1)
+            p_act = stride.act(c.stride, p_obs, k_act) if adapt else stride.act_deterministic(c.stride, p_obs)
+            k = stride_of(p_act, K)
+            need = (c.k_left == 0) & (c.hl < HL)
+            rec = {**c.records, "z": c.records["z"].at[jnp.arange(n), jnp.minimum(c.hl, HL - 1)].set(
+                jnp.where(need[:, None], z, c.records["z"][jnp.arange(n), jnp.minimum(c.hl, HL - 1)]))}  # fmt: skip
+
+            def pick(new, old):
+                return jnp.where(need.reshape(need.shape + (1,) * (new.ndim - 1)), new, old)
+
+            return c._replace(m=pick(m, c.m), u=pick(u, c.u), g=pick(g, c.g), k_left=pick(k, c.k_left), sbar0=pick(sbar, c.sbar0),
+                              p_obs=pick(p_obs, c.p_obs), p_act=pick(p_act, c.p_act), records=rec)  # fmt: skip
+
+        def body_fn(c: Carry) -> Carry:
+            key, k_act, k_upd = jax.random.split(c.key, 3)
+            c = decide(c._replace(key=key), k_act)
+            running = c.hl < HL
+            obs = jnp.concatenate([c.s.obs, c.g], -1)
+            ns = stack.step(c.s, controller.act_deterministic(mods.controller, obs))
+            move = running & (c.alive > 0)
+            s = jax.tree_util.tree_map(lambda a, b: jnp.where(move.reshape(move.shape + (1,) * (a.ndim - 1)), a, b), ns, c.s)
+            fell = move & (ns.done > 0) & (ns.info["truncation"] == 0)
+            alive = jnp.where(fell, 0.0, c.alive)
+            k_left = jnp.where(running, c.k_left - 1, c.k_left)
+            close = running & (k_left == 0)
+            # the end of a stride: context, records, the stride predictor's transition
+            sbar1 = abstract(s)
+            q_true = stack.task_quantity(s, true_id)
+            r = -jnp.abs(true_target - q_true)
+            ctx, mask = V.push(c.ctx, c.mask, V.context_row(c.sbar0, r, sbar1))
+            sel = close[:, None, None]
+            ctx, mask = jnp.where(sel, ctx, c.ctx), jnp.where(close[:, None], mask, c.mask)
+            i, row = jnp.minimum(c.hl, HL - 1), jnp.arange(n)
+
+            def put(name, v):
+                old = c.records[name]
+                return old.at[row, i].set(jnp.where(close, v, old[row, i]))
+
+            rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2), "correct": put("correct", (c.u == true_id) * 1.0),
+                   "stride": put("stride", stride_of(c.p_act, K)), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
+                   "command": put("command", c.m), "channel": put("channel", c.u), "fell": jnp.maximum(c.records["fell"], fell * 1.0)}  # fmt: skip
+            q_u = stack.task_quantity(s, c.u)
+            p_rew = -jnp.abs(c.m - q_u) - cfg.stride_cost * stride_of(c.p_act, K)
+            st, buf = c.stride, c.buffer
+            if adapt:
+                tr = L.Transition(c.p_obs, c.p_act, p_rew, c.p_obs, jnp.ones((n,)), jnp.zeros((n,)))
+                buf = replay.add_masked(buf, tr, close)
+
+                def upd(st):
+                    k_s, k_u = jax.random.split(k_upd)
+                    return stride.update(st, replay.sample(buf, k_s, cfg.stride_batch), s_hp, k_u)[0]
+
+                st = jax.lax.cond(jnp.any(close) & (buf.size >= cfg.stride_batch), upd, lambda st: st, st)
+            return c._replace(s=s, ctx=ctx, mask=mask, k_left=k_left, hl=c.hl + close, alive=alive, records=rec, stride=st,
+                              buffer=buf, t=c.t + 1, env_steps=c.env_steps + jnp.sum(move).astype(jnp.int32))  # fmt: skip
+
+        c = jax.lax.while_loop(lambda c: jnp.any(c.hl < HL) & (c.t < max_low), body_fn, c0)
+        return c.stride, c.buffer, {**c.records, "task_id": true_id, "target": true_target}, c.env_steps
+
+    return DeployProgram(init_stride, run, n_eval, n_adapt, body)
+
+
+def summarize(records: dict) -> dict:
+    """The ``eval.json`` numbers (SPEC section 3) from records with a leading seed axis:
+        ``sq_error (S, E, HL)``, ``correct (S, E, HL)``, ``fell (S, E)``, ``task_id (S, E)``,
+        ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
+    seeds; per-task curves: mean and std over all episodes of all seeds."""
+    sq, cor = np.asarray(records["sq_error"], np.float64), np.asarray(records["correct"], np.float64)
+    tid = np.asarray(records["task_id"])
+    out: dict = {}
+
+    def pooled(ids):
+        m = np.isin(tid[0], ids)
+        return sq[:, m, :].mean(axis=1)  # (S, HL)
+
+    goal, vel = pooled((0, 1)), pooled((2, 3))
+    per_seed = {
+        "goal_mse_mean": goal.mean(axis=1), "goal_mse_final": goal[:, -1],
+        "vel_mse_mean": vel.mean(axis=1), "vel_mse_first10": vel[:, :10].mean(axis=1), "vel_mse_final": vel[:, -1],
+        "task_accuracy": cor.mean(axis=(1, 2)), "fall_rate": np.asarray(records["fell"], np.float64).mean(axis=1),
+    }  # fmt: skip
+    for k, v in per_seed.items():
+        out[k], out[f"{k}_std"] = float(v.mean()), float(v.std())
+    out["per_task"] = {}
+    for i, name in enumerate(TASK_NAMES):
+        m = tid[0] == i
+        eps = sq[:, m, :].reshape(-1, sq.shape[-1])  # every episode of every seed
+        out["per_task"][name] = {"targets": np.asarray(records["target"])[0, m].tolist(), "mse_per_step": eps.mean(axis=0).tolist(),
+                                 "mse_std_per_step": eps.std(axis=0).tolist()}  # fmt: skip
+    return out
