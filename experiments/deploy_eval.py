@@ -124,7 +124,7 @@ def figures(rec: dict, out: Path, title: str) -> dict:
     for i, name in enumerate(TASK_NAMES):
         m = tid == i
         zi = rec["z"][:, m, warm:].mean(axis=2).reshape(-1, rec["z"].shape[-1])
-        ti = np.broadcast_to(rec["target"][:, m], rec["z"].shape[:1] + (int(m.sum()),)).reshape(-1)
+        ti = np.broadcast_to(rec["target"][:, m], (*rec["z"].shape[:1], int(m.sum()))).reshape(-1)
         if len(np.unique(ti)) < 2:
             r2[name] = None
             continue
@@ -149,23 +149,30 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--targets", nargs=4, type=float, default=None, help="one target per task (goal fwd, goal bwd, vel fwd, vel bwd)")
 
     run, dcfg, ns = parse(argv, "deploy_eval.py", lambda ns: deploy_preset(ns.preset), add)
-    meta_cfg, low_cfg, mods, steps = load_modules(ns.meta, ns.low, ns.agent)
+    return deploy(dcfg, ns.agent, ns.meta, ns.low, Path(run.out), tuple(ns.modes), ns.targets, run.seed)
+
+
+def deploy(
+    dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, modes=("task", "inferred"), targets=None, seed: int = 0
+) -> dict:
+    """Adapt and evaluate ``agent`` in each mode; ``OUT/<agent>/<mode>/eval.json`` and figures."""
+    meta_cfg, low_cfg, mods, steps = load_modules(meta_dir, low_dir, agent)
     results = {}
-    for mode in ns.modes:
+    for mode in modes:
         cfg = dataclasses.replace(dcfg, target_source=mode)
-        out = Path(run.out) / ns.agent / mode
+        out = Path(out_root) / agent / mode
         out.mkdir(parents=True, exist_ok=True)
-        rec, adapt_steps = evaluate_mode(meta_cfg, low_cfg, cfg, mods, jax.random.PRNGKey(run.seed), ns.targets)
+        rec, adapt_steps = evaluate_mode(meta_cfg, low_cfg, cfg, mods, jax.random.PRNGKey(seed), targets)
         summary = summarize(rec)
-        r2 = figures(rec, out, f"{ns.agent} ({mode})")
-        ev = {"agent": ns.agent, "target_source": mode, "seeds": cfg.seeds, "episodes_per_task": cfg.episodes_per_task,
+        r2 = figures(rec, out, f"{agent} ({mode})")
+        ev = {"agent": agent, "target_source": mode, "seeds": cfg.seeds, "episodes_per_task": cfg.episodes_per_task,
               "horizon": cfg.high_level_steps, **summary,
               "env_steps": {**steps, "deploy_adaptation": adapt_steps},
               "mean_stride": float(rec["stride"].mean()), "encoding_regression_r2": r2, "device": device_name(),
-              "targets_given": ns.targets is not None}  # fmt: skip
+              "targets_given": targets is not None}  # fmt: skip
         write_json(out / "eval.json", ev)
         results[mode] = ev
-        print(f"{ns.agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "
+        print(f"{agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "
               f"{ev['vel_mse_mean']:.3g} first10 {ev['vel_mse_first10']:.3g} final {ev['vel_mse_final']:.3g}; "
               f"task accuracy {ev['task_accuracy']:.3f}; fall rate {ev['fall_rate']:.3f}")  # fmt: skip
     return results

@@ -52,9 +52,10 @@ def switching_schedule(num_envs: int, steps: int) -> CommandSchedule:
 
 
 def max_chunks(cfg: LowLevelConfig) -> int:
-    """Chunks the curriculum needs at most (no episode ends early)."""
-    steps = cfg.epochs * cfg.rollouts_per_epoch * max(cfg.curriculum.horizons)
-    return max(1, math.ceil(steps / (cfg.sac.num_envs * cfg.chunk_steps)))
+    """Chunks the curriculum needs at most (no episode ends early; one episode per env in
+    flight when the last epoch completes)."""
+    steps = (cfg.epochs * cfg.rollouts_per_epoch + cfg.sac.num_envs) * max(cfg.curriculum.horizons)
+    return max(1, math.ceil(steps / (cfg.sac.num_envs * cfg.chunk_steps)) + 1)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -62,14 +63,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--agent", required=True, choices=BODIES)
 
     run, cfg, _ = parse(argv, "low_level_train.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
-    out = Path(run.out)
-    rd = RunDir(out, cfg, resume=run.resume)
+    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s)
+
+
+def train(cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None) -> dict:
+    """The whole program for a config (``main`` parses the command line into it)."""
+    rd = RunDir(out, cfg, resume=resume)
     hp = SACHParams.default()
     prog = make_low_level(cfg)
     init, chunk = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2)
-    state = init(jax.random.PRNGKey(run.seed), hp)
+    state = init(jax.random.PRNGKey(seed), hp)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+    state, start = resume_state(ck, state, to_dict(cfg), resume)
 
     def epoch_of(st) -> int:
         return int(st.env_state.info["epoch"][0])
@@ -83,7 +88,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     if epoch_of(state) < cfg.epochs:
         state, _ = run_chunks(
             state, chunk_fn, n_chunks=max_chunks(cfg), start=start // cfg.chunk_steps, steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
-            config=to_dict(cfg), max_wall_s=run.max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
+            config=to_dict(cfg), max_wall_s=max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
             finite_keys=("critic_loss",), extra=lambda st: {"env_steps": int(st.env_steps), "epoch": epoch_of(st)},
             stop=lambda st: epoch_of(st) >= cfg.epochs,
         )  # fmt: skip

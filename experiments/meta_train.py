@@ -100,14 +100,18 @@ def tracking_figure(ev: dict, out: Path, dt: float, per_task: int = 4) -> None:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     run, cfg, _ = parse(argv, "meta_train.py", lambda ns: meta_preset(ns.preset))
-    out = Path(run.out)
-    rd = RunDir(out, cfg, resume=run.resume)
+    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s)
+
+
+def train(cfg: MetaConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None) -> dict:
+    """The whole program for a config (``main`` parses the command line into it)."""
+    rd = RunDir(out, cfg, resume=resume)
     hp = MetaSweep.default()
     prog = make_meta(cfg)
-    state = jax.jit(prog.init)(jax.random.PRNGKey(run.seed), hp)
+    state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)
     chunk = jax.jit(prog.run_epochs, static_argnums=2)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+    state, start = resume_state(ck, state, to_dict(cfg), resume)
     n_chunks = -(-cfg.epochs // cfg.epochs_per_chunk)
 
     def chunk_fn(st, c):
@@ -116,14 +120,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     state, done = run_chunks(
         state, chunk_fn, n_chunks=n_chunks, start=start // cfg.epochs_per_chunk, steps_per_chunk=cfg.epochs_per_chunk, rd=rd, ck=ck,
-        config=to_dict(cfg), max_wall_s=run.max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
+        config=to_dict(cfg), max_wall_s=max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
         extra=lambda st: {"env_steps": int(st.env_steps)},
     )  # fmt: skip
     rd.close()
     # the module and its evaluation are written also when the run stopped early (--max-wall-s):
     # a partly trained module is inspectable and deployable; "finished" says which it is
     result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
-    ev = evaluate(prog, cfg, state, jax.random.PRNGKey(run.seed + 1_000))
+    ev = evaluate(prog, cfg, state, jax.random.PRNGKey(seed + 1_000))
     result.update(ev["summary"])
     write_json(out / "eval.json", result)
     save_module(out / "meta_module", cfg, state, env_steps=int(state.env_steps), epochs=int(state.epoch), eval=ev["summary"])

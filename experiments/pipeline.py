@@ -2,17 +2,21 @@
 
     python experiments/pipeline.py --preset cpu --out runs/pipeline [--agents halfcheetah ant]
 
-Stages, in order (each writes ``OUT/<stage>/<env>/`` and a ``DONE.json`` when finished; a
-second run skips what is done):
+Stages, in order (each writes ``OUT/<stage>/...`` and a ``DONE.json`` when finished; a
+second run skips what is done, so rerunning the command resumes):
 
 1. ``envs``: a batched random-action rollout of the simplified agent and of every agent's MJX
-   body with the preset's batch and horizon: checks that each env compiles and steps, and
-   records steps/s and the task reward of an untrained policy (a baseline for later stages).
-2. ``meta`` (meta-knowledge acquisition), ``low_level`` (SMAI controllers) and ``deploy``
-   (stride adaptation + evaluation) join as they are built; until then ``report.md`` lists them
-   as not yet available.
+   body with the preset's batch and horizon (compiles, steps/s, untrained task reward).
+2. ``meta``: meta-knowledge acquisition (``meta_train.py``) into ``OUT/meta``.
+3. ``low_level/<agent>``: each body's SMAI controller (``low_level_train.py``).
+4. ``deploy/<agent>``: stride adaptation + evaluation in both ``target_source`` modes
+   (``deploy_eval.py``): ``OUT/deploy/<agent>/<mode>/eval.json``.
 
-The run ends with ``OUT/report.md``.
+``--train auto`` (default) takes a trained module from ``checkpoints/`` (committed, see its
+README) for any of stages 2-3 that has one and trains the rest; ``--train all`` trains every
+stage on the preset; ``--meta DIR`` / ``--low AGENT=DIR`` name modules to use instead.  The
+run ends with ``OUT/report.md``: per body the ``eval.json`` numbers beside the paper's
+HalfCheetah numbers, env steps and wall time per stage, and the figures.
 """
 
 from __future__ import annotations
@@ -25,20 +29,19 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from rich.console import Console
 from rich.progress import Progress
 
 import envs
 from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, TASK_NAMES, PipelineConfig, get_preset
+from remap_jax.config import BODIES, TASK_NAMES, ConfigError, PipelineConfig, get_preset, low_level_preset
 from remap_jax.runlog import RunDir, device_name, markdown_table
 
-PENDING_STAGES = {
-    "meta": "meta-knowledge acquisition (GRU VAE + DPMM + high-level SAC)",
-    "low_level": "low-level SMAI controllers with the curriculum",
-    "deploy": "stride adaptation and deployment evaluation (eval.json)",
-}
+CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
+PAPER_HALFCHEETAH = {"goal_mse_mean": 2.16, "goal_mse_final": 0.005, "vel_mse_mean": 0.34, "vel_mse_first10": 1.58, "vel_mse_final": 0.157}
+PAPER_ENV_STEPS = {"meta": 16.0e6, "halfcheetah": 5.99e6, "ant": 3.30e6, "walker2d": 6.87e6, "hopper": 5.52e6, "deploy_adaptation": 0.40e6}
 
 
 def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:
@@ -95,20 +98,89 @@ def stage_envs(cfg: PipelineConfig, out: Path, seed: int) -> list[dict]:
     return rows
 
 
-def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict]) -> Path:
-    lines = [
-        f"# remap-jax pipeline report (preset `{cfg.preset}`)",
-        "",
-        f"Device: {device_name()}. Agents: {', '.join(cfg.agents)}.",
-        "",
-        "## Stage `envs`: random-action rollouts",
-        "",
-        markdown_table(env_rows, ["env", "num_envs", "steps", "env_steps", "steps_per_s", "compile_s", "episodes_ended", "mean_reward"]),
-        "",
-        "## Stages not yet available",
-        "",
-    ]
-    lines += [f"- `{k}`: {v}" for k, v in PENDING_STAGES.items()]
+def _stage(out: Path, name: str, fn, console) -> dict:
+    """Run ``fn() -> dict`` unless ``out/name/DONE.json`` exists; the record gets the wall time."""
+    done = out / name / "DONE.json"
+    if done.exists():
+        console.print(f"[dim]{name}: done already, skipped")
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    rec = {**fn(), "wall_s": time.perf_counter() - t0}
+    write_json(done, rec)
+    console.print(f"{name}: done in {rec['wall_s']:.0f} s")
+    return rec
+
+
+def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: str | None, low_dirs: dict[str, str], console) -> dict:
+    import deploy_eval
+    import low_level_train
+    import meta_train
+
+    stages: dict = {}
+    given = meta_dir or (str(CHECKPOINTS / "meta") if train == "auto" and (CHECKPOINTS / "meta" / "meta_module").exists() else None)
+
+    def meta():
+        if given:
+            info = json.loads((deploy_eval.find(given, "meta_module/meta_module.json", "meta module") / "meta_module.json").read_text())
+            return {"source": given, "trained": False, "env_steps": int(info.get("env_steps", 0))}
+        res = meta_train.train(cfg.meta, out / "meta" / "run", seed)
+        return {"source": str(out / "meta" / "run"), "trained": True, **res}
+
+    stages["meta"] = _stage(out, "meta", meta, console)
+    for agent in cfg.agents:
+        low_cfg = cfg.low_level if agent == cfg.agents[0] else low_level_preset(cfg.preset, agent)
+        src = low_dirs.get(agent) or (
+            str(CHECKPOINTS / agent) if train == "auto" and (CHECKPOINTS / agent / "controller").exists() else None
+        )
+
+        def low(agent=agent, low_cfg=low_cfg, src=src):
+            if src:
+                info = json.loads((deploy_eval.find(src, "controller/controller.json", "controller") / "controller.json").read_text())
+                return {"source": src, "trained": False, "env_steps": int(info.get("env_steps", 0))}
+            res = low_level_train.train(low_cfg, out / "low_level" / agent / "run", seed)
+            return {"source": str(out / "low_level" / agent / "run"), "trained": True, **res}
+
+        stages[f"low_level/{agent}"] = _stage(out, f"low_level/{agent}", low, console)
+
+        def dep(agent=agent):
+            res = deploy_eval.deploy(cfg.deploy, agent, stages["meta"]["source"], stages[f"low_level/{agent}"]["source"],
+                                     out / "deploy", seed=seed)  # fmt: skip
+            return {
+                "eval": {m: f"deploy/{agent}/{m}/eval.json" for m in res},
+                "env_steps": max(r["env_steps"]["deploy_adaptation"] for r in res.values()),
+            }
+
+        stages[f"deploy/{agent}"] = _stage(out, f"deploy/{agent}", dep, console)
+    return stages
+
+
+def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict], stages: dict) -> Path:
+    lines = [f"# remap-jax pipeline report (preset `{cfg.preset}`)", "", f"Device: {device_name()}. Agents: {', '.join(cfg.agents)}.", ""]
+    cols = ["goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final", "task_accuracy", "fall_rate"]
+    for agent in cfg.agents:
+        lines += [f"## {agent}", "", "Squared tracking error per high-level step (mean over seeds, std in brackets).", ""]
+        rows = [{"": "paper (HalfCheetah)", **PAPER_HALFCHEETAH}]
+        for mode in ("task", "inferred"):
+            p = out / "deploy" / agent / mode / "eval.json"
+            if p.exists():
+                ev = json.loads(p.read_text())
+                rows.append({"": f"ours, target_source={mode}", **{c: f"{ev[c]:.3g} ({ev[c + '_std']:.2g})" for c in cols}})
+        lines += [markdown_table(rows, ["", *cols]), ""]
+        for mode in ("task", "inferred"):
+            d = Path("deploy") / agent / mode
+            if (out / d / "mse_per_step.png").exists():
+                lines += [f"![{agent} {mode} MSE]({d / 'mse_per_step.png'}) ![{agent} {mode} tracking]({d / 'tracking.png'})", ""]
+    lines += ["## Env steps and wall time per stage", ""]
+    srows = []
+    for name, rec in stages.items():
+        key = "meta" if name == "meta" else name.split("/")[1] if name.startswith("low_level") else "deploy_adaptation"
+        srows.append({"stage": name, "env_steps": rec.get("env_steps"), "paper env steps": PAPER_ENV_STEPS.get(key),
+                      "wall_s": rec.get("wall_s"), "source": rec.get("source", "")})  # fmt: skip
+    total = sum(int(r["env_steps"] or 0) for r in srows)
+    srows.append({"stage": "total", "env_steps": total, "paper env steps": 38.1e6})
+    lines += [markdown_table(srows, ["stage", "env_steps", "paper env steps", "wall_s", "source"]), ""]
+    lines += ["## Stage `envs`: random-action rollouts", "",
+              markdown_table(env_rows, ["env", "num_envs", "steps", "env_steps", "steps_per_s", "compile_s", "episodes_ended", "mean_reward"]), ""]  # fmt: skip
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -117,16 +189,25 @@ def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict]) -> Path:
 def main(argv: Sequence[str] | None = None) -> Path:
     def add(p):
         p.add_argument("--agents", nargs="+", default=list(BODIES), choices=BODIES)
+        p.add_argument("--train", default="auto", choices=("auto", "all"), help="auto: use committed checkpoints/ where present")
+        p.add_argument("--meta", default=None, help="a trained meta module (meta_train run dir) to use")
+        p.add_argument("--low", nargs="*", default=[], metavar="AGENT=DIR", help="trained controllers to use")
 
-    run, cfg, _ = parse(argv, "pipeline.py", lambda ns: get_preset(ns.preset, tuple(ns.agents)), add)
+    run, cfg, ns = parse(argv, "pipeline.py", lambda ns: get_preset(ns.preset, tuple(ns.agents)), add)
+    low_dirs = dict(item.split("=", 1) for item in ns.low if "=" in item)
+    if len(low_dirs) != len(ns.low) or set(low_dirs) - set(BODIES):
+        raise ConfigError("low", ns.low, f"AGENT=DIR items with AGENT one of {BODIES}")
     out = Path(run.out)
     # a finished stage is skipped, so rerunning the same command into the same folder is a resume
     rd = RunDir(out, cfg, resume=run.resume or (out / "config.json").exists(), tensorboard=False)
     t0 = time.perf_counter()
     rows = stage_envs(cfg, out, run.seed)
     rd.log(0, stage="envs", env_steps=sum(r["env_steps"] for r in rows), wall_s=time.perf_counter() - t0)
+    stages = run_stages(cfg, out, run.seed, ns.train, ns.meta, low_dirs, Console())
+    for i, (name, rec) in enumerate(stages.items()):
+        rd.log(i + 1, stage=name, env_steps=rec.get("env_steps"), wall_s=rec.get("wall_s"))
     rd.close()
-    report = write_report(out, cfg, rows)
+    report = write_report(out, cfg, rows, stages)
     print(f"report: {report}")
     return report
 

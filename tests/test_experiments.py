@@ -29,21 +29,46 @@ def test_bench_envs_rejects_unknown_env(tmp_path):
 @pytest.mark.mjx
 @pytest.mark.xdist_group("halfcheetah")
 def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
+    """Every stage on the smoke preset (meta, low-level, deploy in both target modes, report);
+    a second run skips them all and changes nothing."""
     out = tmp_path / "pipe"
-    argv = ["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah"]
+    argv = ["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah", "--train", "all"]
     report = pipeline.main(argv)
     text = report.read_text()
-    assert "halfcheetah" in text and "simplified" in text
+    assert "halfcheetah" in text and "paper (HalfCheetah)" in text and "target_source=inferred" in text
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["config"]["preset"] == "smoke" and cfg["packages"]["mujoco-mjx"] == "3.17.0"
     done = json.loads((out / "envs" / "halfcheetah" / "DONE.json").read_text())
-    assert done["finite"] and done["env_steps"] == done["num_envs"] * done["steps"]
-    assert done["mean_reward"] < 0  # -|target - quantity| is never positive
-    before = (out / "envs" / "halfcheetah" / "DONE.json").stat().st_mtime_ns
+    assert done["finite"] and done["env_steps"] == done["num_envs"] * done["steps"] and done["mean_reward"] < 0
+    keys = {
+        "agent",
+        "target_source",
+        "seeds",
+        "episodes_per_task",
+        "horizon",
+        "goal_mse_mean",
+        "goal_mse_final",
+        "vel_mse_mean",
+        "vel_mse_first10",
+        "vel_mse_final",
+        "task_accuracy",
+        "fall_rate",
+        "per_task",
+        "env_steps",
+    }
+    for mode in ("task", "inferred"):
+        ev = json.loads((out / "deploy" / "halfcheetah" / mode / "eval.json").read_text())
+        assert keys <= set(ev) and ev["target_source"] == mode and ev["horizon"] == 8 and ev["seeds"] == 2
+        assert set(ev["env_steps"]) == {"meta", "low_level", "deploy_adaptation"} and ev["env_steps"]["deploy_adaptation"] > 0
+        assert len(ev["per_task"]["goal_forward"]["mse_per_step"]) == 8 and len(ev["per_task"]["velocity_backward"]["targets"]) == 2
+        for f in ("mse_per_step.png", "tracking.png", "latent_tsne.png", "confusion.png", "encoding_regression.png"):
+            assert (out / "deploy" / "halfcheetah" / mode / f).exists(), f
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("DONE.json")}
+    assert len(stamps) == 5  # envs (simplified, halfcheetah), meta, low_level, deploy
     capsys.readouterr()
     pipeline.main(argv)
-    assert "done already, skipped" in capsys.readouterr().out
-    assert (out / "envs" / "halfcheetah" / "DONE.json").stat().st_mtime_ns == before
+    assert capsys.readouterr().out.count("done already, skipped") >= 4
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("DONE.json")} == stamps
 
 
 def test_pipeline_refuses_other_config_in_same_dir(tmp_path):
