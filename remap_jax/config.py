@@ -612,7 +612,7 @@ def meta_preset(preset: str) -> MetaConfig:
             dpmm=DPMMConfig(k_max=8, num_batches=2, passes=1, birth_components=2),
         )
     return MetaConfig(
-        epochs=60,
+        epochs=300,  # about 16 minutes on 2 CPU cores
         trajectories_per_epoch=32,
         rec_steps_per_epoch=32,
         rec_batch_size=512,
