@@ -9,7 +9,8 @@ run ``epochs`` epochs.  Writes ``config.json``, ``metrics.jsonl`` (reward, track
 epoch, horizon, losses, env steps, wall time), TensorBoard events, orbax checkpoints
 (``--resume`` continues from the newest), and at the end: ``controller/`` (what deployment
 loads), ``eval_commands.json`` (per-channel tracking error on fixed commands and on a schedule
-with switches), ``reward_curve.png`` and ``command_tracking.png``.
+with switches), ``reward_curve.png`` and ``command_tracking.png`` (also after a stop by
+``--max-wall-s``, with ``finished: false``).
 """
 
 from __future__ import annotations
@@ -94,9 +95,9 @@ def train(cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, m
         )  # fmt: skip
     rd.close()
     finished = epoch_of(state) >= cfg.epochs
+    # the controller, its evaluation and the plots are written also after a stop by
+    # --max-wall-s ("finished": false): a partly trained controller is inspectable and deployable
     result = {"agent": cfg.env.name, "epochs_done": epoch_of(state), "finished": finished, "env_steps": int(state.env_steps)}
-    if not finished:
-        return result
     steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
     fixed = ev(state.agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))

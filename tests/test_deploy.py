@@ -101,3 +101,17 @@ def test_only_the_stride_predictor_changes_during_adaptation():
     st_eval, _, _, _ = jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(5), task, False))(mods, st, buf)
     for a, b in zip(jax.tree_util.tree_leaves(st), jax.tree_util.tree_leaves(st_eval), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_missing_modules_give_clear_errors(tmp_path):
+    import deploy_eval
+    import pytest
+
+    from remap_jax.checkpoint import CheckpointNotFoundError
+
+    with pytest.raises(CheckpointNotFoundError, match="meta-knowledge module"):
+        deploy_eval.load_modules(tmp_path, tmp_path, "halfcheetah")
+    (tmp_path / "meta_module").mkdir()
+    (tmp_path / "meta_module" / "meta_module.json").write_text("{}")
+    with pytest.raises(CheckpointNotFoundError, match="controller"):
+        deploy_eval.load_modules(tmp_path, tmp_path / "nothing", "halfcheetah")

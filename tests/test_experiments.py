@@ -151,7 +151,8 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     out = tmp_path / "low"
     argv = ["--agent", "halfcheetah", "--preset", "smoke", "--out", str(out)]
     first = low_level_train.main([*argv, "--max-wall-s", "1e-6"])  # stopped after one chunk
-    assert not first["finished"] and (out / "checkpoints").exists() and not (out / "controller").exists()
+    assert not first["finished"] and (out / "checkpoints").exists()
+    assert json.loads((out / "eval_commands.json").read_text())["finished"] is False
     res = low_level_train.main([*argv, "--resume"])
     assert res["finished"] and res["epochs_done"] >= 2
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
