@@ -18,7 +18,7 @@ replay's next observation carries the command that was in force during the step;
 observation carries the command of the next step.
 
 :func:`evaluate_commands` runs a trained controller on explicit commands with switches and
-reports per-channel tracking errors (used by ``low_level_train.py`` and deployment);
+reports per-channel tracking errors (used by ``low_level_train.py``);
 :func:`save_controller` / :func:`load_controller` store what deployment needs.
 """
 
