@@ -107,7 +107,9 @@ class VmapWrapper(Wrapper):
         return jax.vmap(self.env.task_quantity)(state, channel)
 
 
-def _select(mask: jax.Array, new, old):
+def select(mask: jax.Array, new, old):
+    """Per env (leading axes of ``mask``), ``new`` where ``mask`` else ``old``, leaf by leaf."""
+
     def sel(n, o):
         return jnp.where(mask.reshape(mask.shape + (1,) * (o.ndim - mask.ndim)), n, o)
 
@@ -153,11 +155,11 @@ class AutoResetWrapper(Wrapper):
     def _restart_fresh(self, s: State, done: jax.Array) -> State:
         carry_key, reset_key = self._split_keys(s, done)
         fresh = self.env.reset_batch(reset_key)
-        info = {k: (v if k in _CARRY_OVER else _select(done, fresh.info[k], v)) for k, v in s.info.items()}
+        info = {k: (v if k in _CARRY_OVER else select(done, fresh.info[k], v)) for k, v in s.info.items()}
         info["autoreset_key"] = carry_key
         return s.replace(
-            pipeline_state=_select(done, fresh.pipeline_state, s.pipeline_state),
-            obs=_select(done, fresh.obs, s.obs),
+            pipeline_state=select(done, fresh.pipeline_state, s.pipeline_state),
+            obs=select(done, fresh.obs, s.obs),
             info=info,
         )
 
@@ -167,12 +169,12 @@ class AutoResetWrapper(Wrapper):
         task = jax.vmap(lambda k: sample_task(k, base.cfg.tasks))(task_key)
         old = Task(s.info["task_id"], s.info["target"])
         restarted = s.replace(
-            pipeline_state=_select(done, s.info["first_pipeline_state"], s.pipeline_state),
-            obs=_select(done, s.info["first_obs"], s.obs),
+            pipeline_state=select(done, s.info["first_pipeline_state"], s.pipeline_state),
+            obs=select(done, s.info["first_obs"], s.obs),
             info={**s.info, "steps": jnp.where(done, 0, s.info["steps"]), "autoreset_key": carry_key},
         )
         # metrics keep the finished step's values; only the task and the physics restart
-        switched = self.env.set_task(restarted, _select(done, task, old))
+        switched = self.env.set_task(restarted, select(done, task, old))
         return switched.replace(metrics=s.metrics)
 
 

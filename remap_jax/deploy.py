@@ -31,6 +31,7 @@ import numpy as np
 
 import envs
 from envs import tasks as T
+from envs.wrappers import select
 from remap_jax import replay
 from remap_jax import vae as V
 from remap_jax.config import TASK_NAMES, DeployConfig, LowLevelConfig, MetaConfig, SACConfig, SACHParams, TaskConfig, validate
@@ -150,6 +151,11 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                    jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key, jnp.int32(0), jnp.int32(0))  # fmt: skip
         true_id, true_target = task.task_id, task.target
 
+        def write(table, hl, mask, v):
+            """``table[e, hl[e]] = v[e]`` for the envs in ``mask`` (records per high-level step)."""
+            rows, i = jnp.arange(n), jnp.minimum(hl, HL - 1)
+            return table.at[rows, i].set(select(mask, v, table[rows, i]))
+
         def abstract(s):
             x, vx = stack.abstract_state(s)
             return jnp.stack([x, vx], -1)
@@ -169,14 +175,11 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             p_act = stride.act(c.stride, p_obs, k_act) if adapt else stride.act_deterministic(c.stride, p_obs)
             k = stride_of(p_act, K)
             need = (c.k_left == 0) & (c.hl < HL)
-            rec = {**c.records, "z": c.records["z"].at[jnp.arange(n), jnp.minimum(c.hl, HL - 1)].set(
-                jnp.where(need[:, None], z, c.records["z"][jnp.arange(n), jnp.minimum(c.hl, HL - 1)]))}  # fmt: skip
-
-            def pick(new, old):
-                return jnp.where(need.reshape(need.shape + (1,) * (new.ndim - 1)), new, old)
-
-            return c._replace(m=pick(m, c.m), u=pick(u, c.u), g=pick(g, c.g), k_left=pick(k, c.k_left), sbar0=pick(sbar, c.sbar0),
-                              p_obs=pick(p_obs, c.p_obs), p_act=pick(p_act, c.p_act), records=rec)  # fmt: skip
+            new = (m, u, g, k, sbar, p_obs, p_act)
+            old = (c.m, c.u, c.g, c.k_left, c.sbar0, c.p_obs, c.p_act)
+            m, u, g, k, sbar, p_obs, p_act = select(need, new, old)
+            rec = {**c.records, "z": write(c.records["z"], c.hl, need, z)}
+            return c._replace(m=m, u=u, g=g, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec)
 
         def body_fn(c: Carry) -> Carry:
             key, k_act, k_upd = jax.random.split(c.key, 3)
@@ -185,7 +188,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             obs = jnp.concatenate([c.s.obs, c.g], -1)
             ns = stack.step(c.s, controller.act_deterministic(mods.controller, obs))
             move = running & (c.alive > 0)
-            s = jax.tree_util.tree_map(lambda a, b: jnp.where(move.reshape(move.shape + (1,) * (a.ndim - 1)), a, b), ns, c.s)
+            s = select(move, ns, c.s)
             fell = move & (ns.done > 0) & (ns.info["truncation"] == 0)
             alive = jnp.where(fell, 0.0, c.alive)
             k_left = jnp.where(running, c.k_left - 1, c.k_left)
@@ -194,14 +197,10 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             sbar1 = abstract(s)
             q_true = stack.task_quantity(s, true_id)
             r = -jnp.abs(true_target - q_true)
-            ctx, mask = V.push(c.ctx, c.mask, V.context_row(c.sbar0, r, sbar1))
-            sel = close[:, None, None]
-            ctx, mask = jnp.where(sel, ctx, c.ctx), jnp.where(close[:, None], mask, c.mask)
-            i, row = jnp.minimum(c.hl, HL - 1), jnp.arange(n)
+            ctx, mask = select(close, V.push(c.ctx, c.mask, V.context_row(c.sbar0, r, sbar1)), (c.ctx, c.mask))
 
             def put(name, v):
-                old = c.records[name]
-                return old.at[row, i].set(jnp.where(close, v, old[row, i]))
+                return write(c.records[name], c.hl, close, v)
 
             rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2), "correct": put("correct", (c.u == true_id) * 1.0),
                    "stride": put("stride", stride_of(c.p_act, K)), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),

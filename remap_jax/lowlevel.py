@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from brax.envs.base import State, Wrapper
 
 from envs import tasks as T
+from envs.wrappers import select
 from remap_jax import curriculum as C
 from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
 from remap_jax.config import LowLevelConfig, SACHParams, to_dict, validate
@@ -132,7 +133,7 @@ class SMAIWrapper(Wrapper):
             redraw = done
         new = self._draw(keys[:, 2], epoch)
         old = T.Task(ns.info["task_id"], ns.info["target"])
-        task = jax.tree_util.tree_map(lambda n, o: jnp.where(redraw, n, o), new, old)
+        task = select(redraw, new, old)
         ns = self.env.set_task(ns.replace(info=info), task).replace(metrics=ns.metrics)
         if self.training and self.auto_reset and self.cur.wide_reset_from >= 0:
             widen = done & C.wide_reset(self.cur, epoch)
@@ -145,11 +146,7 @@ class SMAIWrapper(Wrapper):
 
     def _widen(self, s: State, mask: jax.Array, keys: jax.Array) -> State:
         moved = jax.vmap(lambda st, k: self.base.perturb_start(st, k, self.cur.wide_reset_x, self.cur.wide_reset_v))(s, keys)
-
-        def sel(n, o):
-            return jnp.where(mask.reshape(mask.shape + (1,) * (o.ndim - 1)), n, o)
-
-        return s.replace(pipeline_state=jax.tree_util.tree_map(sel, moved.pipeline_state, s.pipeline_state), obs=sel(moved.obs, s.obs))
+        return s.replace(pipeline_state=select(mask, moved.pipeline_state, s.pipeline_state), obs=select(mask, moved.obs, s.obs))
 
 
 def make_low_level(cfg: LowLevelConfig) -> SACProgram:
