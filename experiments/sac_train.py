@@ -69,16 +69,15 @@ def main(argv: Sequence[str] | None = None) -> dict:
     rd = RunDir(out, cfg, resume=run.resume)
     hp = SACHParams.default()
     prog = make_train(cfg.env, cfg.sac)
-    init, chunk, evaluate = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2), jax.jit(prog.evaluate)
+    init, round_, evaluate = jax.jit(prog.init), jax.jit(prog.run_round, static_argnums=3), jax.jit(prog.evaluate)
     state = init(jax.random.PRNGKey(run.seed), hp)
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, to_dict(cfg), run.resume)
 
     def chunk_fn(state, c):
-        state, m = chunk(state, hp, cfg.chunk_steps)
-        ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
-        return state, {"env_steps": int(state.env_steps), "grad_steps": int(state.agent.grad_steps), "eval_return": float(ev["return"]),
-                       "eval_tracking_error_final": float(ev["tracking_error_per_step"][-1]), **{k: float(v) for k, v in m.items()}}  # fmt: skip
+        state, m = round_(state, hp, jax.random.PRNGKey(10_000 + c), cfg.chunk_steps)
+        m = {("eval_tracking_error_final" if k == "eval_tracking_error" else k): float(v) for k, v in m.items()}
+        return state, {**m, "env_steps": int(state.env_steps), "grad_steps": int(state.agent.grad_steps)}
 
     state, chunks = run_chunks(
         state, chunk_fn, n_chunks=cfg.total_steps // cfg.chunk_steps, start=start // cfg.chunk_steps,

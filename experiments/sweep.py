@@ -91,12 +91,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     rd = RunDir(out, cfg, resume=run.resume)
     prog = make_train(cfg.env, cfg.sac)
 
-    def round_(state, hp, key):
-        state, m = prog.run_chunk(state, hp, cfg.steps_per_round)
-        ev = prog.evaluate(state, key)
-        return state, {**m, "eval_return": ev["return"], "eval_tracking_error": ev["tracking_error_per_step"][-1]}
-
-    init_v, round_v = jax.jit(jax.vmap(prog.init)), jax.jit(jax.vmap(round_))
+    init_v = jax.jit(jax.vmap(prog.init))
+    round_v = jax.jit(jax.vmap(lambda st, hp, k: prog.run_round(st, hp, k, cfg.steps_per_round)))
     state = init_v(keys, hps)
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, to_dict(cfg), run.resume)

@@ -4,7 +4,8 @@
 vmapped envs and the replay buffer, and fills the buffer with ``prefill_steps`` random-action
 steps per env.  ``run_chunk(state, hp, n) -> (state, metrics)`` runs ``n`` vectorized env steps,
 each followed by ``grad_updates_per_step`` gradient updates, as one ``lax.scan``; the Python
-driver calls it chunk by chunk to checkpoint and log.  ``train(key, hp, n_evals, eval_every)``
+driver calls it chunk by chunk to checkpoint and log; ``run_round`` is a chunk followed by an
+evaluation.  ``train(key, hp, n_evals, eval_every)``
 is the whole run in one pure function: ``n_evals`` rounds of ``eval_every`` steps, each ended
 by a deterministic evaluation, so seeds and hyperparameter sweeps are ``jax.vmap(train)``.
 ``evaluate(state, key)`` rolls the deterministic policy for one episode per env.
@@ -42,6 +43,7 @@ class SACState(NamedTuple):
 class SACProgram(NamedTuple):
     init: Callable[[jax.Array, SACHParams], SACState]
     run_chunk: Callable[[SACState, SACHParams, int], tuple[SACState, dict]]
+    run_round: Callable[[SACState, SACHParams, jax.Array, int], tuple[SACState, dict]]
     train: Callable[[jax.Array, SACHParams, int, int], tuple[SACState, dict]]
     evaluate: Callable[[SACState, jax.Array], dict]
     agent: Agent
@@ -119,13 +121,14 @@ def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None =
         metrics are stacked per round (``eval_return``, ``eval_tracking_error`` and the means
         of the training metrics)."""
         k_init, k_eval = jax.random.split(key)
+        return jax.lax.scan(lambda st, k: run_round(st, hp, k, eval_every), init(k_init, hp), jax.random.split(k_eval, n_evals))
 
-        def round_(state, k):
-            state, m = run_chunk(state, hp, eval_every)
-            ev = evaluate(state, k)
-            return state, {**m, "eval_return": ev["return"], "eval_tracking_error": ev["tracking_error_per_step"][-1],
-                           "env_steps": state.env_steps}  # fmt: skip
+    def run_round(state: SACState, hp: SACHParams, key: jax.Array, n_steps: int) -> tuple[SACState, dict]:
+        """``run_chunk`` then ``evaluate``: the training metrics' means plus ``eval_return``,
+        ``eval_tracking_error`` (last step of the episode) and ``env_steps``."""
+        state, m = run_chunk(state, hp, n_steps)
+        ev = evaluate(state, key)
+        return state, {**m, "eval_return": ev["return"], "eval_tracking_error": ev["tracking_error_per_step"][-1],
+                       "env_steps": state.env_steps}  # fmt: skip
 
-        return jax.lax.scan(round_, init(k_init, hp), jax.random.split(k_eval, n_evals))
-
-    return SACProgram(init, run_chunk, train, evaluate, agent, stack, eval_stack)
+    return SACProgram(init, run_chunk, run_round, train, evaluate, agent, stack, eval_stack)
