@@ -40,12 +40,13 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Arra
     """Deterministic episodes on fresh task instances: per step the true task, the decoder's
     prediction, the latent, and the tracked quantity; summary numbers."""
 
+    @jax.jit
     def one(k):
         _, (row, z, info, _) = prog.rollout(state.vae_params, state.agent, k, True)
         logits = prog.vae.apply(state.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)[2]
         return row, z, info, jnp.argmax(logits, -1)
 
-    outs = [jax.jit(one)(k) for k in jax.random.split(key, cfg.eval_rounds)]
+    outs = [one(k) for k in jax.random.split(key, cfg.eval_rounds)]
     row = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *[o[0] for o in outs])
     z = np.concatenate([np.asarray(o[1]) for o in outs], axis=1)  # (T, E, D)
     info = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *[o[2] for o in outs])

@@ -102,10 +102,11 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         nobs = jnp.concatenate([rows["next_obs"], latent(params, nctx, nmask)], -1)
         return L.Transition(obs, rows["action"], rows["reward"], nobs, rows["done"], rows["truncation"])
 
-    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, carry_extra=None):
-        """One episode of ``n_env`` envs; ``on_step(extra, row, key) -> (extra, metrics)`` runs
-        after every env step (SAC updates during collection).  Returns the final extra and per
-        step ``(row, z, metrics)``."""
+    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None):
+        """One episode of ``n_env`` envs.  ``on_step(agent_state, extra, row, key) ->
+        (agent_state, extra, metrics)`` runs after every env step (the replay write and the SAC
+        updates of collection); the next step acts with the agent it returns.  Returns
+        ``((agent_state, extra), (row, z, info, metrics))`` with per-step leaves."""
         k_reset, k_scan = jax.random.split(key)
         s0 = stack.reset(k_reset) if task is None else stack.reset_with_task(k_reset, task)
         ctx0, mask0 = jnp.zeros((n_env, H, 5)), jnp.zeros((n_env, H))
@@ -122,13 +123,12 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             ctx2, mask2 = V.push(ctx, mask, V.context_row(s.obs, ns.reward, ns.obs))
             metrics = {}
             if on_step is not None:
-                extra, metrics = on_step(extra, row, k_upd)
+                ag, extra, metrics = on_step(ag, extra, row, k_upd)
             out = (row, z, {"target": s.info["target"], "x": ns.obs[:, 0], "v": ns.obs[:, 1]}, metrics)
-            return (ns, ctx2, mask2, ag if on_step is None else extra[0], extra), out
+            return (ns, ctx2, mask2, ag, extra), out
 
-        init_carry = (s0, ctx0, mask0, agent_state, carry_extra)
-        carry, out = jax.lax.scan(body, init_carry, jax.random.split(k_scan, horizon))
-        return carry[4], out
+        (_, _, _, ag, extra), out = jax.lax.scan(body, (s0, ctx0, mask0, agent_state, extra), jax.random.split(k_scan, horizon))
+        return (ag, extra), out
 
     def init(key: jax.Array, hp: MetaSweep) -> MetaState:
         k_vae, k_agent, k_prior, k_pre, key = jax.random.split(key, 5)
@@ -146,9 +146,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
 
     def _prefill(params, ag, buf, key, n_rounds):
         def one(buf, k):
-            (_, buf), _ = rollout(
-                params, ag, k, False, on_step=lambda e, row, _k: ((e[0], replay.add(e[1], row)), {}), carry_extra=(ag, buf)
-            )
+            (_, buf), _ = rollout(params, ag, k, False, on_step=lambda ag, buf, row, _k: (ag, replay.add(buf, row), {}), extra=buf)
             return buf, None
 
         return jax.lax.scan(one, buf, jax.random.split(key, n_rounds))[0]
@@ -157,8 +155,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         key, k_col, k_rec, k_lat, k_prior = jax.random.split(state.key, 5)
 
         # 1. collect with SAC updates after every env step
-        def on_step(extra, row, k):
-            ag, buf = extra
+        def on_step(ag, buf, row, k):
             buf = replay.add(buf, row)
 
             def upd(ag, kk):
@@ -167,11 +164,11 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
                 return agent.update(ag, sac_batch(state.vae_params, rows), hp.sac, k_u)
 
             ag, info = jax.lax.scan(upd, ag, jax.random.split(k, cfg.sac.grad_updates_per_step))
-            return (ag, buf), jax.tree_util.tree_map(jnp.mean, info)
+            return ag, buf, jax.tree_util.tree_map(jnp.mean, info)
 
         def collect(carry, k):
             ag, buf = carry
-            (ag, buf), (row, _, _, m) = rollout(state.vae_params, ag, k, False, on_step=on_step, carry_extra=(ag, buf))
+            (ag, buf), (row, _, _, m) = rollout(state.vae_params, ag, k, False, on_step=on_step, extra=buf)
             ret = jnp.mean(jnp.sum(row["reward"], axis=0))
             return (ag, buf), {**jax.tree_util.tree_map(jnp.mean, m), "episode_return": ret, "reward": jnp.mean(row["reward"])}
 
@@ -197,8 +194,9 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         # 3. the DPMM on fresh latents with the encoder frozen
         rows = replay.sample(buf, k_lat, cfg.latent_buffer_size)
         z = latent(params, rows["ctx"], rows["mask"])
-        fresh = dpmm.init(k_prior, cfg.dpmm, z, hp.dpmm)
-        prior, p_info = dpmm.update(jax.tree_util.tree_map(lambda a, b: jnp.where(state.fitted, a, b), state.prior, fresh), z)
+        # the first epoch initialises the mixture from these latents; later ones warm-start it
+        start = jax.lax.cond(state.fitted, lambda: state.prior, lambda: dpmm.init(k_prior, cfg.dpmm, z, hp.dpmm))
+        prior, p_info = dpmm.update(start, z)
         labels = dpmm.predict(prior, z)
         acc_prior = _label_agreement(labels, rows["task_id"], cfg.dpmm.k_max)
         steps = rounds * horizon * n_env
