@@ -98,9 +98,6 @@ class Carry(NamedTuple):
 class DeployProgram(NamedTuple):
     init_stride: object
     run: object  # run(modules, stride_state, buffer, key, tasks, adapt) -> (stride_state, buffer, records, env_steps)
-    num_envs_eval: int
-    num_envs_adapt: int
-    body: object
 
 
 class Modules(NamedTuple):
@@ -131,7 +128,6 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
     stride = make_agent(STRIDE_OBS, 1, s_cfg)
     s_hp = SACHParams.default(gamma=0.0, lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3, target_entropy_scale=1.0)
     H = meta_cfg.context_len
-    n_eval, n_adapt = 4 * cfg.episodes_per_task, 4 * cfg.adaptation_episodes
     v_lim = cfg.velocity_limit
     example = L.Transition(jnp.zeros(STRIDE_OBS), jnp.zeros(1), jnp.zeros(()), jnp.zeros(STRIDE_OBS), jnp.zeros(()), jnp.zeros(()))
 
@@ -223,7 +219,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         c = jax.lax.while_loop(lambda c: jnp.any(c.hl < HL) & (c.t < max_low), body_fn, c0)
         return c.stride, c.buffer, {**c.records, "task_id": true_id, "target": true_target}, c.env_steps
 
-    return DeployProgram(init_stride, run, n_eval, n_adapt, body)
+    return DeployProgram(init_stride, run)
 
 
 def summarize(records: dict) -> dict:

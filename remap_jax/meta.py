@@ -68,7 +68,6 @@ class MetaProgram(NamedTuple):
     rollout: object
     vae: V.VAE
     agent: object
-    env: object
 
 
 def make_meta(cfg: MetaConfig) -> MetaProgram:
@@ -209,7 +208,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         state, m = jax.lax.scan(lambda s, _: epoch(s, hp), state, None, length=n)
         return state, jax.tree_util.tree_map(lambda v: v[-1], m)
 
-    return MetaProgram(init, run_epochs, rollout, vae, agent, env)
+    return MetaProgram(init, run_epochs, rollout, vae, agent)
 
 
 def _label_agreement(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:
