@@ -45,11 +45,19 @@ def find(directory: str | Path, marker: str, what: str) -> Path:
     raise CheckpointNotFoundError(f"no {what} in {d} (looked for {marker})")
 
 
+META, CONTROLLER = ("meta_module/meta_module.json", "meta-knowledge module"), ("controller/controller.json", "low-level controller")
+
+
+def module_record(directory: str | Path, kind: tuple[str, str]) -> tuple[Path, dict]:
+    """The module folder in ``directory`` (a run dir or the folder itself) and its JSON record
+    (config, env steps, ...); ``kind`` is :data:`META` or :data:`CONTROLLER`."""
+    d = find(directory, *kind)
+    return d, json.loads((d / kind[0].split("/")[-1]).read_text())
+
+
 def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple[MetaConfig, LowLevelConfig, Modules, dict]:
-    m_dir = find(meta_dir, "meta_module/meta_module.json", "meta-knowledge module")
-    c_dir = find(low_dir, "controller/controller.json", "low-level controller")
-    m_json = json.loads((m_dir / "meta_module.json").read_text())
-    c_json = json.loads((c_dir / "controller.json").read_text())
+    m_dir, m_json = module_record(meta_dir, META)
+    c_dir, c_json = module_record(low_dir, CONTROLLER)
     meta_cfg = from_dict(MetaConfig, m_json["config"])
     low_cfg = from_dict(LowLevelConfig, c_json["config"])
     if low_cfg.env.name != agent:

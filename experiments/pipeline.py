@@ -121,7 +121,7 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
 
     def meta():
         if given:
-            info = json.loads((deploy_eval.find(given, "meta_module/meta_module.json", "meta module") / "meta_module.json").read_text())
+            info = deploy_eval.module_record(given, deploy_eval.META)[1]
             return {"source": given, "trained": False, "env_steps": int(info.get("env_steps", 0))}
         res = meta_train.train(cfg.meta, out / "meta" / "run", seed)
         return {"source": str(out / "meta" / "run"), "trained": True, **res}
@@ -135,7 +135,7 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
 
         def low(agent=agent, low_cfg=low_cfg, src=src):
             if src:
-                info = json.loads((deploy_eval.find(src, "controller/controller.json", "controller") / "controller.json").read_text())
+                info = deploy_eval.module_record(src, deploy_eval.CONTROLLER)[1]
                 return {"source": src, "trained": False, "env_steps": int(info.get("env_steps", 0))}
             res = low_level_train.train(low_cfg, out / "low_level" / agent / "run", seed)
             return {"source": str(out / "low_level" / agent / "run"), "trained": True, **res}
