@@ -88,13 +88,16 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
             "first_epoch_s": stamps[0] if stamps else None, "total_s": time.perf_counter() - t0}  # fmt: skip
 
 
-def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dict:
+def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1) -> dict:
+    """Our trainer; ``shards > 1`` runs it data-parallel over that many devices with ``shards``
+    times the envs and the batch (weak scaling: each device keeps the preset's share)."""
+    s = {**s, "num_envs": s["num_envs"] * shards, "batch": s["batch"] * shards}
     prefill_steps = s["prefill"]
     n_rounds = s["evals"] - 1
     per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
     cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
                     replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
-                    normalize_observations=True)  # fmt: skip
+                    normalize_observations=True, data_shards=shards, update_unroll=unroll)  # fmt: skip
     prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
@@ -134,6 +137,35 @@ def write_docs(rows: list[dict], preset: str) -> str:
     return body
 
 
+def scaling(ns, s: dict, run, out: Path) -> list[dict]:
+    """Ours on 1, 2, 4, ... devices (``--scaling``); counts above the visible devices are
+    recorded as not run."""
+    rows = []
+    for name in ns.envs:
+        for u in ns.updates or s["updates"][:1]:
+            for n in ns.scaling:
+                row = {"env": name, "updates": u, "devices": n, "device": device_name(), "preset": run.preset, "unroll": ns.unroll}
+                if n > jax.device_count():
+                    row["ours"] = None
+                    row["note"] = f"not run: {jax.device_count()} device(s) visible"
+                else:
+                    row["ours"] = run_ours(name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll)
+                print(json.dumps(row), flush=True)
+                rows.append(row)
+                write_json(out / "bench_sac_scaling.json", rows)
+    if not ns.no_docs:
+        table = [{"env": r["env"], "updates/step": r["updates"], "devices": r["devices"], "device": r["device"],
+                  "envs": s["num_envs"] * r["devices"], "batch": s["batch"] * r["devices"],
+                  "env steps/s": r["ours"]["env_steps_per_s"] if r["ours"] else r["note"],
+                  "grad updates/s": r["ours"]["grad_updates_per_s"] if r["ours"] else "-"} for r in rows]  # fmt: skip
+        body = ("`experiments/bench_sac.py --scaling ...`: our trainer data-parallel over N devices (`SACConfig.data_shards`, "
+                "mesh axis `data`), weak scaling: 128 envs and batch 512 per device, gradients averaged across devices.\n\n"
+                + markdown_table(table, list(table[0])))  # fmt: skip
+        update_markdown_section(DOCS, f"bench_sac_scaling_{run.preset}", body, title="Benchmarks")
+        print(body)
+    return rows
+
+
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     def add(p):
         p.add_argument("--envs", nargs="+", default=["halfcheetah"], choices=BODIES)
@@ -143,6 +175,15 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--no-brax", action="store_true", help="our trainer only")
         p.add_argument("--no-docs", action="store_true")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
+        p.add_argument("--unroll", type=int, default=1, help="SACConfig.update_unroll for our trainer")
+        p.add_argument(
+            "--scaling",
+            nargs="+",
+            type=int,
+            default=None,
+            metavar="N",
+            help="ours only, data-parallel over N devices each (weak scaling); rows to bench_sac_scaling.json",
+        )
 
     run, _, ns = parse(argv, "bench_sac.py", None, add)
     out = Path(run.out)
@@ -154,12 +195,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     patched = install_device_put_replicated()
     print(f"device: {device_name()}; jax {jax.__version__}; jax.device_put_replicated drop-in installed for brax: {patched}")
     s = {**SIZES[run.preset], **({"evals": ns.evals} if ns.evals else {})}
+    if ns.scaling:
+        return scaling(ns, s, run, out)
     rows = []
     for name in ns.envs:
         for u in ns.updates or s["updates"]:
             steps = ns.env_steps or (s["env_steps"] if u <= 8 else s["env_steps"] // 10)
             row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "drop_in_device_put_replicated": patched,
-                   "ours": run_ours(name, s, u, steps, run.seed)}  # fmt: skip
+                   "unroll": ns.unroll, "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll)}  # fmt: skip
             print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
             if not ns.no_brax:
                 row["brax"] = run_brax(name, s, u, steps, run.seed)

@@ -11,10 +11,17 @@ epoch, horizon, losses, env steps, wall time), TensorBoard events, orbax checkpo
 loads), ``eval_commands.json`` (per-channel tracking error on fixed commands and on a schedule
 with switches), ``reward_curve.png`` and ``command_tracking.png`` (also after a stop by
 ``--max-wall-s``, with ``finished: false``).
+
+``--continue-from DIR/controller`` goes on from a saved controller when the run's checkpoints
+(which hold the replay buffer, too large to carry between machines) are gone: the agent
+(parameters, optimiser and observation statistics) is loaded, the curriculum starts at the
+controller's epoch and the counters at its env steps; the replay buffer starts afresh with the
+usual random-action prefill.  The new run directory records where it came from.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from collections.abc import Sequence
@@ -29,8 +36,9 @@ from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
 from remap_jax.driver import resume_state, run_chunks
-from remap_jax.lowlevel import CommandSchedule, evaluate_commands, make_low_level, save_controller
+from remap_jax.lowlevel import CommandSchedule, evaluate_commands, load_controller, make_low_level, save_controller
 from remap_jax.runlog import RunDir
+from remap_jax.sac.train import SACProgram, SACState
 
 # fixed evaluation commands per channel (goal fwd, goal bwd, vel fwd, vel bwd)
 FIXED_TARGETS = (3.0, -3.0, 2.0, -2.0)
@@ -63,11 +71,32 @@ def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--agent", required=True, choices=BODIES)
 
-    run, cfg, _ = parse(argv, "low_level_train.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
-    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s)
+        p.add_argument("--continue-from", default=None, help="a saved controller/ to go on from (see the module docstring)")
+
+    run, cfg, ns = parse(argv, "low_level_train.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
+    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, ns.continue_from)
 
 
-def train(cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None) -> dict:
+def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, directory: str | Path) -> tuple[SACState, dict]:
+    """``state`` with the agent of the controller in ``directory``, the curriculum at its epoch
+    and the env-step count at its own plus this prefill; returns the controller's record too."""
+    agent = load_controller(directory, cfg, int(prog.stack.observation_size), int(prog.stack.unwrapped.action_size))
+    record = json.loads((Path(directory) / "controller.json").read_text())
+    episodes = int(record["epochs"]) * cfg.rollouts_per_epoch
+    info = state.env_state.info
+    info = {
+        **info,
+        "episodes_total": jnp.full_like(info["episodes_total"], episodes),
+        "epoch": jnp.full_like(info["epoch"], record["epochs"]),
+    }
+    state = state._replace(agent=agent, env_state=state.env_state.replace(info=info), env_steps=state.env_steps + int(record["env_steps"]),
+                           episodes=state.episodes + episodes)  # fmt: skip
+    return state, record
+
+
+def train(
+    cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None, continue_dir: str | None = None
+) -> dict:
     """The whole program for a config (``main`` parses the command line into it)."""
     rd = RunDir(out, cfg, resume=resume)
     hp = SACHParams.default()
@@ -76,6 +105,9 @@ def train(cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, m
     state = init(jax.random.PRNGKey(seed), hp)
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, to_dict(cfg), resume)
+    if continue_dir is not None and start == 0:
+        state, rec = continue_from(prog, cfg, state, continue_dir)
+        write_json(out / "continued_from.json", {"controller": str(continue_dir), "epochs": rec["epochs"], "env_steps": rec["env_steps"]})
 
     def epoch_of(st) -> int:
         return int(st.env_state.info["epoch"][0])
@@ -98,6 +130,8 @@ def train(cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, m
     # the controller, its evaluation and the plots are written also after a stop by
     # --max-wall-s ("finished": false): a partly trained controller is inspectable and deployable
     result = {"agent": cfg.env.name, "epochs_done": epoch_of(state), "finished": finished, "env_steps": int(state.env_steps)}
+    if (out / "continued_from.json").exists():
+        result["continued_from"] = json.loads((out / "continued_from.json").read_text())
     steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
     fixed = ev(state.agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))

@@ -5,7 +5,9 @@
 
 Every member (grid point x seed) is one lane of ``jax.vmap`` over
 :func:`remap_jax.sac.train.make_train`'s ``run_chunk`` + ``evaluate``: one compile, one program
-per round, all members on the GPU together.  Grid names are fields of
+per round, all members on the GPU together.  With ``--devices N`` the members are spread over
+N devices (``jax.shard_map`` over a mesh axis ``sweep``, each device vmapping its members; the
+grid is padded with copies of its last member to a multiple of N, and the copies dropped).  Grid names are fields of
 :class:`remap_jax.config.SACHParams`.  Members do not interact, so a member that diverges to
 NaN only marks its own row ``diverged``; the others go on and are reported as usual.
 
@@ -28,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from sac_train import preset as sac_preset
 
+from remap_jax import parallel
 from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import ALL_ENVS, ConfigError, EnvConfig, SACConfig, SACHParams, to_dict
@@ -46,6 +49,7 @@ class SweepConfig:
     seeds: int = 2
     rounds: int = 4  # evaluations; the state is checkpointed after each
     steps_per_round: int = 500  # vectorized env steps between evaluations
+    devices: int = 1  # members spread over this many devices (remap_jax.parallel.map_members)
 
 
 def parse_grid(grid: Sequence[str]) -> dict[str, list[float]]:
@@ -85,23 +89,26 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     run, cfg, _ = parse(argv, "sweep.py", lambda ns: preset(ns.preset, ns.env), add)
     points, seeds = members(cfg)
     rows = [(p, s) for p in points for s in seeds]
-    hps = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[SACHParams.default(**p) for p, _ in rows])
-    keys = jnp.stack([jax.random.PRNGKey(run.seed + s) for _, s in rows])
+    if cfg.sac.data_shards > 1:
+        raise ConfigError("sac.data_shards", cfg.sac.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
+    n = -(-len(rows) // cfg.devices) * cfg.devices  # padded to a multiple of the devices
+    hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[SACHParams.default(**p) for p, _ in rows]), n)
+    keys = parallel.pad_members(jnp.stack([jax.random.PRNGKey(run.seed + s) for _, s in rows]), n)
     out = Path(run.out)
     rd = RunDir(out, cfg, resume=run.resume)
     prog = make_train(cfg.env, cfg.sac)
 
-    init_v = jax.jit(jax.vmap(prog.init))
-    round_v = jax.jit(jax.vmap(lambda st, hp, k: prog.run_round(st, hp, k, cfg.steps_per_round)))
+    init_v = jax.jit(parallel.map_members(prog.init, n, cfg.devices))
+    round_v = jax.jit(parallel.map_members(lambda st, hp, k: prog.run_round(st, hp, k, cfg.steps_per_round), n, cfg.devices))
+    fold_v = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
     state = init_v(keys, hps)
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, to_dict(cfg), run.resume)
     last: dict[str, np.ndarray] = {}
 
     def chunk_fn(state, r):
-        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1_000 + r))(keys)
-        state, m = round_v(state, hps, eval_keys)
-        last.update({k: np.asarray(v) for k, v in m.items()})
+        state, m = round_v(state, hps, fold_v(keys, 1_000 + r))
+        last.update({k: np.asarray(v)[: len(rows)] for k, v in m.items()})
         ok = np.isfinite(last["eval_return"]) & np.isfinite(last["critic_loss"])
         return state, {"env_steps": int(state.env_steps[0]), "members_diverged": int((~ok).sum()),
                        "eval_return_mean": float(last["eval_return"][ok].mean()) if ok.any() else float("nan"),
@@ -113,8 +120,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     )  # fmt: skip
     rd.close()
     if not last:  # resumed a finished sweep: evaluate once more for the table
-        _, m = round_v(state, hps, jax.vmap(lambda k: jax.random.fold_in(k, 99))(keys))
-        last = {k: np.asarray(v) for k, v in m.items()}
+        _, m = round_v(state, hps, fold_v(keys, 99))
+        last = {k: np.asarray(v)[: len(rows)] for k, v in m.items()}
     table = []
     for i, (p, s) in enumerate(rows):
         finite = bool(np.isfinite(last["eval_return"][i]) and np.isfinite(last["critic_loss"][i]))

@@ -133,7 +133,13 @@ class SACConfig:
     prefill_steps: int = 1_000  # env steps per env before learning starts (random actions)
     grad_updates_per_step: int = 1
     normalize_observations: bool = False
-    num_devices: int = 1
+    # data parallelism (remap_jax.parallel): envs, replay and each batch split `data_shards`
+    # ways along the mesh axis "data", parameters replicated, gradients averaged across shards;
+    # "devices" puts one shard per device, "vmap" runs the shards vmapped on one device (the
+    # same numbers, for tests and for checking a multi-device config on one device)
+    data_shards: int = 1
+    shard_placement: Literal["devices", "vmap"] = "devices"
+    update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
 
 
 @struct.dataclass
@@ -355,16 +361,17 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
 
 
 def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
-    for n in ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "num_devices"):
+    for n in ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "data_shards", "update_unroll"):
         v = getattr(cfg, n)
         if not isinstance(v, int) or v <= 0:
             raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
     _nonneg(f"{prefix}.prefill_steps", cfg.prefill_steps)
     if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
         raise ConfigError(f"{prefix}.hidden", cfg.hidden, "a non-empty tuple of positive widths")
+    _one_of(f"{prefix}.shard_placement", cfg.shard_placement, ("devices", "vmap"))
     for n in ("num_envs", "batch_size"):
-        if getattr(cfg, n) % cfg.num_devices:
-            raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), f"a multiple of {prefix}.num_devices={cfg.num_devices}")
+        if getattr(cfg, n) % cfg.data_shards:
+            raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), f"a multiple of {prefix}.data_shards={cfg.data_shards}")
     if cfg.replay_size < cfg.batch_size:
         raise ConfigError(f"{prefix}.replay_size", cfg.replay_size, f">= {prefix}.batch_size={cfg.batch_size}")
     if cfg.replay_size % cfg.num_envs:

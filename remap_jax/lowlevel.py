@@ -34,6 +34,7 @@ from brax.envs.base import State, Wrapper
 from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import curriculum as C
+from remap_jax import parallel
 from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
 from remap_jax.config import LowLevelConfig, SACHParams, to_dict, validate
 from remap_jax.sac.agent import AgentState, make_agent
@@ -118,7 +119,10 @@ class SMAIWrapper(Wrapper):
         terminated = ns.done * (1.0 - ns.info["truncation"])
         reward = tracking_reward(self.cfg, q, m_old, action, terminated, self.can_fall)
         done = ns.done > 0
-        episodes = state.info["episodes_total"] + jnp.sum(ns.done).astype(jnp.int32)
+        finished = jnp.sum(ns.done).astype(jnp.int32)
+        if self.training:  # the curriculum's epoch counts the episodes of every data shard
+            finished = parallel.total(finished, self.cfg.sac)
+        episodes = state.info["episodes_total"] + finished
         epoch = self._epoch(episodes)
         keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.info["smai_key"])
         info = {**ns.info, "episodes_total": episodes, "epoch": epoch, "smai_key": keys[:, 0]}

@@ -162,7 +162,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
                 rows = replay.sample(buf, k_s, cfg.sac.batch_size)
                 return agent.update(ag, sac_batch(state.vae_params, rows), hp.sac, k_u)
 
-            ag, info = jax.lax.scan(upd, ag, jax.random.split(k, cfg.sac.grad_updates_per_step))
+            n_up = cfg.sac.grad_updates_per_step
+            ag, info = jax.lax.scan(upd, ag, jax.random.split(k, n_up), unroll=min(cfg.sac.update_unroll, n_up))
             return ag, buf, jax.tree_util.tree_map(jnp.mean, info)
 
         def collect(carry, k):

@@ -70,9 +70,9 @@ def test_abstract_state_choice():
     _raises("env.abstract_state", lambda: envs.make("ant", abstract_state="head"))
 
 
-def test_batch_not_divisible_by_devices():
-    _raises("sac.num_envs", lambda: validate(SACConfig(num_envs=6, batch_size=8, num_devices=4, replay_size=1024)))
-    _raises("sac.batch_size", lambda: validate(SACConfig(num_envs=8, batch_size=6, num_devices=4, replay_size=1024)))
+def test_batch_not_divisible_by_shards():
+    _raises("sac.num_envs", lambda: validate(SACConfig(num_envs=6, batch_size=8, data_shards=4, replay_size=1024)))
+    _raises("sac.batch_size", lambda: validate(SACConfig(num_envs=8, batch_size=6, data_shards=4, replay_size=1024)))
 
 
 def test_buffer_not_divisible_by_memovb_batches():

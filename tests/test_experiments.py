@@ -1,12 +1,14 @@
 """Smoke runs of the experiment entry points, in-process (SPEC section 8)."""
 
 import json
+import shutil
 
 import bench_envs  # experiments/ is put on sys.path by conftest.py
 import numpy as np
 import pipeline
 import pytest
 
+from remap_jax.checkpoint import CheckpointNotFoundError
 from remap_jax.config import ConfigError
 from remap_jax.runlog import RunDirError, update_markdown_section
 
@@ -166,6 +168,20 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     meta = json.loads((out / "controller" / "controller.json").read_text())
     ctl = load_controller(out / "controller", low_level_preset("smoke", "halfcheetah"), meta["obs_size"], meta["act_size"])
     assert ctl.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"].shape[0] == meta["obs_size"] == 18 + 4
+    # going on from the stopped run's controller in a fresh directory (no checkpoints, no replay)
+    first_ctl = tmp_path / "first_controller"
+    shutil.copytree(out / "controller", first_ctl)  # the finished run's; first's was overwritten
+    nxt = low_level_train.main([*argv[:-1], str(tmp_path / "next"), "--continue-from", str(first_ctl)])
+    origin = json.loads((tmp_path / "next" / "continued_from.json").read_text())
+    assert origin["epochs"] == meta["epochs"] and nxt["continued_from"] == origin
+    assert nxt["env_steps"] == meta["env_steps"] + 4 * 8  # its own prefill (4 envs x 8) and no chunk: the curriculum was done
+    assert nxt["epochs_done"] == meta["epochs"] and nxt["finished"]
+    again = load_controller(tmp_path / "next" / "controller", low_level_preset("smoke", "halfcheetah"), meta["obs_size"], meta["act_size"])
+    np.testing.assert_array_equal(
+        again.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"], ctl.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    )
+    with pytest.raises(CheckpointNotFoundError, match=r"controller\.json"):
+        low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 
 
 def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):

@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import optax
 from brax.training.acme import running_statistics, specs
 
+from remap_jax import parallel
 from remap_jax.config import SACConfig, SACHParams
 from remap_jax.sac import losses as L
 from remap_jax.sac.networks import Actor, TwinCritic, mean_action, sample_action
@@ -66,7 +67,8 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
     def observe(state: AgentState, obs: jax.Array) -> AgentState:
         if not cfg.normalize_observations:
             return state
-        return state._replace(obs_stats=running_statistics.update(state.obs_stats, obs))
+        axis = parallel.AXIS if parallel.sharded(cfg) else None
+        return state._replace(obs_stats=running_statistics.update(state.obs_stats, obs, pmap_axis_name=axis))
 
     def init(key: jax.Array, hp: SACHParams) -> AgentState:
         k_a, k_c = jax.random.split(key)
@@ -81,22 +83,24 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
         )  # fmt: skip
 
     def update(state: AgentState, batch: L.Transition, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
+        # data-parallel shards (cfg.data_shards > 1) average each gradient across shards, so
+        # every shard applies the same update to its copy of the parameters
         k_c, k_a, k_al = jax.random.split(key, 3)
         o_a, o_c, o_al = optimizers(hp)
         batch = batch._replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
         (_, c_info), g = jax.value_and_grad(L.critic_loss, has_aux=True)(
             state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic
         )
-        upd, critic_opt = o_c.update(g, state.critic_opt)
+        upd, critic_opt = o_c.update(parallel.mean(g, cfg), state.critic_opt)
         critic_params = optax.apply_updates(state.critic_params, upd)
         (_, a_info), g = jax.value_and_grad(L.actor_loss, has_aux=True)(
             state.actor_params, critic_params, state.log_alpha, batch, k_a, actor, critic
         )
-        upd, actor_opt = o_a.update(g, state.actor_opt)
+        upd, actor_opt = o_a.update(parallel.mean(g, cfg), state.actor_opt)
         actor_params = optax.apply_updates(state.actor_params, upd)
         target_entropy = -hp.target_entropy_scale * act_size
         (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(state.log_alpha, actor_params, batch, k_al, target_entropy, actor)
-        upd, alpha_opt = o_al.update(g, state.alpha_opt)
+        upd, alpha_opt = o_al.update(parallel.mean(g, cfg), state.alpha_opt)
         log_alpha = optax.apply_updates(state.log_alpha, upd)
         state = state._replace(
             actor_params=actor_params, critic_params=critic_params, target_params=L.polyak(state.target_params, critic_params, hp.tau),

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 import envs
-from remap_jax import replay
+from remap_jax import parallel, replay
 from remap_jax.config import EnvConfig, SACConfig, SACHParams, validate
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import Agent, AgentState, make_agent
@@ -56,22 +56,43 @@ def transition(s, a, ns) -> L.Transition:
     return L.Transition(s.obs, a, ns.reward, ns.info["last_obs"], ns.done, ns.info["truncation"])
 
 
+def update_scan(
+    agent: Agent, cfg: SACConfig, agent_state: AgentState, buffer: replay.ReplayState, hp: SACHParams, key: jax.Array
+) -> tuple[AgentState, dict]:
+    """``cfg.grad_updates_per_step`` updates on fresh uniform batches of ``buffer`` (one scan,
+    unrolled ``cfg.update_unroll`` times); the metrics are their means."""
+
+    def one(a: AgentState, k: jax.Array) -> tuple[AgentState, dict]:
+        k_s, k_up = jax.random.split(k)
+        return agent.update(a, replay.sample(buffer, k_s, cfg.batch_size), hp, k_up)
+
+    keys = jax.random.split(key, cfg.grad_updates_per_step)
+    agent_state, m = jax.lax.scan(one, agent_state, keys, unroll=min(cfg.update_unroll, cfg.grad_updates_per_step))
+    return agent_state, jax.tree_util.tree_map(jnp.mean, m)
+
+
 def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None = None) -> SACProgram:
     validate(env_cfg)
     validate(cfg)
     env = envs.make_from_config(env_cfg)
     wrap_stack = wrap_stack or (lambda s, training: s)
-    stack = wrap_stack(envs.wrap(env, cfg.num_envs), True)
-    eval_stack = wrap_stack(envs.wrap(env, cfg.num_envs, auto_reset=False), False)
+    # with data shards (remap_jax.parallel) the stacks below hold one shard's envs; the state
+    # keeps the global layout and `parallel.map_shards` splits it
+    local = parallel.per_shard(cfg) if parallel.sharded(cfg) else cfg
+    stack = wrap_stack(envs.wrap(env, local.num_envs), True)
+    shard_eval_stack = wrap_stack(envs.wrap(env, local.num_envs, auto_reset=False), False)
+    eval_stack = wrap_stack(envs.wrap(env, cfg.num_envs, auto_reset=False), False) if local is not cfg else shard_eval_stack
     obs_size, act_size = stack.observation_size, env.action_size
     agent = make_agent(obs_size, act_size, cfg)
+    layout = SACState(agent=False, env_state=True, buffer=replay.ReplayState(True, False, False), key=False, env_steps=False,
+                      episodes=False)  # fmt: skip
 
     def env_step(state: SACState, key: jax.Array, random: bool) -> tuple[SACState, dict]:
         s = state.env_state
-        a = jax.random.uniform(key, (cfg.num_envs, act_size), minval=-1.0, maxval=1.0) if random else agent.act(state.agent, s.obs, key)
+        a = jax.random.uniform(key, (local.num_envs, act_size), minval=-1.0, maxval=1.0) if random else agent.act(state.agent, s.obs, key)
         ns = stack.step(s, a)
         buf = replay.add(state.buffer, transition(s, a, ns))
-        n_done = jnp.sum(ns.done).astype(jnp.int32)
+        n_done = parallel.total(jnp.sum(ns.done).astype(jnp.int32), cfg)
         metrics = {"reward": jnp.mean(ns.reward), "episodes_done": n_done, "tracking_error": jnp.mean(ns.metrics["tracking_error"])}
         state = state._replace(
             agent=agent.observe(state.agent, s.obs), env_state=ns, buffer=buf,
@@ -79,42 +100,45 @@ def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None =
         )  # fmt: skip
         return state, metrics
 
-    def init(key: jax.Array, hp: SACHParams) -> SACState:
+    def init_shard(key: jax.Array, hp: SACHParams) -> SACState:
         k_agent, k_env, k_pre, key = jax.random.split(key, 4)
+        k_env, k_pre = parallel.shard_key(k_env, cfg), parallel.shard_key(k_pre, cfg)
         env_state = stack.reset(k_env)
-        example = jax.tree_util.tree_map(lambda x: x[0], transition(env_state, jnp.zeros((cfg.num_envs, act_size)), env_state))
-        state = SACState(agent.init(k_agent, hp), env_state, replay.init(example, cfg.replay_size), key, jnp.int32(0), jnp.int32(0))
+        example = jax.tree_util.tree_map(lambda x: x[0], transition(env_state, jnp.zeros((local.num_envs, act_size)), env_state))
+        state = SACState(agent.init(k_agent, hp), env_state, replay.init(example, local.replay_size), key, jnp.int32(0), jnp.int32(0))
         state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(cfg.prefill_steps, 1)))
         return state
 
-    def update(agent_state: AgentState, buffer: replay.ReplayState, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
-        k_s, k_up = jax.random.split(key)
-        return agent.update(agent_state, replay.sample(buffer, k_s, cfg.batch_size), hp, k_up)
-
-    def run_chunk(state: SACState, hp: SACHParams, n_steps: int) -> tuple[SACState, dict]:
+    def run_chunk_shard(state: SACState, hp: SACHParams, n_steps: int) -> tuple[SACState, dict]:
         def one(state, _):
             key, k_env, k_up = jax.random.split(state.key, 3)
-            state, m_env = env_step(state._replace(key=key), k_env, False)
-            ag, m_up = jax.lax.scan(
-                lambda a, k: update(a, state.buffer, hp, k), state.agent, jax.random.split(k_up, cfg.grad_updates_per_step)
-            )
-            return state._replace(agent=ag), {**m_env, **jax.tree_util.tree_map(jnp.mean, m_up)}
+            state, m_env = env_step(state._replace(key=key), parallel.shard_key(k_env, cfg), False)
+            ag, m_up = update_scan(agent, local, state.agent, state.buffer, hp, parallel.shard_key(k_up, cfg))
+            return state._replace(agent=ag), {**m_env, **m_up}
 
         state, metrics = jax.lax.scan(one, state, None, length=n_steps)
-        return state, jax.tree_util.tree_map(jnp.mean, metrics)
+        return state, parallel.mean(jax.tree_util.tree_map(jnp.mean, metrics), cfg)
+
+    init = parallel.map_shards(init_shard, cfg, (False, False), layout)
+
+    def run_chunk(state: SACState, hp: SACHParams, n_steps: int) -> tuple[SACState, dict]:
+        fn = parallel.map_shards(lambda st, h: run_chunk_shard(st, h, n_steps), cfg, (layout, False), (layout, False))
+        return fn(state, hp)
+
+    def evaluate_shard(state: SACState, key: jax.Array) -> dict:
+        def one(s, _):
+            ns = shard_eval_stack.step(s, agent.act_deterministic(state.agent, s.obs))
+            alive = 1.0 - s.done
+            return ns, (ns.reward * alive, jnp.where(alive > 0, ns.metrics["tracking_error"], s.metrics["tracking_error"]))
+
+        _, (rew, err) = jax.lax.scan(one, shard_eval_stack.reset(parallel.shard_key(key, cfg)), None, length=env_cfg.horizon)
+        return parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), "tracking_error_per_step": jnp.mean(err, axis=1)}, cfg)
 
     def evaluate(state: SACState, key: jax.Array) -> dict:
         """One deterministic episode per env (mean action) on fresh tasks: the return and the
         per-step tracking error ``|target - Phi_u(s)|``, averaged over envs (shape (horizon,)).
         A body that falls keeps its last error and collects no more reward."""
-
-        def one(s, _):
-            ns = eval_stack.step(s, agent.act_deterministic(state.agent, s.obs))
-            alive = 1.0 - s.done
-            return ns, (ns.reward * alive, jnp.where(alive > 0, ns.metrics["tracking_error"], s.metrics["tracking_error"]))
-
-        _, (rew, err) = jax.lax.scan(one, eval_stack.reset(key), None, length=env_cfg.horizon)
-        return {"return": jnp.mean(jnp.sum(rew, axis=0)), "tracking_error_per_step": jnp.mean(err, axis=1)}
+        return parallel.map_shards(evaluate_shard, cfg, (layout, False), False)(state, key)
 
     def train(key: jax.Array, hp: SACHParams, n_evals: int, eval_every: int) -> tuple[SACState, dict]:
         """``n_evals`` rounds of ``eval_every`` env steps, each followed by an evaluation; the

@@ -1,0 +1,159 @@
+"""Gradient updates/s of the SAC learner alone (no env): where the time of an update goes.
+
+    python experiments/bench_sac_update.py --preset paper --out runs/bench_sac_update
+
+The update loop of :mod:`remap_jax.sac.train` is a scan of ``steps`` env steps, each followed by
+a scan of ``updates`` gradient updates on batches sampled from the replay buffer.  This script
+runs exactly that nest on a buffer of random transitions (the env step left out) for two network
+sizes (the benchmark's (256, 256) with batch 512 and the low-level controllers' 4x300 with batch
+256) and times each variant:
+
+* ``unroll``: ``lax.scan(..., unroll=n)`` of the inner update scan (``SACConfig.update_unroll``);
+* XLA flag sets, each in a fresh interpreter (``--child``) since flags are read once at start:
+  ``default`` and ``graphs`` (loops and conditionals captured as CUDA graphs through
+  ``--xla_gpu_enable_command_buffer``, so one launch replays a whole loop body).
+
+Numbers are the median of ``repeats`` timed calls after a compiling warm-up, with the device
+synchronised around each.  Rows go to ``OUT/bench_sac_update.json`` and the table to
+``docs/benchmarks.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+FLAG_SETS = {
+    "default": "",
+    "graphs": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1",
+}
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
+SIZES = {
+    "smoke": [dict(name="tiny", hidden=(16, 16), batch=32, obs=8, act=2, steps=4, updates=2)],
+    "cpu": [dict(name="small", hidden=(64, 64), batch=128, obs=18, act=6, steps=16, updates=8)],
+    "paper": [dict(name="bench (256,256) b512", hidden=(256, 256), batch=512, obs=18, act=6, steps=64, updates=8),
+              dict(name="low-level 4x300 b256", hidden=(300,) * 4, batch=256, obs=22, act=6, steps=64, updates=8)],
+}  # fmt: skip
+
+
+def time_variant(size: dict, unroll: int, repeats: int, seed: int) -> dict:
+    """Updates/s of ``size['steps']`` x ``size['updates']`` updates with the inner scan unrolled."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from remap_jax import replay
+    from remap_jax.config import SACConfig, SACHParams
+    from remap_jax.sac import losses as L
+    from remap_jax.sac.agent import make_agent
+    from remap_jax.sac.train import update_scan
+
+    cfg = dataclasses.replace(SACConfig(), hidden=size["hidden"], batch_size=size["batch"], grad_updates_per_step=size["updates"],
+                              update_unroll=unroll, replay_size=100_000)  # fmt: skip
+    agent, hp = make_agent(size["obs"], size["act"], cfg), SACHParams.default()
+    k = jax.random.split(jax.random.PRNGKey(seed), 6)
+    n = cfg.replay_size
+    data = L.Transition(jax.random.normal(k[0], (n, size["obs"])), jax.random.uniform(k[1], (n, size["act"]), minval=-1, maxval=1),
+                        jax.random.normal(k[2], (n,)), jax.random.normal(k[3], (n, size["obs"])), jnp.zeros(n), jnp.zeros(n))  # fmt: skip
+    buffer = replay.add(replay.init(jax.tree_util.tree_map(lambda x: x[0], data), n), data)
+
+    @jax.jit
+    def chunk(state, key):
+        def one(st, k):
+            return update_scan(agent, cfg, st, buffer, hp, k)[0], None
+
+        return jax.lax.scan(one, state, jax.random.split(key, size["steps"]))[0]
+
+    state = agent.init(k[4], hp)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(chunk(state, k[5]))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(chunk(state, jax.random.fold_in(k[5], r)))
+        times.append(time.perf_counter() - t0)
+    per_call = sorted(times)[len(times) // 2]
+    n_up = size["steps"] * size["updates"]
+    finite = bool(jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(state.critic_params)[0])))
+    return {"size": size["name"], "unroll": unroll, "updates_per_s": n_up / per_call, "ms_per_update": 1e3 * per_call / n_up,
+            "compile_s": compile_s, "finite": finite}  # fmt: skip
+
+
+def child(preset: str, flags: str, unrolls: Sequence[int], repeats: int, seed: int) -> list[dict]:
+    import jax
+    import jax.flatten_util
+
+    from remap_jax.runlog import device_name
+
+    rows = []
+    for size in SIZES[preset]:
+        for u in unrolls:
+            row = {"flags": flags, "device": device_name(), "jax": jax.__version__, **time_variant(size, u, repeats, seed)}
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    return rows
+
+
+def write_docs(rows: list[dict], preset: str) -> str:
+    from remap_jax.runlog import markdown_table, update_markdown_section
+
+    base = {r["size"]: r["ms_per_update"] for r in rows if r["flags"] == "default" and r["unroll"] == 1}
+    table = [{"device": r["device"], "networks, batch": r["size"], "XLA flags": r["flags"], "unroll": r["unroll"],
+              "updates/s": f"{r['updates_per_s']:,.0f}", "ms/update": f"{r['ms_per_update']:.3f}",
+              "vs default": f"{base[r['size']] / r['ms_per_update']:.2f}x" if r["size"] in base else "-",
+              "compile s": f"{r['compile_s']:.1f}"} for r in rows]  # fmt: skip
+    flag_text = ", ".join(f"`{k}` = `{v or '(none)'}`" for k, v in FLAG_SETS.items())
+    body = ("SAC gradient updates alone (`experiments/bench_sac_update.py`, random replay, no env): the nest "
+            "of the trainer (env-step scan over an update scan of 8), median of timed calls after a compiling "
+            f"warm-up. Flag sets: {flag_text}.\n\n"
+            + markdown_table(table, list(table[0])))  # fmt: skip
+    update_markdown_section(DOCS, f"bench_sac_update_{preset}", body, title="Benchmarks")
+    return body
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    import argparse
+
+    p = argparse.ArgumentParser("bench_sac_update.py")
+    p.add_argument("--preset", default="cpu", choices=list(SIZES))
+    p.add_argument("--out", required=True)
+    p.add_argument("--flag-sets", nargs="+", default=list(FLAG_SETS), choices=list(FLAG_SETS))
+    p.add_argument("--unrolls", nargs="+", type=int, default=[1, 8])
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-docs", action="store_true")
+    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ns = p.parse_args(argv)
+    if ns.child is not None:
+        rows = child(ns.preset, ns.child, ns.unrolls, ns.repeats, ns.seed)
+        Path(ns.out).write_text(json.dumps(rows))
+        return rows
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    for name in ns.flag_sets:
+        part = out / f"rows_{name}.json"
+        env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + FLAG_SETS[name]).strip()}
+        cmd = [sys.executable, __file__, "--preset", ns.preset, "--out", str(part), "--child", name, "--repeats", str(ns.repeats),
+               "--seed", str(ns.seed), "--unrolls", *map(str, ns.unrolls)]  # fmt: skip
+        proc = subprocess.run(cmd, env=env)
+        if proc.returncode != 0:
+            print(f"flag set {name!r} failed (exit {proc.returncode}); its rows are missing", flush=True)
+            continue
+        rows += json.loads(part.read_text())
+        part.unlink()
+        (out / "bench_sac_update.json").write_text(json.dumps(rows, indent=1))
+    if rows and not ns.no_docs:
+        print(write_docs(rows, ns.preset))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
