@@ -9,6 +9,7 @@ sizes (the benchmark's (256, 256) with batch 512 and the low-level controllers' 
 256) and times each variant:
 
 * ``unroll``: ``lax.scan(..., unroll=n)`` of the inner update scan (``SACConfig.update_unroll``);
+* ``flat Adam``: each network's Adam over its raveled parameters (``SACConfig.flat_optimizer``);
 * XLA flag sets, each in a fresh interpreter (``--child``) since flags are read once at start:
   ``default`` and ``graphs`` (loops and conditionals captured as CUDA graphs through
   ``--xla_gpu_enable_command_buffer``, so one launch replays a whole loop body).
@@ -41,7 +42,7 @@ SIZES = {
 }  # fmt: skip
 
 
-def time_variant(size: dict, unroll: int, repeats: int, seed: int) -> dict:
+def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = False) -> dict:
     """Updates/s of ``size['steps']`` x ``size['updates']`` updates with the inner scan unrolled."""
     import dataclasses
 
@@ -55,7 +56,7 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int) -> dict:
     from remap_jax.sac.train import update_scan
 
     cfg = dataclasses.replace(SACConfig(), hidden=size["hidden"], batch_size=size["batch"], grad_updates_per_step=size["updates"],
-                              update_unroll=unroll, replay_size=100_000)  # fmt: skip
+                              update_unroll=unroll, replay_size=100_000, flat_optimizer=flat)  # fmt: skip
     agent, hp = make_agent(size["obs"], size["act"], cfg), SACHParams.default()
     k = jax.random.split(jax.random.PRNGKey(seed), 6)
     n = cfg.replay_size
@@ -82,7 +83,7 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int) -> dict:
     per_call = sorted(times)[len(times) // 2]
     n_up = size["steps"] * size["updates"]
     finite = bool(jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(state.critic_params)[0])))
-    return {"size": size["name"], "unroll": unroll, "updates_per_s": n_up / per_call, "ms_per_update": 1e3 * per_call / n_up,
+    return {"size": size["name"], "unroll": unroll, "flat_optimizer": flat, "updates_per_s": n_up / per_call, "ms_per_update": 1e3 * per_call / n_up,
             "compile_s": compile_s, "finite": finite}  # fmt: skip
 
 
@@ -94,8 +95,8 @@ def child(preset: str, flags: str, unrolls: Sequence[int], repeats: int, seed: i
 
     rows = []
     for size in SIZES[preset]:
-        for u in unrolls:
-            row = {"flags": flags, "device": device_name(), "jax": jax.__version__, **time_variant(size, u, repeats, seed)}
+        for u, flat in [*((u, False) for u in unrolls), (1, True), (max(unrolls), True)]:
+            row = {"flags": flags, "device": device_name(), "jax": jax.__version__, **time_variant(size, u, repeats, seed, flat)}
             print(json.dumps(row), flush=True)
             rows.append(row)
     return rows
@@ -104,8 +105,9 @@ def child(preset: str, flags: str, unrolls: Sequence[int], repeats: int, seed: i
 def write_docs(rows: list[dict], preset: str) -> str:
     from remap_jax.runlog import markdown_table, update_markdown_section
 
-    base = {r["size"]: r["ms_per_update"] for r in rows if r["flags"] == "default" and r["unroll"] == 1}
+    base = {r["size"]: r["ms_per_update"] for r in rows if r["flags"] == "default" and r["unroll"] == 1 and not r["flat_optimizer"]}
     table = [{"device": r["device"], "networks, batch": r["size"], "XLA flags": r["flags"], "unroll": r["unroll"],
+              "flat Adam": "yes" if r["flat_optimizer"] else "no",
               "updates/s": f"{r['updates_per_s']:,.0f}", "ms/update": f"{r['ms_per_update']:.3f}",
               "vs default": f"{base[r['size']] / r['ms_per_update']:.2f}x" if r["size"] in base else "-",
               "compile s": f"{r['compile_s']:.1f}"} for r in rows]  # fmt: skip

@@ -16,6 +16,7 @@ with ``finished: false``; ``--resume`` then continues and rewrites them).
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,7 +31,7 @@ from remap_jax import dpmm, plots
 from remap_jax import vae as V
 from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import TASK_NAMES, MetaConfig, meta_preset, to_dict
+from remap_jax.config import TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
 from remap_jax.driver import resume_state, run_chunks
 from remap_jax.meta import MetaProgram, MetaState, MetaSweep, make_meta, save_module
 from remap_jax.runlog import RunDir
@@ -99,20 +100,49 @@ def tracking_figure(ev: dict, out: Path, dt: float, per_task: int = 4) -> None:
     plt.close(fig)
 
 
+HP_NAMES = (*(f.name for f in dataclasses.fields(MetaHParams)), "dpmm_alpha")
+
+
+def parse_hparams(items: Sequence[str]) -> dict[str, float]:
+    """``["beta_kl=0.01", ...]`` -> ``{"beta_kl": 0.01}``: loss weights of MetaHParams and the
+    DPMM concentration ``dpmm_alpha``."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in HP_NAMES:
+            raise ConfigError("hp", item, f"name=value with name one of {HP_NAMES}")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise ConfigError("hp", item, "a number after '='") from None
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
-    run, cfg, _ = parse(argv, "meta_train.py", lambda ns: meta_preset(ns.preset))
-    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s)
+    def add(p):
+        p.add_argument("--hp", nargs="+", default=[], metavar="NAME=VALUE", help=f"hyperparameters, names {HP_NAMES}")
+
+    run, cfg, ns = parse(argv, "meta_train.py", lambda ns: meta_preset(ns.preset), add)
+    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, parse_hparams(ns.hp))
 
 
-def train(cfg: MetaConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None) -> dict:
-    """The whole program for a config (``main`` parses the command line into it)."""
+def train(
+    cfg: MetaConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None, hparams: dict | None = None
+) -> dict:
+    """The whole program for a config (``main`` parses the command line into it); ``hparams``
+    overrides the default :class:`MetaSweep` (names of :data:`HP_NAMES`)."""
+    given = dict(hparams or {})
     rd = RunDir(out, cfg, resume=resume)
     hp = MetaSweep.default()
+    hp = hp._replace(meta=MetaHParams.default(**{k: v for k, v in given.items() if k != "dpmm_alpha"}),
+                     dpmm=DPMMHParams.default(given["dpmm_alpha"]) if "dpmm_alpha" in given else hp.dpmm)  # fmt: skip
+    ck_config = {**to_dict(cfg), "hparams": given}  # a resume must use the same hyperparameters
     prog = make_meta(cfg)
     state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)
     chunk = jax.jit(prog.run_epochs, static_argnums=2)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, to_dict(cfg), resume)
+    state, start = resume_state(ck, state, ck_config, resume)
+    write_json(out / "hparams.json", given)
     n_chunks = -(-cfg.epochs // cfg.epochs_per_chunk)
 
     def chunk_fn(st, c):
@@ -121,7 +151,7 @@ def train(cfg: MetaConfig, out: Path, seed: int = 0, resume: bool = False, max_w
 
     state, done = run_chunks(
         state, chunk_fn, n_chunks=n_chunks, start=start // cfg.epochs_per_chunk, steps_per_chunk=cfg.epochs_per_chunk, rd=rd, ck=ck,
-        config=to_dict(cfg), max_wall_s=max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
+        config=ck_config, max_wall_s=max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
         extra=lambda st: {"env_steps": int(st.env_steps)},
     )  # fmt: skip
     rd.close()

@@ -140,6 +140,7 @@ class SACConfig:
     data_shards: int = 1
     shard_placement: Literal["devices", "vmap"] = "devices"
     update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
+    flat_optimizer: bool = False  # Adam over raveled parameters (optax.flatten; speed only, other opt-state layout)
 
 
 @struct.dataclass

@@ -8,7 +8,7 @@ import numpy as np
 import pipeline
 import pytest
 
-from remap_jax.checkpoint import CheckpointNotFoundError
+from remap_jax.checkpoint import CheckpointNotFoundError, ConfigMismatchError
 from remap_jax.config import ConfigError
 from remap_jax.runlog import RunDirError, update_markdown_section
 
@@ -184,6 +184,16 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
         low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 
 
+def test_meta_hparams_parse_with_clear_errors():
+    import meta_train
+
+    assert meta_train.parse_hparams(["beta_kl=1e-2", "lambda_y=0.5"]) == {"beta_kl": 0.01, "lambda_y": 0.5}
+    with pytest.raises(ConfigError, match="lambda_y"):
+        meta_train.parse_hparams(["beta=1"])
+    with pytest.raises(ConfigError, match="a number"):
+        meta_train.parse_hparams(["beta_kl=big"])
+
+
 def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     import meta_train
 
@@ -191,9 +201,13 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     from remap_jax.meta import load_module
 
     out = tmp_path / "meta"
-    argv = ["--preset", "smoke", "--out", str(out)]
+    argv = ["--preset", "smoke", "--out", str(out), "--hp", "beta_kl=0.002", "dpmm_alpha=3"]
     first = meta_train.main([*argv, "--max-wall-s", "1e-6"])
     assert first["epochs_done"] == 1 and not first["finished"] and json.loads((out / "eval.json").read_text())["finished"] is False
+    assert json.loads((out / "hparams.json").read_text()) == {"beta_kl": 0.002, "dpmm_alpha": 3.0}
+    with pytest.raises(ConfigMismatchError, match="hparams"):  # a resume keeps the hyperparameters; the record stays
+        meta_train.main([*argv[:-3], "--resume"])
+    assert json.loads((out / "hparams.json").read_text()) == {"beta_kl": 0.002, "dpmm_alpha": 3.0}
     res = meta_train.main([*argv, "--resume"])
     assert res["finished"] and res["epochs_done"] == 2
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]

@@ -134,3 +134,33 @@ def test_replay_add_masked_packs_valid_rows_and_wraps():
     assert int(buf.size) == 4 and int(buf.insert_pos) == 1
     same = replay.add_masked(buf, {"x": jnp.array([7.0, 8.0, 9.0])}, jnp.zeros(3, bool))
     np.testing.assert_array_equal(same.data["x"], buf.data["x"])
+
+
+def test_flat_optimizer_and_unroll_change_speed_not_numbers():
+    """``flat_optimizer`` (Adam over raveled parameters) and ``update_unroll`` give the updates
+    of the default layout: Adam is elementwise, unrolling only reorders the loop's code."""
+    import dataclasses
+
+    from jax.flatten_util import ravel_pytree
+
+    from remap_jax.config import SACConfig, SACHParams
+    from remap_jax.sac.agent import make_agent
+    from remap_jax.sac.train import update_scan
+
+    k = jax.random.split(jax.random.PRNGKey(0), 6)
+    n, hp = 256, SACHParams.default()
+    data = L.Transition(jax.random.normal(k[0], (n, 3)), jax.random.uniform(k[1], (n, 2), minval=-1, maxval=1), jax.random.normal(k[2], (n,)),
+                      jax.random.normal(k[3], (n, 3)), jnp.zeros(n), jnp.zeros(n))  # fmt: skip
+    buf = replay.add(replay.init(jax.tree_util.tree_map(lambda x: x[0], data), n), data)
+    base = SACConfig(hidden=(8, 8), batch_size=32, grad_updates_per_step=4)
+    params = {}
+    for name, cfg in {"default": base, "flat": dataclasses.replace(base, flat_optimizer=True),
+                      "unrolled": dataclasses.replace(base, update_unroll=4)}.items():  # fmt: skip
+        agent = make_agent(3, 2, cfg)
+        state, _ = jax.jit(lambda s, key, a=agent, c=cfg: update_scan(a, c, s, buf, hp, key))(agent.init(k[4], hp), k[5])
+        params[name] = ravel_pytree((state.actor_params, state.critic_params, state.target_params, state.log_alpha))[0]
+    init = make_agent(3, 2, base).init(k[4], hp)
+    moved = params["default"] - ravel_pytree((init.actor_params, init.critic_params, init.target_params, init.log_alpha))[0]
+    assert float(jnp.max(jnp.abs(moved))) > 1e-4  # the four updates did change the parameters
+    np.testing.assert_allclose(params["flat"], params["default"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(params["unrolled"], params["default"], rtol=1e-5, atol=1e-6)

@@ -51,9 +51,13 @@ class Agent(NamedTuple):
     critic: TwinCritic
 
 
-def optimizers(hp: SACHParams) -> tuple[optax.GradientTransformation, ...]:
-    """Adam for the actor, the critics and the temperature (learning rates are sweepable)."""
-    return optax.adam(hp.lr_actor), optax.adam(hp.lr_critic), optax.adam(hp.lr_alpha)
+def optimizers(hp: SACHParams, flat: bool = False) -> tuple[optax.GradientTransformation, ...]:
+    """Adam for the actor, the critics and the temperature (learning rates are sweepable).
+    ``flat`` (``SACConfig.flat_optimizer``) runs each network's Adam on its parameters raveled
+    into one vector (``optax.flatten``): the same arithmetic in a few kernels instead of a few
+    per parameter array."""
+    wrap = optax.flatten if flat else (lambda o: o)
+    return wrap(optax.adam(hp.lr_actor)), wrap(optax.adam(hp.lr_critic)), optax.adam(hp.lr_alpha)
 
 
 def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
@@ -75,7 +79,7 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
         actor_params = actor.init(k_a, jnp.zeros(obs_size))
         critic_params = critic.init(k_c, jnp.zeros(obs_size), jnp.zeros(act_size))
         log_alpha = jnp.log(hp.init_alpha)
-        o_a, o_c, o_al = optimizers(hp)
+        o_a, o_c, o_al = optimizers(hp, cfg.flat_optimizer)
         stats = running_statistics.init_state(specs.Array((obs_size,), jnp.dtype("float32")))
         return AgentState(
             actor_params, critic_params, critic_params, log_alpha, o_a.init(actor_params), o_c.init(critic_params), o_al.init(log_alpha),
@@ -86,7 +90,7 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
         # data-parallel shards (cfg.data_shards > 1) average each gradient across shards, so
         # every shard applies the same update to its copy of the parameters
         k_c, k_a, k_al = jax.random.split(key, 3)
-        o_a, o_c, o_al = optimizers(hp)
+        o_a, o_c, o_al = optimizers(hp, cfg.flat_optimizer)
         batch = batch._replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
         (_, c_info), g = jax.value_and_grad(L.critic_loss, has_aux=True)(
             state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic
