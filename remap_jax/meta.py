@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import optax
 
 import envs
-from remap_jax import dpmm, replay
+from remap_jax import dpmm, parallel, replay
 from remap_jax import vae as V
 from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
 from remap_jax.config import ConfigError, DPMMHParams, MetaConfig, MetaHParams, SACHParams, to_dict, validate
@@ -77,7 +77,18 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     if cfg.trajectories_per_epoch % n_env:
         raise ConfigError("meta.trajectories_per_epoch", cfg.trajectories_per_epoch, f"a multiple of meta.sac.num_envs={n_env}")
     rounds = cfg.trajectories_per_epoch // n_env
+    # data shards (remap_jax.parallel, cfg.sac.data_shards): each runs n_env / D envs into its own
+    # replay block and samples 1/D of every batch; SAC and VAE gradients are averaged, the
+    # latent buffer is gathered so that every shard fits the same DPMM
+    shards = parallel.sharded(cfg.sac)
+    d = cfg.sac.data_shards
+    if shards:
+        for name in ("rec_batch_size", "latent_buffer_size"):
+            if getattr(cfg, name) % d:
+                raise ConfigError(f"meta.{name}", getattr(cfg, name), f"a multiple of meta.sac.data_shards={d}")
+    local = parallel.per_shard(cfg.sac) if shards else cfg.sac
     stack = envs.wrap(env, n_env, auto_reset=False)
+    shard_stack = envs.wrap(env, local.num_envs, auto_reset=False) if shards else stack
     obs_dim, act_dim = env.observation_size, env.action_size
     vae = V.VAE(cfg.gru_hidden, cfg.latent_dim, cfg.decoder_hidden)
     agent = make_agent(obs_dim + cfg.latent_dim, act_dim, cfg.sac)
@@ -101,14 +112,14 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         nobs = jnp.concatenate([rows["next_obs"], latent(params, nctx, nmask)], -1)
         return L.Transition(obs, rows["action"], rows["reward"], nobs, rows["done"], rows["truncation"])
 
-    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None):
-        """One episode of ``n_env`` envs.  ``on_step(agent_state, extra, row, key) ->
-        (agent_state, extra, metrics)`` runs after every env step (the replay write and the SAC
-        updates of collection); the next step acts with the agent it returns.  Returns
+    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None, stack=stack):
+        """One episode of ``n_env`` envs (of ``stack``'s).  ``on_step(agent_state, extra, row,
+        key) -> (agent_state, extra, metrics)`` runs after every env step (the replay write and
+        the SAC updates of collection); the next step acts with the agent it returns.  Returns
         ``((agent_state, extra), (row, z, info, metrics))`` with per-step leaves."""
         k_reset, k_scan = jax.random.split(key)
         s0 = stack.reset(k_reset) if task is None else stack.reset_with_task(k_reset, task)
-        ctx0, mask0 = jnp.zeros((n_env, H, 5)), jnp.zeros((n_env, H))
+        ctx0, mask0 = jnp.zeros((stack.num_envs, H, 5)), jnp.zeros((stack.num_envs, H))
 
         def body(carry, k):
             s, ctx, mask, ag, extra = carry
@@ -129,14 +140,15 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         (_, _, _, ag, extra), out = jax.lax.scan(body, (s0, ctx0, mask0, agent_state, extra), jax.random.split(k_scan, horizon))
         return (ag, extra), out
 
-    def init(key: jax.Array, hp: MetaSweep) -> MetaState:
+    def init_shard(key: jax.Array, hp: MetaSweep) -> MetaState:
         k_vae, k_agent, k_prior, k_pre, key = jax.random.split(key, 5)
+        k_pre = parallel.shard_key(k_pre, cfg.sac)
         ex = example_row()
         params = vae.init(k_vae, ex["ctx"][None], ex["mask"][None], ex["action"][None], ex["obs"][None], k_vae)
         template = jax.random.normal(k_prior, (cfg.latent_buffer_size, cfg.latent_dim))
         prior = dpmm.init(k_prior, cfg.dpmm, template, hp.dpmm)
         ag = agent.init(k_agent, hp.sac)
-        buf = replay.init(ex, cfg.sac.replay_size)
+        buf = replay.init(ex, local.replay_size)
 
         n_pre = max(1, -(-cfg.sac.prefill_steps // horizon))  # whole episodes with the initial policy
         buf = _prefill(params, ag, buf, k_pre, n_pre)
@@ -145,13 +157,16 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
 
     def _prefill(params, ag, buf, key, n_rounds):
         def one(buf, k):
-            (_, buf), _ = rollout(params, ag, k, False, on_step=lambda ag, buf, row, _k: (ag, replay.add(buf, row), {}), extra=buf)
+            (_, buf), _ = rollout(
+                params, ag, k, False, on_step=lambda ag, buf, row, _k: (ag, replay.add(buf, row), {}), extra=buf, stack=shard_stack
+            )
             return buf, None
 
         return jax.lax.scan(one, buf, jax.random.split(key, n_rounds))[0]
 
     def epoch(state: MetaState, hp: MetaSweep) -> tuple[MetaState, dict]:
         key, k_col, k_rec, k_lat, k_prior = jax.random.split(state.key, 5)
+        k_col, k_rec, k_lat = (parallel.shard_key(k, cfg.sac) for k in (k_col, k_rec, k_lat))
 
         # 1. collect with SAC updates after every env step
         def on_step(ag, buf, row, k):
@@ -159,7 +174,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
 
             def upd(ag, kk):
                 k_s, k_u = jax.random.split(kk)
-                rows = replay.sample(buf, k_s, cfg.sac.batch_size)
+                rows = replay.sample(buf, k_s, local.batch_size)
                 return agent.update(ag, sac_batch(state.vae_params, rows), hp.sac, k_u)
 
             n_up = cfg.sac.grad_updates_per_step
@@ -168,7 +183,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
 
         def collect(carry, k):
             ag, buf = carry
-            (ag, buf), (row, _, _, m) = rollout(state.vae_params, ag, k, False, on_step=on_step, extra=buf)
+            (ag, buf), (row, _, _, m) = rollout(state.vae_params, ag, k, False, on_step=on_step, extra=buf, stack=shard_stack)
             ret = jnp.mean(jnp.sum(row["reward"], axis=0))
             return (ag, buf), {**jax.tree_util.tree_map(jnp.mean, m), "episode_return": ret, "reward": jnp.mean(row["reward"])}
 
@@ -181,9 +196,9 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         def rec_step(carry, k):
             params, opt_state = carry
             k_s, k_z = jax.random.split(k)
-            rows = replay.sample(buf, k_s, cfg.rec_batch_size)
+            rows = replay.sample(buf, k_s, cfg.rec_batch_size // d)
             (_, info), g = jax.value_and_grad(V.inference_loss, has_aux=True)(params, vae, rows, state.prior, state.fitted, hp.meta, k_z)
-            upd, opt_state = opt.update(g, opt_state)
+            upd, opt_state = opt.update(parallel.mean(g, cfg.sac), opt_state)
             return (optax.apply_updates(params, upd), opt_state), info
 
         (params, vae_opt_state), rec = jax.lax.scan(
@@ -192,22 +207,32 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         rec = jax.tree_util.tree_map(jnp.mean, rec)
 
         # 3. the DPMM on fresh latents with the encoder frozen
-        rows = replay.sample(buf, k_lat, cfg.latent_buffer_size)
-        z = latent(params, rows["ctx"], rows["mask"])
+        rows = replay.sample(buf, k_lat, cfg.latent_buffer_size // d)
+        z, task_id = latent(params, rows["ctx"], rows["mask"]), rows["task_id"]
+        if shards:  # every shard fits the DPMM on the whole latent buffer
+            z, task_id = jax.lax.all_gather((z, task_id), parallel.AXIS, tiled=True)
         # the first epoch initialises the mixture from these latents; later ones warm-start it
         start = jax.lax.cond(state.fitted, lambda: state.prior, lambda: dpmm.init(k_prior, cfg.dpmm, z, hp.dpmm))
         prior, p_info = dpmm.update(start, z)
         labels = dpmm.predict(prior, z)
-        acc_prior = _label_agreement(labels, rows["task_id"], cfg.dpmm.k_max)
+        acc_prior = _label_agreement(labels, task_id, cfg.dpmm.k_max)
         steps = rounds * horizon * n_env
         state = MetaState(params, vae_opt_state, ag, prior, jnp.array(True), buf, key, state.env_steps + steps, state.epoch + 1)
+        col, rec = parallel.mean((col, rec), cfg.sac)
         metrics = {**col, **rec, "components": p_info["n_effective"], "elbo": p_info["elbo"], "births": p_info["births_accepted"],
                    "merges": p_info["merges_accepted"], "prior_purity": acc_prior, "env_steps": state.env_steps, "epoch": state.epoch}  # fmt: skip
         return state, metrics
 
+    layout = MetaState(vae_params=False, vae_opt=False, agent=False, prior=False, fitted=False,
+                       buffer=replay.ReplayState(True, False, False), key=False, env_steps=False, epoch=False)  # fmt: skip
+    init = parallel.map_shards(init_shard, cfg.sac, (False, False), layout)
+
     def run_epochs(state: MetaState, hp: MetaSweep, n: int) -> tuple[MetaState, dict]:
-        state, m = jax.lax.scan(lambda s, _: epoch(s, hp), state, None, length=n)
-        return state, jax.tree_util.tree_map(lambda v: v[-1], m)
+        def run(state, hp):
+            state, m = jax.lax.scan(lambda s, _: epoch(s, hp), state, None, length=n)
+            return state, jax.tree_util.tree_map(lambda v: v[-1], m)
+
+        return parallel.map_shards(run, cfg.sac, (layout, False), (layout, False))(state, hp)
 
     return MetaProgram(init, run_epochs, rollout, vae, agent)
 

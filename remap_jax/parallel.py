@@ -1,7 +1,9 @@
 """Data parallelism over a device mesh (``jax.sharding``), the same code on one device.
 
 A program's state keeps its *global* layout whatever the number of shards: env batches and the
-replay buffer's rows have their full leading size, parameters and counters are single copies.
+replay buffer's rows have their full leading size (shard ``i`` owns the ``i``-th contiguous
+block), parameters and counters are single copies (a buffer's ``size`` / ``insert_pos`` count
+the rows of each block, equal on every shard).
 :func:`map_shards` runs a per-shard function over ``data_shards`` slices of the leading axis of
 the arguments marked sharded (and whole copies of the others):
 

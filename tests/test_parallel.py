@@ -68,7 +68,22 @@ CHILD = textwrap.dedent(
     out["params_moved"] = float(jnp.max(jnp.abs(ravel_pytree(a.agent.actor_params)[0]
                                    - ravel_pytree(prog.agent.init(jax.random.split(jax.random.split(jax.random.PRNGKey(3))[0], 4)[0], hp).actor_params)[0])))
 
-    # 3. a sweep spread over 4 devices against the same sweep vmapped on one
+    # 3. the meta-knowledge program (smoke size): 4 shards on 4 devices against one device
+    from remap_jax.config import meta_preset
+    from remap_jax.meta import MetaSweep, make_meta
+    meta = meta_preset("smoke")
+    mhp = MetaSweep.default()
+    metas = {}
+    for place in ("devices", "vmap"):
+        mcfg = dataclasses.replace(meta, sac=dataclasses.replace(meta.sac, data_shards=4, shard_placement=place))
+        mprog = make_meta(mcfg)
+        mst, mm = jax.jit(mprog.run_epochs, static_argnums=2)(jax.jit(mprog.init)(jax.random.PRNGKey(4), mhp), mhp, 1)
+        metas[place] = mst
+        out[f"meta_{place}"] = {"env_steps": int(mst.env_steps), **{k: float(mm[k]) for k in ("episode_return", "rec_loss", "critic_loss", "components")}}
+    ma, mb = metas["devices"], metas["vmap"]
+    out["meta_max_diff"] = float(jnp.max(jnp.abs(ravel_pytree((ma.vae_params, ma.agent, ma.prior))[0] - ravel_pytree((mb.vae_params, mb.agent, mb.prior))[0])))
+
+    # 4. a sweep spread over 4 devices against the same sweep vmapped on one
     import sweep
     argv = ["--preset", "smoke", "--env", "simplified", "--seeds", "1", "--grid", "lr_critic=1e-3,3e-4,1e-4"]
     with tempfile.TemporaryDirectory() as d:
@@ -109,6 +124,14 @@ def test_sac_on_four_devices_equals_one_device(four_devices):
     assert four_devices["buffer_max_diff"] < 1e-5
     assert four_devices["params_moved"] > 1e-4  # it did train
     assert "data" in four_devices["sharding"]  # env batch stayed split over the mesh
+
+
+def test_meta_on_four_devices_equals_one_device(four_devices):
+    d, v = four_devices["meta_devices"], four_devices["meta_vmap"]
+    assert d["env_steps"] == v["env_steps"] == 4 * 32 * 2  # prefill episode + one epoch, 4 envs x 32 steps, counted globally
+    for k in ("episode_return", "rec_loss", "critic_loss", "components"):
+        np.testing.assert_allclose(d[k], v[k], rtol=1e-5, err_msg=k)
+    assert four_devices["meta_max_diff"] < 1e-4
 
 
 def test_sweep_over_four_devices_equals_one_device(four_devices):

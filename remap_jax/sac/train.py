@@ -10,6 +10,11 @@ is the whole run in one pure function: ``n_evals`` rounds of ``eval_every`` step
 by a deterministic evaluation, so seeds and hyperparameter sweeps are ``jax.vmap(train)``.
 ``evaluate(state, key)`` rolls the deterministic policy for one episode per env.
 
+With ``cfg.data_shards > 1`` the same functions run data-parallel (:mod:`remap_jax.parallel`):
+envs, replay rows and batches split over a mesh axis, gradients averaged; the state keeps the
+global layout (full env batch and buffer, one copy of the agent), so drivers and checkpoints
+do not change.
+
 ``wrap_stack(stack, training)`` lets a caller put a wrapper around the batched training
 (``training=True``) and evaluation stacks (the low-level controllers add the SMAI command and
 the curriculum that way); it must keep
