@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -88,7 +89,7 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
             "first_epoch_s": stamps[0] if stamps else None, "total_s": time.perf_counter() - t0}  # fmt: skip
 
 
-def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1) -> dict:
+def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1, flat: bool = False) -> dict:
     """Our trainer; ``shards > 1`` runs it data-parallel over that many devices with ``shards``
     times the envs and the batch (weak scaling: each device keeps the preset's share)."""
     s = {**s, "num_envs": s["num_envs"] * shards, "batch": s["batch"] * shards}
@@ -97,7 +98,7 @@ def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards
     per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
     cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
                     replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
-                    normalize_observations=True, data_shards=shards, update_unroll=unroll)  # fmt: skip
+                    normalize_observations=True, data_shards=shards, update_unroll=unroll, flat_optimizer=flat)  # fmt: skip
     prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
@@ -120,7 +121,12 @@ def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards
 
 
 def write_docs(rows: list[dict], preset: str) -> str:
-    table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"],
+    def options(r: dict) -> str:
+        o = [f"unroll {r['unroll']}" if r.get("unroll", 1) > 1 else "", "flat Adam" if r.get("flat_optimizer") else "",
+             "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else ""]  # fmt: skip
+        return ", ".join(x for x in o if x) or "default"
+
+    table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"], "options": options(r),
               "brax env steps/s": r["brax"]["env_steps_per_s"], "ours env steps/s": r["ours"]["env_steps_per_s"],
               "speed-up": r["ours"]["env_steps_per_s"] / r["brax"]["env_steps_per_s"],
               "brax grad updates/s": r["brax"]["grad_updates_per_s"], "ours grad updates/s": r["ours"]["grad_updates_per_s"],
@@ -149,7 +155,9 @@ def scaling(ns, s: dict, run, out: Path) -> list[dict]:
                     row["ours"] = None
                     row["note"] = f"not run: {jax.device_count()} device(s) visible"
                 else:
-                    row["ours"] = run_ours(name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll)
+                    row["ours"] = run_ours(
+                        name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll, flat=ns.flat_optimizer
+                    )
                 print(json.dumps(row), flush=True)
                 rows.append(row)
                 write_json(out / "bench_sac_scaling.json", rows)
@@ -176,6 +184,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--no-docs", action="store_true")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
         p.add_argument("--unroll", type=int, default=1, help="SACConfig.update_unroll for our trainer")
+        p.add_argument("--flat-optimizer", action="store_true", help="SACConfig.flat_optimizer for our trainer")
         p.add_argument(
             "--scaling",
             nargs="+",
@@ -202,7 +211,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         for u in ns.updates or s["updates"]:
             steps = ns.env_steps or (s["env_steps"] if u <= 8 else s["env_steps"] // 10)
             row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "drop_in_device_put_replicated": patched,
-                   "unroll": ns.unroll, "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll)}  # fmt: skip
+                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                   "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll, flat=ns.flat_optimizer)}  # fmt: skip
             print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
             if not ns.no_brax:
                 row["brax"] = run_brax(name, s, u, steps, run.seed)

@@ -233,7 +233,8 @@ class MetaHParams:
 
     @classmethod
     def default(cls, **kw: float) -> MetaHParams:
-        vals = dict(lr_vae=3e-4, lambda_s=1 / 3, lambda_r=1 / 3, lambda_y=0.05, beta_kl=1e-3)
+        # lambda_y 0.5, not the authors' 0.05: docs/choices.md (our state and reward terms are 10-100x smaller)
+        vals = dict(lr_vae=3e-4, lambda_s=1 / 3, lambda_r=1 / 3, lambda_y=0.5, beta_kl=1e-3)
         vals.update(kw)
         return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
 
