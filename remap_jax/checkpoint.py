@@ -94,11 +94,16 @@ class Checkpointer:
         self._mngr.wait_until_finished()
         return self.directory / str(step)
 
-    def restore(self, target: Any, step: int | None = None, expect_config: dict | None = None) -> tuple[Any, dict]:
+    def restore(
+        self, target: Any, step: int | None = None, expect_config: dict | None = None, config_type: type | None = None
+    ) -> tuple[Any, dict]:
         """Restore ``(state, meta)`` into the structure of ``target`` (newest step by default).
 
         ``expect_config``: if given, the saved config must equal it (after JSON conversion),
-        else :class:`ConfigMismatchError` lists the differing fields.
+        else :class:`ConfigMismatchError` lists the differing fields.  With ``config_type`` (a
+        config dataclass) the saved config is read through :func:`remap_jax.config.from_dict`
+        first, so a module saved before a field was added (it takes its default) or renamed
+        still loads.
         """
         steps = self.steps()
         if not steps:
@@ -115,7 +120,15 @@ class Checkpointer:
                 f"checkpoint {where} is unreadable (its metadata): {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
             ) from e
         if expect_config is not None:
-            diffs = _diff(meta.get("config", {}), json_ready(expect_config))
+            saved = meta.get("config", {})
+            if config_type is not None:
+                from remap_jax.config import ConfigError, from_dict, to_dict
+
+                try:
+                    saved = to_dict(from_dict(config_type, saved))
+                except ConfigError as e:
+                    raise ConfigMismatchError(f"checkpoint {where} was made with another config: {e}") from e
+            diffs = _diff(json_ready(saved), json_ready(expect_config))
             if diffs:
                 raise ConfigMismatchError(f"checkpoint {where} was made with another config: " + "; ".join(diffs[:10]))
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _fill_empty(target))

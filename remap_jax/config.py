@@ -666,10 +666,16 @@ def to_dict(cfg: Any) -> Any:
     return cfg
 
 
+# fields renamed since configs were first saved: (class name, old name) -> new name
+RENAMED_FIELDS = {("SACConfig", "num_devices"): "data_shards"}
+
+
 def from_dict(cls: type, data: dict) -> Any:
     """The config of type ``cls`` that :func:`to_dict` turned into ``data`` (a saved
-    ``config.json``); unknown keys are an error, missing keys keep the defaults."""
+    ``config.json``); unknown keys are an error, missing keys keep the defaults, renamed keys
+    (:data:`RENAMED_FIELDS`) are read under their new names."""
     base = cls()
+    data = {RENAMED_FIELDS.get((cls.__name__, k), k): v for k, v in data.items()}
     known = {f.name for f in fields(cls)}
     unknown = set(data) - known
     if unknown:

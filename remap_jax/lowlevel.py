@@ -216,5 +216,5 @@ def load_controller(directory: str | Path, cfg: LowLevelConfig, obs_size: int, a
     if not (d / "controller.json").exists():
         raise CheckpointNotFoundError(f"no trained controller in {d} (controller.json missing)")
     template = make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
-    state, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg))
+    state, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg), config_type=LowLevelConfig)
     return state

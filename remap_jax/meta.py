@@ -282,5 +282,5 @@ def load_module(directory, cfg: MetaConfig) -> MetaModule:
     params = prog.vae.init(key, ex["ctx"], ex["mask"], ex["a"], ex["s"], key)
     prior = dpmm.init(key, cfg.dpmm, jax.random.normal(key, (cfg.latent_buffer_size, cfg.latent_dim)))
     template = MetaModule(params, prior, prog.agent.init(key, SACHParams.default()))
-    module, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg))
+    module, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg), config_type=MetaConfig)
     return module

@@ -88,3 +88,29 @@ def test_wrong_structure_is_a_clear_error(tmp_path):
     bad = _state()._replace(params={"w": jnp.zeros((5, 4)), "b": jnp.zeros(4)})
     with pytest.raises(CheckpointCorruptError, match=r"cannot be restored|other shapes"):
         ck.restore(bad)
+
+
+def test_module_saved_before_a_field_was_added_or_renamed_still_loads(tmp_path):
+    """With ``config_type`` the saved config is read through ``from_dict``: a key renamed since
+    (``num_devices`` -> ``data_shards``) and fields added since (their defaults) still match;
+    a real difference is still refused."""
+    import dataclasses
+
+    from remap_jax.config import LowLevelConfig, low_level_preset, to_dict
+
+    cfg = low_level_preset("smoke", "halfcheetah")
+    old = to_dict(cfg)
+    old["sac"]["num_devices"] = old["sac"].pop("data_shards")
+    for added in ("update_unroll", "flat_optimizer", "shard_placement"):
+        del old["sac"][added]
+    state = {"w": jnp.arange(3.0)}
+    with Checkpointer(tmp_path / "ck") as ck:
+        ck.save(1, state, config=old)
+    with Checkpointer(tmp_path / "ck") as ck:
+        with pytest.raises(ConfigMismatchError, match="update_unroll"):  # strict without the type
+            ck.restore(state, expect_config=to_dict(cfg))
+        got, _ = ck.restore(state, expect_config=to_dict(cfg), config_type=LowLevelConfig)
+        np.testing.assert_array_equal(got["w"], [0.0, 1.0, 2.0])
+        other = dataclasses.replace(cfg, epochs=cfg.epochs + 1)
+        with pytest.raises(ConfigMismatchError, match="epochs"):
+            ck.restore(state, expect_config=to_dict(other), config_type=LowLevelConfig)
