@@ -89,16 +89,21 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
             "first_epoch_s": stamps[0] if stamps else None, "total_s": time.perf_counter() - t0}  # fmt: skip
 
 
-def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1, flat: bool = False) -> dict:
-    """Our trainer; ``shards > 1`` runs it data-parallel over that many devices with ``shards``
-    times the envs and the batch (weak scaling: each device keeps the preset's share)."""
+def run_ours(
+    name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1, flat: bool = False,
+    placement: str = "devices",
+) -> dict:  # fmt: skip
+    """Our trainer; ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the
+    batch (weak scaling: each shard keeps the preset's share), one shard per device or, with
+    ``placement="vmap"``, all shards on one device."""
     s = {**s, "num_envs": s["num_envs"] * shards, "batch": s["batch"] * shards}
     prefill_steps = s["prefill"]
     n_rounds = s["evals"] - 1
     per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
     cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
                     replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
-                    normalize_observations=True, data_shards=shards, update_unroll=unroll, flat_optimizer=flat)  # fmt: skip
+                    normalize_observations=True, data_shards=shards, shard_placement=placement, update_unroll=unroll,
+                    flat_optimizer=flat)  # fmt: skip
     prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
@@ -150,24 +155,27 @@ def scaling(ns, s: dict, run, out: Path) -> list[dict]:
     for name in ns.envs:
         for u in ns.updates or s["updates"][:1]:
             for n in ns.scaling:
-                row = {"env": name, "updates": u, "devices": n, "device": device_name(), "preset": run.preset, "unroll": ns.unroll}
-                if n > jax.device_count():
+                row = {"env": name, "updates": u, "devices": n, "placement": ns.placement, "device": device_name(), "preset": run.preset,
+                       "unroll": ns.unroll}  # fmt: skip
+                if ns.placement == "devices" and n > jax.device_count():
                     row["ours"] = None
                     row["note"] = f"not run: {jax.device_count()} device(s) visible"
                 else:
                     row["ours"] = run_ours(
-                        name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll, flat=ns.flat_optimizer
-                    )
+                        name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll, flat=ns.flat_optimizer,
+                        placement=ns.placement,
+                    )  # fmt: skip
                 print(json.dumps(row), flush=True)
                 rows.append(row)
                 write_json(out / "bench_sac_scaling.json", rows)
     if not ns.no_docs:
-        table = [{"env": r["env"], "updates/step": r["updates"], "devices": r["devices"], "device": r["device"],
+        table = [{"env": r["env"], "updates/step": r["updates"], "shards": r["devices"], "placement": r["placement"], "device": r["device"],
                   "envs": s["num_envs"] * r["devices"], "batch": s["batch"] * r["devices"],
                   "env steps/s": r["ours"]["env_steps_per_s"] if r["ours"] else r["note"],
                   "grad updates/s": r["ours"]["grad_updates_per_s"] if r["ours"] else "-"} for r in rows]  # fmt: skip
-        body = ("`experiments/bench_sac.py --scaling ...`: our trainer data-parallel over N devices (`SACConfig.data_shards`, "
-                "mesh axis `data`), weak scaling: 128 envs and batch 512 per device, gradients averaged across devices.\n\n"
+        body = ("`experiments/bench_sac.py --scaling ...`: our trainer data-parallel in N shards (`SACConfig.data_shards`, "
+                "mesh axis `data`; placement `devices`: one GPU each, `vmap`: all on one GPU), weak scaling: 128 envs and "
+                "batch 512 per shard, gradients averaged across shards.\n\n"
                 + markdown_table(table, list(table[0])))  # fmt: skip
         update_markdown_section(DOCS, f"bench_sac_scaling_{run.preset}", body, title="Benchmarks")
         print(body)
@@ -185,6 +193,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
         p.add_argument("--unroll", type=int, default=1, help="SACConfig.update_unroll for our trainer")
         p.add_argument("--flat-optimizer", action="store_true", help="SACConfig.flat_optimizer for our trainer")
+        p.add_argument("--placement", default="devices", choices=("devices", "vmap"), help="--scaling shards on devices or vmapped on one")
         p.add_argument(
             "--scaling",
             nargs="+",
