@@ -94,8 +94,7 @@ CHILD = textwrap.dedent(
 )
 
 
-@pytest.fixture(scope="module")
-def four_devices() -> dict:
+def _four_devices() -> dict:
     env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip(),
            "JAX_PLATFORMS": "cpu"}  # fmt: skip
     proc = subprocess.run([sys.executable, "-c", CHILD], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
@@ -104,40 +103,38 @@ def four_devices() -> dict:
     return json.loads(lines[-1][len("RESULT ") :])
 
 
-def test_shard_gradients_average_to_the_global_batch_gradient(four_devices):
-    assert four_devices["devices"] == 4
-    assert four_devices["grad_err_devices"] < 1e-6
-    assert four_devices["grad_err_vmap"] < 1e-6
+def test_four_devices_equal_one_device():
+    """One test (one child interpreter, whichever xdist worker runs it) for all four checks."""
+    r = _four_devices()
+    assert r["devices"] == 4
 
+    # averaged shard gradients = the gradient of the global batch
+    assert r["grad_err_devices"] < 1e-6 and r["grad_err_vmap"] < 1e-6
 
-def test_sac_on_four_devices_equals_one_device(four_devices):
-    """Same global envs and batch split 4 ways: 4 devices give the numbers of one device."""
-    d, v = four_devices["on_devices"], four_devices["on_vmap"]
-    # 8 envs x (4 prefill + 2 x 12 training) steps, counted globally
-    assert d["env_steps"] == v["env_steps"] == 8 * (4 + 24)
-    assert d["buffer"] == v["buffer"] == 8 * 28 // 4  # rows per shard (each shard's buffer has the same fill)
+    # SAC: same global envs and batch split 4 ways; 4 devices give the numbers of one device
+    d, v = r["on_devices"], r["on_vmap"]
+    assert d["env_steps"] == v["env_steps"] == 8 * (4 + 24)  # 8 envs x (4 prefill + 2 x 12 training) steps, counted globally
+    assert d["buffer"] == v["buffer"] == 8 * 28 // 4  # rows per shard (each shard's block has the same fill)
     assert d["episodes"] == v["episodes"] == 8  # one 20-step episode per env so far
-    assert four_devices["obs_count"] == 8 * 28  # the running statistics saw every shard's observations
+    assert r["obs_count"] == 8 * 28  # the running statistics saw every shard's observations
     np.testing.assert_allclose(d["eval_return"], v["eval_return"], rtol=1e-5)
     np.testing.assert_allclose(d["critic_loss"], v["critic_loss"], rtol=1e-5)
-    assert four_devices["agent_max_diff"] < 1e-5 * max(1.0, four_devices["agent_max_abs"])
-    assert four_devices["buffer_max_diff"] < 1e-5
-    assert four_devices["params_moved"] > 1e-4  # it did train
-    assert "data" in four_devices["sharding"]  # env batch stayed split over the mesh
+    assert r["agent_max_diff"] < 1e-5 * max(1.0, r["agent_max_abs"])
+    assert r["buffer_max_diff"] < 1e-5
+    assert r["params_moved"] > 1e-4  # it did train
+    assert "data" in r["sharding"]  # the env batch stayed split over the mesh
 
-
-def test_meta_on_four_devices_equals_one_device(four_devices):
-    d, v = four_devices["meta_devices"], four_devices["meta_vmap"]
+    # meta-knowledge (smoke size)
+    d, v = r["meta_devices"], r["meta_vmap"]
     assert d["env_steps"] == v["env_steps"] == 4 * 32 * 2  # prefill episode + one epoch, 4 envs x 32 steps, counted globally
     for k in ("episode_return", "rec_loss", "critic_loss", "components"):
         np.testing.assert_allclose(d[k], v[k], rtol=1e-5, err_msg=k)
-    assert four_devices["meta_max_diff"] < 1e-4
+    assert r["meta_max_diff"] < 1e-4
 
-
-def test_sweep_over_four_devices_equals_one_device(four_devices):
-    a, b = four_devices["sweep_4"], four_devices["sweep_1"]
-    assert [r["lr_critic"] for r in a] == [r["lr_critic"] for r in b] == [1e-3, 3e-4, 1e-4]  # padding dropped
-    np.testing.assert_allclose([r["eval_return"] for r in a], [r["eval_return"] for r in b], rtol=1e-5)
+    # a sweep spread over 4 devices
+    a, b = r["sweep_4"], r["sweep_1"]
+    assert [m["lr_critic"] for m in a] == [m["lr_critic"] for m in b] == [1e-3, 3e-4, 1e-4]  # padding dropped
+    np.testing.assert_allclose([m["eval_return"] for m in a], [m["eval_return"] for m in b], rtol=1e-5)
 
 
 def test_too_many_shards_is_a_config_error():
