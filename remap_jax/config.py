@@ -559,8 +559,17 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             env=env_config(agent, horizon=max(cur.horizons)),
             epochs=_BODY_EPOCHS[agent],
             rollouts_per_epoch=20,
+            # 1024 envs x 64 updates per vectorized step (update-to-data 1/16): the MJX step costs
+            # about the same at 128 and 1024 envs, so this runs 3.3x the env steps/s of 128 x 8
+            # on an H100 (docs/benchmarks.md)
             sac=SACConfig(
-                hidden=(300, 300, 300, 300), num_envs=128, batch_size=256, replay_size=1_024_000, prefill_steps=100, grad_updates_per_step=8
+                hidden=(300, 300, 300, 300),
+                num_envs=1024,
+                batch_size=256,
+                replay_size=1_024_000,
+                prefill_steps=100,
+                grad_updates_per_step=64,
+                flat_optimizer=True,
             ),
             curriculum=cur,
         )
