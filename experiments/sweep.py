@@ -7,8 +7,8 @@ Every member (grid point x seed) is one lane of ``jax.vmap`` over
 :func:`remap_jax.sac.train.make_train`'s ``run_chunk`` + ``evaluate``: one compile, one program
 per round, all members on the GPU together.  With ``--devices N`` the members are spread over
 N devices (``jax.shard_map`` over a mesh axis ``sweep``, each device vmapping its members; the
-grid is padded with copies of its last member to a multiple of N, and the copies dropped).  Grid names are fields of
-:class:`remap_jax.config.SACHParams`.  Members do not interact, so a member that diverges to
+grid is padded with copies of its last member to a multiple of N, and the copies dropped).
+Grid names are fields of :class:`remap_jax.config.SACHParams`.  Members do not interact, so a member that diverges to
 NaN only marks its own row ``diverged``; the others go on and are reported as usual.
 
 Writes ``OUT/sweep.json`` (one row per member: its hyperparameters, seed, final evaluation
@@ -89,7 +89,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     run, cfg, _ = parse(argv, "sweep.py", lambda ns: preset(ns.preset, ns.env), add)
     points, seeds = members(cfg)
     rows = [(p, s) for p in points for s in seeds]
-    if cfg.sac.data_shards > 1:
+    if parallel.sharded(cfg.sac):
         raise ConfigError("sac.data_shards", cfg.sac.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
     n = -(-len(rows) // cfg.devices) * cfg.devices  # padded to a multiple of the devices
     hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[SACHParams.default(**p) for p, _ in rows]), n)

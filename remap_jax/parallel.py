@@ -25,6 +25,7 @@ devices of a mesh axis ``"sweep"``, the members of one device vmapped.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -46,8 +47,6 @@ def sharded(cfg: SACConfig) -> bool:
 
 def per_shard(cfg: SACConfig) -> SACConfig:
     """The config one shard runs: ``num_envs``, ``batch_size`` and ``replay_size`` divided."""
-    import dataclasses
-
     d = cfg.data_shards
     return dataclasses.replace(cfg, num_envs=cfg.num_envs // d, batch_size=cfg.batch_size // d, replay_size=cfg.replay_size // d)
 
@@ -86,7 +85,10 @@ def map_shards(fn: Callable, cfg: SACConfig, in_sharded: Sequence[Any], out_shar
         return fn
     d = cfg.data_shards
     if cfg.shard_placement == "devices":
-        spec = lambda flags: jax.tree_util.tree_map(lambda f: P(AXIS) if f else P(), flags)  # noqa: E731
+
+        def spec(flags):
+            return jax.tree_util.tree_map(lambda f: P(AXIS) if f else P(), flags)
+
         # check_vma=False: no collective is inserted for us (gradients of replicated parameters
         # stay per shard until `mean`), exactly as under vmap below
         specs = tuple(spec(f) for f in in_sharded)
