@@ -268,6 +268,9 @@ class LowLevelConfig:
     reward: Literal["squared", "absolute"] = "squared"
     action_cost: float = 0.05
     healthy_bonus: float = 1.0
+    # first episode of each training env cut at a random length in [1, H]: episodes then end
+    # spread over time rather than in waves of num_envs, so the epoch advances smoothly
+    stagger_starts: bool = False
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks
     sac: SACConfig = field(default_factory=lambda: SACConfig(hidden=(300, 300, 300, 300)))
@@ -572,6 +575,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
                 flat_optimizer=True,
             ),
             curriculum=cur,
+            stagger_starts=True,
         )
     # small runs: short horizons, scaled schedules
     scale = 0.01 if preset == "smoke" else 0.1

@@ -108,6 +108,9 @@ class SMAIWrapper(Wrapper):
                 "smai_key": jax.random.split(k_next, self.num_envs)}  # fmt: skip
         if self.training:
             info["horizon"] = C.horizon(self.cur, epoch)
+            if self.cfg.stagger_starts:  # first episodes of random length 1..H (LowLevelConfig.stagger_starts)
+                k_stagger = jax.random.fold_in(k_next, 1)
+                info["horizon"] = jax.random.randint(k_stagger, (self.num_envs,), 1, info["horizon"] + 1)
         s = self._with_obs(s.replace(info=info))
         return s.replace(info={**s.info, "last_obs": s.obs}) if "last_obs" in s.info else s
 

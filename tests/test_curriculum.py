@@ -117,3 +117,18 @@ def test_task_targets_unchanged_by_goal_scaling():
     goal = np.asarray(~T.IS_VELOCITY[task.task_id])
     tgt = np.abs(np.asarray(task.target))
     assert tgt[goal].max() > 5.0 and tgt[~goal].max() <= 1.5 + 1e-6
+
+
+def test_staggered_starts_spread_the_first_episodes():
+    """``stagger_starts``: first horizons drawn per env in [1, H]; an env that finishes goes on
+    with the curriculum's horizon, and the first episodes end at those drawn steps."""
+    cur = CurriculumConfig(horizons=(40,), horizon_epochs=(), vel_half_until=0, switches=(0,), switch_epochs=(), perf_switch_prob=0.0)
+    stack = _smai_stack(cur, num_envs=16, stagger_starts=True)
+    s0, (_, _, _, _steps, done, _, horizon) = _rollout(stack, 45)
+    first = np.asarray(s0.info["horizon"])
+    assert first.min() >= 1 and first.max() <= 40 and len(set(first.tolist())) > 4
+    first_done = np.argmax(np.asarray(done) > 0, axis=0) + 1  # step at which each env's first episode ended
+    np.testing.assert_array_equal(first_done, first)
+    np.testing.assert_array_equal(np.asarray(horizon)[-1], 40)  # later episodes: the curriculum's H
+    plain = _smai_stack(cur, num_envs=16).reset(jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(plain.info["horizon"], 40)
