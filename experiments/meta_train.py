@@ -48,10 +48,8 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Arra
         return row, z, info, jnp.argmax(logits, -1)
 
     outs = [one(k) for k in jax.random.split(key, cfg.eval_rounds)]
-    row = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *[o[0] for o in outs])
-    z = np.concatenate([np.asarray(o[1]) for o in outs], axis=1)  # (T, E, D)
-    info = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *[o[2] for o in outs])
-    pred = np.concatenate([np.asarray(o[3]) for o in outs], axis=1)
+    # the rounds side by side along the env axis: z (T, E, D), the rest (T, E)
+    row, z, info, pred = jax.tree_util.tree_map(lambda *a: np.concatenate([np.asarray(x) for x in a], axis=1), *outs)
     y = row["task_id"]
     warm = min(10, cfg.context_len)  # steps of context before the prediction is judged
     acc_all, acc_warm = float(np.mean(pred[1:] == y[1:])), float(np.mean(pred[warm:] == y[warm:]))

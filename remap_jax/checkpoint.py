@@ -11,12 +11,15 @@ folder; nothing on disk is touched by a failed restore.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+from remap_jax.config import ConfigError, from_dict, to_dict
 
 
 class CheckpointError(RuntimeError):
@@ -122,8 +125,6 @@ class Checkpointer:
         if expect_config is not None:
             saved = meta.get("config", {})
             if config_type is not None:
-                from remap_jax.config import ConfigError, from_dict, to_dict
-
                 try:
                     saved = to_dict(from_dict(config_type, saved))
                 except ConfigError as e:
@@ -156,6 +157,28 @@ class Checkpointer:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def save_frozen(directory: str | Path, record: str, state: Any, config: Any, **meta: Any) -> Path:
+    """A trained module as later stages load it: ``directory/params`` (orbax, a new step each
+    save, the last two kept) and ``directory/record`` (JSON: its config and ``meta``)."""
+    d = Path(directory)
+    with Checkpointer(d / "params", max_to_keep=2) as ck:
+        ck.save((ck.latest_step() or 0) + 1, state, config=to_dict(config))
+    write_json(d / record, {"config": to_dict(config), **meta})
+    return d
+
+
+def restore_frozen(directory: str | Path, record: str, make_template: Callable[[], Any], config: Any, what: str) -> Any:
+    """The state :func:`save_frozen` wrote for ``config`` (read through ``from_dict``, so older
+    saves with fewer fields load) into ``make_template()``, which is only called once ``record``
+    is there; a clear error names ``what`` when it is not."""
+    d = Path(directory)
+    if not (d / record).exists():
+        raise CheckpointNotFoundError(f"no {what} in {d} ({record} missing)")
+    with Checkpointer(d / "params") as ck:
+        state, _ = ck.restore(make_template(), expect_config=to_dict(config), config_type=type(config))
+    return state
 
 
 def write_json(path: str | Path, obj: Any) -> None:

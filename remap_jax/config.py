@@ -322,6 +322,14 @@ def _nonneg(name: str, value: int | float) -> None:
         raise ConfigError(name, value, "a finite number >= 0")
 
 
+def _positive_ints(prefix: str, cfg: Any, names: tuple[str, ...]) -> None:
+    """Each field ``names`` of ``cfg`` must be an integer > 0."""
+    for n in names:
+        v = getattr(cfg, n)
+        if not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+
+
 def _one_of(name: str, value: Any, allowed: tuple[Any, ...]) -> None:
     if value not in allowed:
         raise ConfigError(name, value, f"one of {allowed}")
@@ -366,10 +374,7 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
 
 
 def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
-    for n in ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "data_shards", "update_unroll"):
-        v = getattr(cfg, n)
-        if not isinstance(v, int) or v <= 0:
-            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _positive_ints(prefix, cfg, ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "data_shards", "update_unroll"))
     _nonneg(f"{prefix}.prefill_steps", cfg.prefill_steps)
     if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
         raise ConfigError(f"{prefix}.hidden", cfg.hidden, "a non-empty tuple of positive widths")
@@ -404,22 +409,23 @@ def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
     validate_env(cfg.env, f"{prefix}.env")
     if cfg.env.name != "simplified":
         raise ConfigError(f"{prefix}.env.name", cfg.env.name, "'simplified' (meta-knowledge is learned on the simplified agent)")
-    for n in (
-        "context_len",
-        "latent_dim",
-        "gru_hidden",
-        "decoder_hidden",
-        "epochs",
-        "trajectories_per_epoch",
-        "rec_steps_per_epoch",
-        "rec_batch_size",
-        "latent_buffer_size",
-        "epochs_per_chunk",
-        "eval_rounds",
-    ):
-        v = getattr(cfg, n)
-        if not isinstance(v, int) or v <= 0:
-            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _positive_ints(
+        prefix,
+        cfg,
+        (
+            "context_len",
+            "latent_dim",
+            "gru_hidden",
+            "decoder_hidden",
+            "epochs",
+            "trajectories_per_epoch",
+            "rec_steps_per_epoch",
+            "rec_batch_size",
+            "latent_buffer_size",
+            "epochs_per_chunk",
+            "eval_rounds",
+        ),
+    )
     if cfg.context_len > cfg.env.horizon:
         raise ConfigError(f"{prefix}.context_len", cfg.context_len, f"<= {prefix}.env.horizon={cfg.env.horizon}")
     validate_sac(cfg.sac, f"{prefix}.sac")
@@ -456,17 +462,10 @@ def validate_curriculum(cfg: CurriculumConfig, prefix: str = "curriculum") -> No
 def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     validate_env(cfg.env, f"{prefix}.env")
     _one_of(f"{prefix}.env.name", cfg.env.name, BODIES)
-    for n in ("epochs", "rollouts_per_epoch"):
-        v = getattr(cfg, n)
-        if not isinstance(v, int) or v <= 0:
-            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _positive_ints(prefix, cfg, ("epochs", "rollouts_per_epoch", "chunk_steps", "checkpoint_every"))
     _one_of(f"{prefix}.reward", cfg.reward, ("squared", "absolute"))
     for n in ("action_cost", "healthy_bonus"):
         _nonneg(f"{prefix}.{n}", getattr(cfg, n))
-    for n in ("chunk_steps", "checkpoint_every"):
-        v = getattr(cfg, n)
-        if not isinstance(v, int) or v <= 0:
-            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
     if cfg.env.horizon < max(cfg.curriculum.horizons):
         raise ConfigError(f"{prefix}.env.horizon", cfg.env.horizon, f">= the longest curriculum horizon {max(cfg.curriculum.horizons)}")
     validate_sac(cfg.sac, f"{prefix}.sac")
@@ -474,10 +473,11 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
 
 
 def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
-    for n in ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes", "adaptation_rounds", "stride_batch"):
-        v = getattr(cfg, n)
-        if not isinstance(v, int) or v <= 0:
-            raise ConfigError(f"{prefix}.{n}", v, "an integer > 0")
+    _positive_ints(
+        prefix,
+        cfg,
+        ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes", "adaptation_rounds", "stride_batch"),
+    )
     _one_of(f"{prefix}.target_source", cfg.target_source, ("task", "inferred"))
     _nonneg(f"{prefix}.stride_cost", cfg.stride_cost)
     _positive(f"{prefix}.velocity_limit", cfg.velocity_limit)
@@ -700,7 +700,7 @@ def from_dict(cls: type, data: dict) -> Any:
         default, v = getattr(base, f.name), data[f.name]
         if is_dataclass(default):
             values[f.name] = from_dict(type(default), v)
-        elif isinstance(default, tuple) or (isinstance(v, list) and f.name in ("hidden", "stride_hidden")):
+        elif isinstance(default, tuple):
             values[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         else:
             values[f.name] = v

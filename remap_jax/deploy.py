@@ -198,11 +198,13 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             def put(name, v):
                 return write(c.records[name], c.hl, close, v)
 
+            k_used = stride_of(c.p_act, K)  # the stride that just ended
+
             rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2), "correct": put("correct", (c.u == true_id) * 1.0),
-                   "stride": put("stride", stride_of(c.p_act, K)), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
+                   "stride": put("stride", k_used), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
                    "command": put("command", c.m), "channel": put("channel", c.u), "fell": jnp.maximum(c.records["fell"], fell * 1.0)}  # fmt: skip
             q_u = stack.task_quantity(s, c.u)
-            p_rew = -jnp.abs(c.m - q_u) - cfg.stride_cost * stride_of(c.p_act, K)
+            p_rew = -jnp.abs(c.m - q_u) - cfg.stride_cost * k_used
             st, buf = c.stride, c.buffer
             if adapt:
                 tr = L.Transition(c.p_obs, c.p_act, p_rew, c.p_obs, jnp.ones((n,)), jnp.zeros((n,)))
@@ -224,8 +226,8 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
 
 def summarize(records: dict) -> dict:
     """The ``eval.json`` numbers (SPEC section 3) from records with a leading seed axis:
-        ``sq_error (S, E, HL)``, ``correct (S, E, HL)``, ``fell (S, E)``, ``task_id (S, E)``,
-        ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
+    ``sq_error (S, E, HL)``, ``correct (S, E, HL)``, ``fell (S, E)``, ``task_id (S, E)``,
+    ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
     seeds; per-task curves: mean and std over all episodes of all seeds."""
     sq, cor = np.asarray(records["sq_error"], np.float64), np.asarray(records["correct"], np.float64)
     tid = np.asarray(records["task_id"])

@@ -51,13 +51,14 @@ def run_chunks(
 ) -> tuple[Any, int]:
     """Chunks ``start .. n_chunks - 1`` of ``chunk_fn(state, chunk_index) -> (state, metrics)``.
 
-        Steps (the log's and the checkpoints') count ``steps_per_chunk`` per chunk; ``start`` is a
-        chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
-        to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every`` chunks, at the end, and
-        before ``max_wall_s``.  A non-finite value under ``finite_keys`` raises
-        :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds values
-        (e.g. env steps) to the checkpoint's metadata; ``stop(state)`` ends the run early (after
-    a checkpoint), e.g. once a curriculum has run its epochs.  Returns ``(state, chunks_done)``.
+    Steps (the log's and the checkpoints') count ``steps_per_chunk`` per chunk; ``start`` is a
+    chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
+    to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every``
+    chunks, at the end, and before ``max_wall_s``.  A non-finite value under ``finite_keys``
+    raises :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds
+    values (e.g. env steps) to the checkpoint's metadata; ``stop(state)`` ends the run early
+    (after a checkpoint), e.g. once a curriculum has run its epochs.  Returns
+    ``(state, chunks_done)``.
     """
     t0 = time.perf_counter()
     done = start

@@ -35,8 +35,8 @@ from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import curriculum as C
 from remap_jax import parallel
-from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
-from remap_jax.config import LowLevelConfig, SACHParams, to_dict, validate
+from remap_jax.checkpoint import restore_frozen, save_frozen
+from remap_jax.config import LowLevelConfig, SACHParams, validate
 from remap_jax.sac.agent import AgentState, make_agent
 from remap_jax.sac.train import SACProgram, make_train
 
@@ -203,21 +203,15 @@ def evaluate_commands(prog: SACProgram, agent_state: AgentState, key: jax.Array,
 
 
 def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: AgentState, **meta) -> Path:
-    """The trained controller as deployment loads it: the agent state (orbax, a new step each
-    save, older ones kept) and ``controller.json`` (its config and ``meta``: env steps, ...)."""
-    d = Path(directory)
-    ck = Checkpointer(d / "params", max_to_keep=2)
-    ck.save((ck.latest_step() or 0) + 1, agent_state, config=to_dict(cfg))
-    ck.close()
-    write_json(d / "controller.json", {"config": to_dict(cfg), **meta})
-    return d
+    """The trained controller as deployment loads it: the agent state and ``controller.json``
+    (its config and ``meta``: env steps, ...)."""
+    return save_frozen(directory, "controller.json", agent_state, cfg, **meta)
 
 
 def load_controller(directory: str | Path, cfg: LowLevelConfig, obs_size: int, act_size: int) -> AgentState:
     """The agent state saved by :func:`save_controller` for ``cfg`` (checked against it)."""
-    d = Path(directory)
-    if not (d / "controller.json").exists():
-        raise CheckpointNotFoundError(f"no trained controller in {d} (controller.json missing)")
-    template = make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
-    state, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg), config_type=LowLevelConfig)
-    return state
+
+    def template() -> AgentState:
+        return make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
+
+    return restore_frozen(directory, "controller.json", template, cfg, "trained controller")

@@ -22,7 +22,6 @@ is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task rewar
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -32,8 +31,8 @@ import optax
 import envs
 from remap_jax import dpmm, parallel, replay
 from remap_jax import vae as V
-from remap_jax.checkpoint import Checkpointer, CheckpointNotFoundError, write_json
-from remap_jax.config import ConfigError, DPMMHParams, MetaConfig, MetaHParams, SACHParams, to_dict, validate
+from remap_jax.checkpoint import restore_frozen, save_frozen
+from remap_jax.config import ConfigError, DPMMHParams, MetaConfig, MetaHParams, SACHParams, validate
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
 
@@ -258,29 +257,24 @@ class MetaModule(NamedTuple):
 
 def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
     """``directory/params`` (orbax) + ``directory/meta_module.json`` (config and ``meta``)."""
-    d = Path(directory)
-    ck = Checkpointer(d / "params", max_to_keep=2)
-    ck.save((ck.latest_step() or 0) + 1, MetaModule(state.vae_params, state.prior, state.agent), config=to_dict(cfg))
-    ck.close()
-    write_json(d / "meta_module.json", {"config": to_dict(cfg), **meta})
+    save_frozen(directory, "meta_module.json", MetaModule(state.vae_params, state.prior, state.agent), cfg, **meta)
 
 
 def load_module(directory, cfg: MetaConfig) -> MetaModule:
     """The module saved by :func:`save_module` for ``cfg`` (clear errors when it is missing, made
     with another config, or unreadable)."""
-    d = Path(directory)
-    if not (d / "meta_module.json").exists():
-        raise CheckpointNotFoundError(f"no meta-knowledge module in {d} (meta_module.json missing)")
-    prog = make_meta(cfg)
-    ex = {
-        "ctx": jnp.zeros((1, cfg.context_len, 5)),
-        "mask": jnp.zeros((1, cfg.context_len)),
-        "a": jnp.zeros((1, 1)),
-        "s": jnp.zeros((1, 2)),
-    }
-    key = jax.random.PRNGKey(0)
-    params = prog.vae.init(key, ex["ctx"], ex["mask"], ex["a"], ex["s"], key)
-    prior = dpmm.init(key, cfg.dpmm, jax.random.normal(key, (cfg.latent_buffer_size, cfg.latent_dim)))
-    template = MetaModule(params, prior, prog.agent.init(key, SACHParams.default()))
-    module, _ = Checkpointer(d / "params").restore(template, expect_config=to_dict(cfg), config_type=MetaConfig)
-    return module
+
+    def template() -> MetaModule:
+        prog = make_meta(cfg)
+        ex = {
+            "ctx": jnp.zeros((1, cfg.context_len, 5)),
+            "mask": jnp.zeros((1, cfg.context_len)),
+            "a": jnp.zeros((1, 1)),
+            "s": jnp.zeros((1, 2)),
+        }
+        key = jax.random.PRNGKey(0)
+        params = prog.vae.init(key, ex["ctx"], ex["mask"], ex["a"], ex["s"], key)
+        prior = dpmm.init(key, cfg.dpmm, jax.random.normal(key, (cfg.latent_buffer_size, cfg.latent_dim)))
+        return MetaModule(params, prior, prog.agent.init(key, SACHParams.default()))
+
+    return restore_frozen(directory, "meta_module.json", template, cfg, "meta-knowledge module")
