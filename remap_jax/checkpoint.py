@@ -182,8 +182,10 @@ def restore_frozen(directory: str | Path, record: str, make_template: Callable[[
 
 
 def write_json(path: str | Path, obj: Any) -> None:
-    """Write JSON atomically (temporary file then rename), so a crash leaves the old file."""
+    """Write JSON atomically (temporary file then rename), so a crash leaves the old file; the
+    folder is created if needed."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(json_ready(obj), indent=2, sort_keys=True))
     tmp.replace(path)

@@ -28,6 +28,17 @@ def test_bench_envs_rejects_unknown_env(tmp_path):
         bench_envs.main(["--preset", "smoke", "--out", str(tmp_path), "--envs", "humanoid", "--no-docs"])
 
 
+def test_pipeline_stage_records_a_given_module_in_a_fresh_folder(tmp_path):
+    """A stage whose module is given (``--train auto`` with checkpoints/) writes nothing else:
+    its DONE.json must still land in a folder that does not exist yet, and a rerun skips it."""
+    from rich.console import Console
+
+    calls = []
+    rec = pipeline._stage(tmp_path, "meta", lambda: calls.append(1) or {"source": "checkpoints/meta", "trained": False}, Console())
+    assert json.loads((tmp_path / "meta" / "DONE.json").read_text()) == rec and rec["trained"] is False and "wall_s" in rec
+    assert pipeline._stage(tmp_path, "meta", lambda: calls.append(1) or {}, Console()) == rec and calls == [1]
+
+
 @pytest.mark.mjx
 @pytest.mark.xdist_group("halfcheetah")
 def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
