@@ -75,29 +75,6 @@ def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:
     }
 
 
-def stage_envs(cfg: PipelineConfig, out: Path, seed: int) -> list[dict]:
-    names = ("simplified", *cfg.agents)
-    rows = []
-    with Progress() as progress:
-        task = progress.add_task("envs stage", total=len(names))
-        for name in names:
-            d = out / "envs" / name
-            done_file = d / "DONE.json"
-            if done_file.exists():
-                rows.append(json.loads(done_file.read_text()))
-                progress.console.print(f"[dim]envs/{name}: done already, skipped")
-            else:
-                sac = cfg.meta.sac if name == "simplified" else cfg.low_level.sac
-                steps = cfg.meta.env.horizon if name == "simplified" else cfg.low_level.env.horizon
-                row = random_rollout(name, sac.num_envs, steps, seed)
-                d.mkdir(parents=True, exist_ok=True)
-                write_json(done_file, row)
-                rows.append(row)
-                progress.console.print(f"envs/{name}: {row['steps_per_s']:,.0f} steps/s, mean reward {row['mean_reward']:.3f}")
-            progress.advance(task)
-    return rows
-
-
 def _stage(out: Path, name: str, fn, console) -> dict:
     """Run ``fn() -> dict`` unless ``out/name/DONE.json`` exists; the record gets the wall time."""
     done = out / name / "DONE.json"
@@ -109,6 +86,25 @@ def _stage(out: Path, name: str, fn, console) -> dict:
     write_json(done, rec)
     console.print(f"{name}: done in {rec['wall_s']:.0f} s")
     return rec
+
+
+def stage_envs(cfg: PipelineConfig, out: Path, seed: int) -> list[dict]:
+    names = ("simplified", *cfg.agents)
+    rows = []
+    with Progress() as progress:
+        task = progress.add_task("envs stage", total=len(names))
+        for name in names:
+
+            def roll(name=name) -> dict:
+                sac = cfg.meta.sac if name == "simplified" else cfg.low_level.sac
+                steps = cfg.meta.env.horizon if name == "simplified" else cfg.low_level.env.horizon
+                row = random_rollout(name, sac.num_envs, steps, seed)
+                progress.console.print(f"envs/{name}: {row['steps_per_s']:,.0f} steps/s, mean reward {row['mean_reward']:.3f}")
+                return row
+
+            rows.append(_stage(out, f"envs/{name}", roll, progress.console))
+            progress.advance(task)
+    return rows
 
 
 def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: str | None, low_dirs: dict[str, str], console) -> dict:
