@@ -12,7 +12,8 @@ One epoch, all inside one jit:
 2. **task inference**: ``rec_steps_per_epoch`` Adam steps on ``L_I = L_rec + beta_KL KL`` with
    the DPMM frozen (:func:`remap_jax.vae.inference_loss`).
 3. **DPMM**: one :func:`remap_jax.dpmm.update` (MemoVB passes, birth, merge) on a buffer of
-   ``latent_buffer_size`` fresh latents with the encoder frozen; the first epoch initialises the
+   ``latent_buffer_size`` fresh posterior samples (:func:`remap_jax.vae.latent_samples`) with
+   the encoder frozen; the first epoch initialises the
    mixture from that buffer, until then the KL is to ``N(0, I)``.
 
 ``run_epochs(state, hp, n)`` runs ``n`` epochs as a ``lax.scan``; ``hp = MetaSweep(meta, sac)``
@@ -205,9 +206,10 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         )
         rec = jax.tree_util.tree_map(jnp.mean, rec)
 
-        # 3. the DPMM on fresh latents with the encoder frozen
+        # 3. the DPMM on fresh latent samples with the encoder frozen
+        k_lat, k_eps = jax.random.split(k_lat)
         rows = replay.sample(buf, k_lat, cfg.latent_buffer_size // d)
-        z, task_id = latent(params, rows["ctx"], rows["mask"]), rows["task_id"]
+        z, task_id = V.latent_samples(vae, params, rows["ctx"], rows["mask"], k_eps), rows["task_id"]
         if shards:  # every shard fits the DPMM on the whole latent buffer
             z, task_id = jax.lax.all_gather((z, task_id), parallel.AXIS, tiled=True)
         # the first epoch initialises the mixture from these latents; later ones warm-start it

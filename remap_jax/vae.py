@@ -97,8 +97,26 @@ class VAE(nn.Module):
 
     def __call__(self, ctx, mask, a, s, key):
         mean, logvar = self.encoder(ctx, mask)
-        z = mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
+        z = sample_latent(mean, logvar, key)
         return (mean, logvar, z), self.decoder(z, a, s)
+
+
+def sample_latent(mean: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
+    """``z = mean + exp(logvar / 2) * eps``, ``eps ~ N(0, I)`` (the reparameterisation trick)."""
+    return mean + jnp.exp(0.5 * logvar) * jax.random.normal(key, mean.shape)
+
+
+def latent_samples(vae: VAE, params, ctx: jax.Array, mask: jax.Array, key: jax.Array) -> jax.Array:
+    """Posterior samples of the latent of each context, the observations the DPMM is fitted on
+    (paper section `vi_dpmm`: "the latent samples generated from recent context windows").
+
+    Samples, not the encoder means: the prior must model the aggregate posterior. Where the
+    means of a latent dimension vary less than its posterior variance (an unused dimension: a
+    constant mean), a mixture fitted on the means gets a component variance far below the
+    posterior's, and the KL of ``L_I`` from the posteriors to that mixture grows without bound;
+    fitted on samples, each component's variance includes the posterior variance."""
+    mean, logvar = vae.apply(params, ctx, mask, method=VAE.encode)
+    return sample_latent(mean, logvar, key)
 
 
 def reconstruction_loss(pred: tuple, s_next: jax.Array, r: jax.Array, y: jax.Array, hp: MetaHParams) -> tuple[jax.Array, dict]:

@@ -38,6 +38,32 @@ def test_kl_terms_by_hand_and_prior_switch():
     np.testing.assert_allclose(V.prior_kl(mean, logvar, state, jnp.array(True)), dpmm.mixture_kl(mean, logvar, state), rtol=1e-6)
 
 
+def test_dpmm_is_fitted_on_posterior_samples_so_an_unused_dimension_keeps_the_kl_bounded():
+    """The latent buffer holds samples z ~ q(z|c): for copies of one context their mean and std
+    are the encoder's; and why samples: on a dimension with a constant mean and unit posterior
+    variance (an unused one), a mixture fitted on the means has a vanishing variance there and
+    the KL from the posteriors to it explodes, while one fitted on samples keeps it small."""
+    vae = V.VAE(hidden=8, latent_dim=3, decoder_hidden=8)
+    ctx = jnp.broadcast_to(jax.random.normal(jax.random.PRNGKey(0), (1, 6, 5)), (20000, 6, 5))
+    mask = jnp.ones((20000, 6))
+    params = vae.init(jax.random.PRNGKey(1), ctx[:1], mask[:1], jnp.zeros((1, 1)), jnp.zeros((1, 2)), jax.random.PRNGKey(2))
+    z = V.latent_samples(vae, params, ctx, mask, jax.random.PRNGKey(3))
+    mean, logvar = vae.apply(params, ctx[:1], mask[:1], method=V.VAE.encode)
+    np.testing.assert_allclose(z.std(0), np.exp(0.5 * np.asarray(logvar[0])), rtol=0.03)
+    np.testing.assert_allclose(z.mean(0), mean[0], atol=0.03 * float(np.exp(0.5 * np.asarray(logvar).max())))
+
+    # posteriors: dim 0 in two tight clusters at +-2, dim 1 unused (mean 0.5, variance 1)
+    n, k = 2000, jax.random.split(jax.random.PRNGKey(4), 3)
+    mu = jnp.stack([jnp.where(jnp.arange(n) % 2 == 0, 2.0, -2.0) + 0.05 * jax.random.normal(k[0], (n,)), jnp.full((n,), 0.5)], -1)
+    lv = jnp.log(jnp.array([0.01, 1.0])) * jnp.ones((n, 2))
+    cfg = DPMMConfig(k_max=6)
+    on_means, _ = dpmm.fit(k[1], mu, cfg)
+    on_samples, _ = dpmm.fit(k[1], V.sample_latent(mu, lv, k[2]), cfg)
+    kl_means, kl_samples = float(dpmm.mixture_kl(mu, lv, on_means).mean()), float(dpmm.mixture_kl(mu, lv, on_samples).mean())
+    assert kl_samples < 2.0, kl_samples
+    assert kl_means > 100.0, kl_means
+
+
 def test_encoder_mask_ignores_padded_steps_and_push_shifts():
     enc = V.Encoder(hidden=8, latent_dim=3)
     ctx = jax.random.normal(jax.random.PRNGKey(0), (2, 6, 5))
