@@ -13,8 +13,8 @@ One epoch, all inside one jit:
    the DPMM frozen (:func:`remap_jax.vae.inference_loss`).
 3. **DPMM**: one :func:`remap_jax.dpmm.update` (MemoVB passes, birth, merge) on a buffer of
    ``latent_buffer_size`` fresh posterior samples (:func:`remap_jax.vae.latent_samples`) with
-   the encoder frozen; the first epoch initialises the
-   mixture from that buffer, until then the KL is to ``N(0, I)``.
+   the encoder frozen; the first epoch initialises the mixture from that buffer, until then
+   the KL is to ``N(0, I)``.
 
 ``run_epochs(state, hp, n)`` runs ``n`` epochs as a ``lax.scan``; ``hp = MetaSweep(meta, sac)``
 is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task reward
