@@ -21,6 +21,7 @@ synchronised around each.  Rows go to ``OUT/bench_sac_update.json`` and the tabl
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -28,6 +29,8 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+
+from remap_jax.cli import main_guard, parse
 
 FLAG_SETS = {
     "default": "",
@@ -121,18 +124,14 @@ def write_docs(rows: list[dict], preset: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
-    import argparse
+    def add(p):
+        p.add_argument("--flag-sets", nargs="+", default=list(FLAG_SETS), choices=list(FLAG_SETS))
+        p.add_argument("--unrolls", nargs="+", type=int, default=[1, 8])
+        p.add_argument("--repeats", type=int, default=5)
+        p.add_argument("--no-docs", action="store_true")
+        p.add_argument("--child", default=None, help=argparse.SUPPRESS)
 
-    p = argparse.ArgumentParser("bench_sac_update.py")
-    p.add_argument("--preset", default="cpu", choices=list(SIZES))
-    p.add_argument("--out", required=True)
-    p.add_argument("--flag-sets", nargs="+", default=list(FLAG_SETS), choices=list(FLAG_SETS))
-    p.add_argument("--unrolls", nargs="+", type=int, default=[1, 8])
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-docs", action="store_true")
-    p.add_argument("--child", default=None, help=argparse.SUPPRESS)
-    ns = p.parse_args(argv)
+    _, _, ns = parse(argv, "bench_sac_update.py", None, add)
     if ns.child is not None:
         rows = child(ns.preset, ns.child, ns.unrolls, ns.repeats, ns.seed)
         Path(ns.out).write_text(json.dumps(rows))
@@ -158,4 +157,4 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    main_guard(main)

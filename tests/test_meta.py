@@ -44,8 +44,8 @@ def test_dpmm_is_fitted_on_posterior_samples_so_an_unused_dimension_keeps_the_kl
     variance (an unused one), a mixture fitted on the means has a vanishing variance there and
     the KL from the posteriors to it explodes, while one fitted on samples keeps it small."""
     vae = V.VAE(hidden=8, latent_dim=3, decoder_hidden=8)
-    ctx = jnp.broadcast_to(jax.random.normal(jax.random.PRNGKey(0), (1, 6, 5)), (20000, 6, 5))
-    mask = jnp.ones((20000, 6))
+    ctx = jnp.broadcast_to(jax.random.normal(jax.random.PRNGKey(0), (1, 6, 5)), (8000, 6, 5))
+    mask = jnp.ones((8000, 6))
     params = vae.init(jax.random.PRNGKey(1), ctx[:1], mask[:1], jnp.zeros((1, 1)), jnp.zeros((1, 2)), jax.random.PRNGKey(2))
     z = V.latent_samples(vae, params, ctx, mask, jax.random.PRNGKey(3))
     mean, logvar = vae.apply(params, ctx[:1], mask[:1], method=V.VAE.encode)

@@ -1,0 +1,65 @@
+"""Every ``python experiments/X.py ...`` command that the README's code blocks and the
+experiment files' docstrings show parses: its flags exist and its config validates (nothing runs)."""
+
+import ast
+import importlib
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+COMMAND = re.compile(r"python experiments/(\w+)\.py\s+(.*)")
+
+
+def _logical_lines(text: str) -> list[str]:
+    """Lines with ``\\`` continuations joined (docstrings hold them as ``\\\\`` before parsing)."""
+    return re.sub(r"\\\s*\n\s*", " ", text).splitlines()
+
+
+def documented_commands() -> list[tuple[str, str, str]]:
+    """``(where, script, arguments)`` of each documented command line."""
+    sources = []
+    readme = (ROOT / "README.md").read_text()
+    sources += [("README.md", block) for block in re.findall(r"```bash\n(.*?)```", readme, re.S)]
+    for path in sorted((ROOT / "experiments").glob("*.py")):
+        doc = ast.get_docstring(ast.parse(path.read_text())) or ""
+        sources.append((f"experiments/{path.name}", doc))
+    found = []
+    for where, text in sources:
+        for line in _logical_lines(text):
+            m = COMMAND.search(line)
+            if m:
+                args = m.group(2).split("#")[0].replace("[", "").replace("]", "")
+                found.append((where, m.group(1), args.strip()))
+    return found
+
+
+class _Parsed(Exception):
+    pass
+
+
+COMMANDS = documented_commands()
+
+
+def test_the_docs_show_commands_of_every_experiment():
+    shown = {script for _, script, _ in COMMANDS}
+    assert shown == {p.stem for p in (ROOT / "experiments").glob("*.py")}, shown
+
+
+@pytest.mark.parametrize(("where", "script", "args"), COMMANDS, ids=[f"{w}:{s}:{i}" for i, (w, s, _) in enumerate(COMMANDS)])
+def test_documented_command_parses(where, script, args, monkeypatch):
+    mod = importlib.import_module(script)
+    real = mod.parse
+
+    def parse_then_stop(*a, **kw):
+        real(*a, **kw)
+        raise _Parsed
+
+    monkeypatch.setattr(mod, "parse", parse_then_stop)
+    with pytest.raises(_Parsed):
+        try:
+            mod.main(shlex.split(args))
+        except SystemExit as e:  # argparse / tyro reject the flags
+            raise AssertionError(f"{where}: `python experiments/{script}.py {args}` does not parse") from e
