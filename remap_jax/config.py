@@ -608,6 +608,14 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
     )
 
 
+# The meta presets' Normal-Gamma prior on the latents: component variances near 4x the latent
+# buffer's (standardised) variance, with the weight of 10 pseudo-observations. The default
+# (a0=1, sF=1) cut each task into 2-3 components on the `cpu` preset (10-12 components, ARI
+# 0.41-0.61 over two seeds); this one gave 4-5 components, ARI 0.67-0.71, task accuracy 0.975-0.979
+# and better returns (docs/results.md, "DPMM prior strength").
+META_DPMM_PRIOR = {"a0": 10.0, "sF": 4.0}
+
+
 def meta_preset(preset: str) -> MetaConfig:
     _one_of("preset", preset, PRESETS)
     if preset == "paper":
@@ -615,7 +623,7 @@ def meta_preset(preset: str) -> MetaConfig:
             sac=SACConfig(
                 hidden=(256, 256), num_envs=80, batch_size=512, replay_size=1_000_000, prefill_steps=200, grad_updates_per_step=1
             ),
-            dpmm=DPMMConfig(k_max=16, num_batches=4, passes=2, birth_components=4),
+            dpmm=DPMMConfig(k_max=16, num_batches=4, passes=2, birth_components=4, **META_DPMM_PRIOR),
         )
     if preset == "smoke":
         return MetaConfig(
@@ -631,7 +639,7 @@ def meta_preset(preset: str) -> MetaConfig:
             epochs_per_chunk=1,
             eval_rounds=1,
             sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=512, prefill_steps=8),
-            dpmm=DPMMConfig(k_max=8, num_batches=2, passes=1, birth_components=2),
+            dpmm=DPMMConfig(k_max=8, num_batches=2, passes=1, birth_components=2, **META_DPMM_PRIOR),
         )
     return MetaConfig(
         epochs=300,  # about 16 minutes on 2 CPU cores
@@ -640,7 +648,7 @@ def meta_preset(preset: str) -> MetaConfig:
         rec_batch_size=512,
         latent_buffer_size=2048,
         sac=SACConfig(hidden=(128, 128), num_envs=32, batch_size=256, replay_size=200_000, prefill_steps=50),
-        dpmm=DPMMConfig(k_max=12, num_batches=4, passes=2, birth_components=4),
+        dpmm=DPMMConfig(k_max=12, num_batches=4, passes=2, birth_components=4, **META_DPMM_PRIOR),
     )
 
 
