@@ -8,10 +8,11 @@ The program is :func:`remap_jax.meta.make_meta`, run ``epochs_per_chunk`` epochs
 chunk.  Writes ``config.json``, ``metrics.jsonl`` (episode return, reward, every loss term,
 DPMM components and ELBO, env steps, wall time), TensorBoard events, orbax checkpoints
 (``--resume``), and at the end: ``meta_module/`` (the frozen module deployment loads),
-``eval.json`` (decoder task accuracy on held-out task instances, DPMM components and ARI
-against the four tasks, tracking error per task) and the plots ``reward_curve.png``,
-``latent_tsne.png``, ``confusion.png``, ``tracking.png`` (also after a stop by ``--max-wall-s``,
-with ``finished: false``; ``--resume`` then continues and rewrites them).
+``eval.json`` (decoder task accuracy on held-out task instances; DPMM components, their ARI and
+purity against the four tasks and the task counts per component; tracking error per task) and
+the plots ``reward_curve.png``, ``latent_tsne.png``, ``confusion.png``, ``tracking.png`` (also
+after a stop by ``--max-wall-s``, with ``finished: false``; ``--resume`` then continues and
+rewrites them).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
 from remap_jax.driver import resume_state, run_chunks
-from remap_jax.meta import MetaProgram, MetaState, MetaSweep, make_meta, save_module
+from remap_jax.meta import MetaProgram, MetaState, MetaSweep, component_task_counts, label_purity, make_meta, save_module
 from remap_jax.runlog import RunDir
 
 
@@ -55,6 +56,7 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Arra
     acc_all, acc_warm = float(np.mean(pred[1:] == y[1:])), float(np.mean(pred[warm:] == y[warm:]))
     zs, ys = z[warm:].reshape(-1, z.shape[-1]), y[warm:].reshape(-1)
     labels = np.asarray(dpmm.predict(state.prior, jnp.asarray(zs)))
+    counts = np.asarray(component_task_counts(labels, ys, cfg.dpmm.k_max)).astype(int)
     quantity = np.where(np.isin(y, (2, 3)), info["v"], info["x"])
     err = np.abs(quantity - info["target"])
     last = max(1, min(20, err.shape[0] // 4))
@@ -65,6 +67,9 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Arra
             f"task_accuracy_after_{warm}_steps": acc_warm,
             "dpmm_components": float(dpmm.n_effective(state.prior)),
             "dpmm_ari": float(adjusted_rand_score(ys, labels)),
+            "dpmm_purity": float(label_purity(labels, ys, cfg.dpmm.k_max)),
+            # held-out latents per component (the components that hold any), one count per task
+            "dpmm_task_counts": {str(k): counts[k].tolist() for k in np.nonzero(counts.sum(1))[0]},
             "tracking_error_final_per_task": per_task,
             "episode_return": float(np.mean(np.sum(row["reward"], axis=0))),
             "episodes": int(y.shape[1]),

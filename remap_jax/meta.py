@@ -216,7 +216,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         start = jax.lax.cond(state.fitted, lambda: state.prior, lambda: dpmm.init(k_prior, cfg.dpmm, z, hp.dpmm))
         prior, p_info = dpmm.update(start, z)
         labels = dpmm.predict(prior, z)
-        acc_prior = _label_agreement(labels, task_id, cfg.dpmm.k_max)
+        acc_prior = label_purity(labels, task_id, cfg.dpmm.k_max)
         steps = rounds * horizon * n_env
         state = MetaState(params, vae_opt_state, ag, prior, jnp.array(True), buf, key, state.env_steps + steps, state.epoch + 1)
         col, rec = parallel.mean((col, rec), cfg.sac)
@@ -238,10 +238,15 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     return MetaProgram(init, run_epochs, rollout, vae, agent)
 
 
-def _label_agreement(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:
+def component_task_counts(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:
+    """``(k_max, NUM_TASKS)`` contingency table: points of each task in each mixture component."""
+    return jnp.zeros((k_max, V.NUM_TASKS)).at[labels, truth].add(1.0)
+
+
+def label_purity(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:
     """Purity of a clustering against the task labels: the fraction of points whose cluster's
     majority task is their own (1 when every cluster holds one task)."""
-    counts = jnp.zeros((k_max, V.NUM_TASKS)).at[labels, truth].add(1.0)
+    counts = component_task_counts(labels, truth, k_max)
     return jnp.sum(jnp.max(counts, axis=1)) / jnp.maximum(jnp.sum(counts), 1.0)
 
 

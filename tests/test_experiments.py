@@ -243,5 +243,7 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
         assert (out / f).exists(), f
     saved = json.loads((out / "eval.json").read_text())
     assert 0 <= saved["task_accuracy"] <= 1 and -1 <= saved["dpmm_ari"] <= 1 and saved["dpmm_components"] >= 1
+    counts = np.array(list(saved["dpmm_task_counts"].values()))  # components x tasks
+    np.testing.assert_allclose(saved["dpmm_purity"], counts.max(1).sum() / counts.sum(), rtol=1e-6)
     module = load_module(out / "meta_module", meta_preset("smoke"))
     assert module.prior.active.shape == (8,)

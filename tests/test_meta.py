@@ -108,3 +108,16 @@ def test_no_gradient_from_sac_losses_reaches_the_encoder():
     # and without the stop-gradient it would not be zero: the check can fail
     g_enc = jax.grad(lambda p: jnp.sum(vae.apply(p, ctx, mask, method=V.VAE.encode)[0]))(params)
     assert any(float(jnp.max(jnp.abs(x))) > 0 for x in jax.tree_util.tree_leaves(g_enc))
+
+
+def test_component_task_counts_and_purity_by_hand():
+    from remap_jax.meta import component_task_counts, label_purity
+
+    labels = jnp.array([0, 0, 0, 2, 2, 5])  # component of each point
+    truth = jnp.array([1, 1, 3, 0, 0, 2])  # its task
+    counts = np.asarray(component_task_counts(labels, truth, 6))
+    expected = np.zeros((6, 4))
+    expected[0, 1], expected[0, 3], expected[2, 0], expected[5, 2] = 2, 1, 2, 1
+    np.testing.assert_array_equal(counts, expected)
+    # majority tasks hold 2 + 2 + 1 of the 6 points
+    np.testing.assert_allclose(label_purity(labels, truth, 6), 5 / 6, rtol=1e-6)
