@@ -75,8 +75,9 @@ def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:
     }
 
 
-def _stage(out: Path, name: str, fn, console) -> dict:
-    """Run ``fn() -> dict`` unless ``out/name/DONE.json`` exists; the record gets the wall time."""
+def _stage(out: Path, name: str, fn, console, describe=None) -> dict:
+    """Run ``fn() -> dict`` unless ``out/name/DONE.json`` exists; the record gets the wall time.
+    ``describe(rec) -> str`` adds to the one line printed when it finishes."""
     done = out / name / "DONE.json"
     if done.exists():
         console.print(f"[dim]{name}: done already, skipped")
@@ -84,7 +85,7 @@ def _stage(out: Path, name: str, fn, console) -> dict:
     t0 = time.perf_counter()
     rec = {**fn(), "wall_s": time.perf_counter() - t0}
     write_json(done, rec)
-    console.print(f"{name}: done in {rec['wall_s']:.0f} s")
+    console.print(f"{name}: done in {rec['wall_s']:.0f} s" + (f"; {describe(rec)}" if describe else ""))
     return rec
 
 
@@ -98,11 +99,12 @@ def stage_envs(cfg: PipelineConfig, out: Path, seed: int) -> list[dict]:
             def roll(name=name) -> dict:
                 sac = cfg.meta.sac if name == "simplified" else cfg.low_level.sac
                 steps = cfg.meta.env.horizon if name == "simplified" else cfg.low_level.env.horizon
-                row = random_rollout(name, sac.num_envs, steps, seed)
-                progress.console.print(f"envs/{name}: {row['steps_per_s']:,.0f} steps/s, mean reward {row['mean_reward']:.3f}")
-                return row
+                return random_rollout(name, sac.num_envs, steps, seed)
 
-            rows.append(_stage(out, f"envs/{name}", roll, progress.console))
+            def describe(row) -> str:
+                return f"{row['steps_per_s']:,.0f} steps/s, mean reward {row['mean_reward']:.3f}"
+
+            rows.append(_stage(out, f"envs/{name}", roll, progress.console, describe))
             progress.advance(task)
     return rows
 
