@@ -609,10 +609,8 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
 
 
 # The meta presets' Normal-Gamma prior on the latents: component variances near 4x the latent
-# buffer's (standardised) variance, with the weight of 10 pseudo-observations. The default
-# (a0=1, sF=1) cut each task into 2-3 components on the `cpu` preset (10-12 components, ARI
-# 0.41-0.61 over two seeds); this one gave 4-5 components, ARI 0.67-0.71, task accuracy 0.975-0.979
-# and better returns (docs/results.md, "DPMM prior strength").
+# buffer's (standardised) variance, with the weight of 10 pseudo-observations (why: docs/choices.md,
+# numbers: docs/results.md, "DPMM prior strength").
 META_DPMM_PRIOR = {"a0": 10.0, "sF": 4.0}
 
 

@@ -7,6 +7,7 @@ import numpy as np
 from remap_jax import dpmm
 from remap_jax import vae as V
 from remap_jax.config import DPMMConfig, MetaHParams, SACConfig, SACHParams
+from remap_jax.meta import component_task_counts, label_purity
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 
@@ -111,8 +112,6 @@ def test_no_gradient_from_sac_losses_reaches_the_encoder():
 
 
 def test_component_task_counts_and_purity_by_hand():
-    from remap_jax.meta import component_task_counts, label_purity
-
     labels = jnp.array([0, 0, 0, 2, 2, 5])  # component of each point
     truth = jnp.array([1, 1, 3, 0, 0, 2])  # its task
     counts = np.asarray(component_task_counts(labels, truth, 6))
