@@ -4,6 +4,7 @@ stride predictor (paper section `metareuse`, the protocol of its Experiments sec
     python experiments/deploy_eval.py --agent halfcheetah --meta runs/meta --low runs/low_halfcheetah --out runs/deploy
     python experiments/deploy_eval.py --agent ant --meta checkpoints/meta --low checkpoints/ant --out runs/deploy \\
         --targets 5 -5 2 -2          # one explicit target per task instead of sampled ones
+    python experiments/deploy_eval.py ... --channel-source oracle   # diagnostic: the true task as channel
 
 For each ``target_source`` (``--modes``, both by default) and each of ``deploy.seeds`` seeds
 (vmapped): the stride predictor adapts on ``adaptation_episodes`` episodes per task (targets
@@ -177,7 +178,7 @@ def deploy(
               "horizon": cfg.high_level_steps, **summary,
               "env_steps": {**steps, "deploy_adaptation": adapt_steps},
               "mean_stride": float(rec["stride"].mean()), "encoding_regression_r2": r2, "device": device_name(),
-              "targets_given": targets is not None}  # fmt: skip
+              "targets_given": targets is not None, "channel_source": cfg.channel_source}  # fmt: skip
         write_json(out / "eval.json", ev)
         results[mode] = ev
         print(f"{agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "

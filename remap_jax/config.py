@@ -286,6 +286,10 @@ class DeployConfig:
     max_stride: int = 20
     seeds: int = 5
     target_source: Literal["task", "inferred"] = "task"
+    # where the channel comes from: ``model`` (the frozen decoder's argmax, the method) or
+    # ``oracle`` (the true task; a diagnostic that separates task-inference errors from the
+    # controller's tracking errors, never the reported result)
+    channel_source: Literal["model", "oracle"] = "model"
     adaptation_episodes: int = 50  # per task, on targets apart from the evaluation ones
     adaptation_rounds: int = 1  # passes over the adaptation episodes
     # stride predictor: a small SAC agent, tanh output -> integer stride 1..max_stride, one
@@ -479,6 +483,7 @@ def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
         ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes", "adaptation_rounds", "stride_batch"),
     )
     _one_of(f"{prefix}.target_source", cfg.target_source, ("task", "inferred"))
+    _one_of(f"{prefix}.channel_source", cfg.channel_source, ("model", "oracle"))
     _nonneg(f"{prefix}.stride_cost", cfg.stride_cost)
     _positive(f"{prefix}.velocity_limit", cfg.velocity_limit)
     if cfg.stride_replay < cfg.stride_batch:

@@ -18,6 +18,8 @@ The stride predictor is the only learner (a small SAC agent; each stride is a on
 a contextual bandit); everything else is an argument of the jitted program and cannot change.
 ``target_source``: ``task`` feeds the episode's true target as ``m*``; ``inferred`` estimates
 it from the context (:func:`infer_target`).  Falls freeze the body at its last state.
+``channel_source = "oracle"`` (a diagnostic only) takes the true task as the channel, so that
+tracking errors of the controller can be told from task-inference errors.
 """
 
 from __future__ import annotations
@@ -161,7 +163,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             z = vae.apply(mods.meta.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
             a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
             logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
-            u = jnp.argmax(logits, -1).astype(jnp.int32)
+            u = jnp.argmax(logits, -1).astype(jnp.int32) if cfg.channel_source == "model" else true_id
             q_u = stack.task_quantity(c.s, u)
             m_prev = jnp.where((c.hl == 0) | (u != c.u), q_u, c.m)
             m_star = true_target if cfg.target_source == "task" else infer_target(c.ctx, c.mask, u, q_u)

@@ -7,6 +7,7 @@ from remap_jax.config import (
     PRESETS,
     ConfigError,
     CurriculumConfig,
+    DeployConfig,
     DPMMConfig,
     SACConfig,
     TaskConfig,
@@ -92,6 +93,11 @@ def test_curriculum_schedules():
     _raises("curriculum.horizons", lambda: validate(CurriculumConfig(horizons=(500, 300), horizon_epochs=(10,))))
     _raises("curriculum.horizon_epochs", lambda: validate(CurriculumConfig(horizons=(300, 500), horizon_epochs=())))
     _raises("curriculum.perf_switch_prob", lambda: validate(CurriculumConfig(perf_switch_prob=1.5)))
+
+
+def test_deploy_choices():
+    _raises("deploy.target_source", lambda: validate(DeployConfig(target_source="guess")))
+    _raises("deploy.channel_source", lambda: validate(DeployConfig(channel_source="label")))
 
 
 def test_replay_smaller_than_batch():

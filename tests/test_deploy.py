@@ -103,6 +103,30 @@ def test_only_the_stride_predictor_changes_during_adaptation():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argmax():
+    """``channel_source="oracle"`` records the true task at every high-level step (accuracy 1);
+    with ``model`` the channel is the decoder's argmax at the decision, checked at the first
+    decision, where the context is empty and ``z`` is the encoder's output on it."""
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    base = DeployConfig(episodes_per_task=2, high_level_steps=4, max_stride=2, seeds=1, adaptation_episodes=2, stride_hidden=(8,))
+    task = episode_tasks(jax.random.PRNGKey(3), low_cfg.env.tasks, 2)
+    recs = {}
+    for source in ("oracle", "model"):
+        prog = make_deploy(meta_cfg, low_cfg, dataclasses.replace(base, channel_source=source))
+        st, buf = prog.init_stride(jax.random.PRNGKey(2))
+        recs[source] = prog.run(mods, st, buf, jax.random.PRNGKey(4), task, False)[2]
+    np.testing.assert_array_equal(recs["oracle"]["channel"], np.broadcast_to(np.asarray(task.task_id)[:, None], (8, 4)))
+    np.testing.assert_array_equal(recs["oracle"]["correct"], 1.0)
+    vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
+    H, n = meta_cfg.context_len, 8
+    z = vae.apply(mods.meta.vae_params, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), method=V.VAE.encode)[0]
+    sbar = jnp.zeros((n, 2))  # the simplified agent starts at rest at the origin
+    policy = make_agent(2 + meta_cfg.latent_dim, 1, meta_cfg.sac)
+    a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
+    logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
+    np.testing.assert_array_equal(recs["model"]["channel"][:, 0], np.argmax(np.asarray(logits), -1))
+
+
 def test_missing_modules_give_clear_errors(tmp_path):
     import deploy_eval
     import pytest
