@@ -7,10 +7,16 @@ since the agent is never told which task it is in:
   with semi-implicit Euler ``v' = clip(v + dt (F - c v - m g) / m, -v_max, v_max)``,
   ``x' = x + dt v'``.
 * ``kinematic``: bounded kinematics ``x' = x + a_max a``, ``v' = (x' - x) / dt``.
+
+``speed_scale = (lo, hi)`` (off at ``(1, 1)``, the paper's fixed dynamics) multiplies the force
+(``kinematic``: the step ``a_max``) by a factor drawn log-uniformly from ``[lo, hi]`` at each
+reset: dynamics randomization, so that the task encoder also sees agents slower (or faster)
+than the nominal one, as a partly trained body is.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -24,18 +30,19 @@ from remap_jax.config import EnvConfig, SimplifiedConfig
 class PointState(NamedTuple):
     x: jax.Array
     v: jax.Array
+    scale: jax.Array | float = 1.0  # the episode's speed factor (``SimplifiedConfig.speed_scale``)
 
 
 def point_step(p: PointState, action: jax.Array, cfg: SimplifiedConfig) -> PointState:
     """One step of the simplified agent's dynamics (see module docstring)."""
     a = jnp.clip(jnp.asarray(action, jnp.float32).reshape(()), -1.0, 1.0)
     if cfg.dynamics == "mass_damper":
-        force = cfg.force_scale * a
+        force = cfg.force_scale * p.scale * a
         acc = (force - cfg.damping * p.v) / cfg.mass - cfg.gravity
         v = jnp.clip(p.v + cfg.dt * acc, -cfg.v_max, cfg.v_max)
-        return PointState(p.x + cfg.dt * v, v)
-    x = p.x + cfg.a_max * a
-    return PointState(x, (x - p.x) / cfg.dt)
+        return PointState(p.x + cfg.dt * v, v, p.scale)
+    x = p.x + cfg.a_max * p.scale * a
+    return PointState(x, (x - p.x) / cfg.dt, p.scale)
 
 
 class SimplifiedAgent(TaskEnv):
@@ -50,7 +57,10 @@ class SimplifiedAgent(TaskEnv):
 
     def _body_reset(self, key: jax.Array) -> State:
         noise = self.scfg.reset_noise_scale * jax.random.uniform(key, (2,), jnp.float32, -1.0, 1.0)
-        p = PointState(noise[0], noise[1])
+        lo, hi = self.scfg.speed_scale
+        log_scale = jax.random.uniform(jax.random.fold_in(key, 1), (), jnp.float32, math.log(lo), math.log(hi))
+        scale = jnp.exp(log_scale) if lo != hi else jnp.float32(lo)
+        p = PointState(noise[0], noise[1], jnp.asarray(scale, jnp.float32))
         zero = jnp.zeros((), jnp.float32)
         return State(pipeline_state=p, obs=self._obs(p), reward=zero, done=zero, metrics={}, info={})
 

@@ -57,7 +57,7 @@ def bench_env(name: str, batch: int, steps: int, repeats: int = 3) -> dict:
     fresh = envs.wrap(env, batch, reset_mode="fresh")
     _, f_s = _timed_scan(fresh.step, jax.jit(fresh.reset)(key), env.action_size, batch, steps, repeats)
     if name == "simplified":
-        p0 = PointState(jnp.zeros(batch), jnp.zeros(batch))
+        p0 = PointState(jnp.zeros(batch), jnp.zeros(batch), jnp.ones(batch))
         raw_step = jax.vmap(lambda p, a: point_step(p, a, env.scfg))
         r_compile, r_s = _timed_scan(raw_step, p0, 1, batch, steps, repeats)
     else:

@@ -81,6 +81,8 @@ class SimplifiedConfig:
     v_max: float = 5.0
     a_max: float = 0.5
     reset_noise_scale: float = 0.0
+    # per-episode speed factor, log-uniform in [lo, hi] (dynamics randomization; (1, 1): off)
+    speed_scale: tuple[float, float] = (1.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -375,6 +377,9 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
         _positive(f"{prefix}.simplified.{n}", getattr(s, n))
     _nonneg(f"{prefix}.simplified.damping", s.damping)
     _nonneg(f"{prefix}.simplified.reset_noise_scale", s.reset_noise_scale)
+    lo, hi = s.speed_scale
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise ConfigError(f"{prefix}.simplified.speed_scale", s.speed_scale, "(lo, hi) with 0 < lo <= hi")
 
 
 def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:

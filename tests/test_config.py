@@ -10,6 +10,7 @@ from remap_jax.config import (
     DeployConfig,
     DPMMConfig,
     SACConfig,
+    SimplifiedConfig,
     TaskConfig,
     env_config,
     get_preset,
@@ -65,6 +66,11 @@ def test_empty_target_range():
 def test_disabled_all_tasks_and_unknown_task():
     _raises("env.tasks.enabled", lambda: envs.make("simplified", tasks=TaskConfig(enabled=())))
     _raises("env.tasks.enabled", lambda: envs.make("simplified", tasks=TaskConfig(enabled=("jump",))))
+
+
+def test_speed_scale_range():
+    for bad in ((0.0, 1.0), (2.0, 1.0), (0.5, float("inf"))):
+        _raises("env.simplified.speed_scale", lambda b=bad: envs.make("simplified", simplified=SimplifiedConfig(speed_scale=b)))
 
 
 def test_abstract_state_choice():

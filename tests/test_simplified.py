@@ -55,6 +55,27 @@ def test_gravity_and_velocity_clip():
     np.testing.assert_allclose(rew, -np.abs(3.0 - xs), rtol=1e-5, atol=1e-5)
 
 
+def test_speed_scale_multiplies_the_force_per_episode():
+    """Dynamics randomization: each reset draws a factor log-uniformly from ``speed_scale``; the
+    episode then follows the hand integration with ``force_scale * factor``."""
+    cfg = dataclasses.replace(SimplifiedConfig(), speed_scale=(0.1, 1.0))
+    env = envs.make("simplified", simplified=cfg)
+    actions = [0.3, 1.0, -0.5, 0.7]
+    state = env.reset_with_task(jax.random.PRNGKey(0), make_task(2, 2.0))  # _rollout's key
+    factor = float(state.pipeline_state.scale)
+    assert 0.1 <= factor <= 1.0
+    obs, _ = _rollout(env, actions, make_task(2, 2.0))
+    xs, vs = _hand_mass_damper(actions, f=50.0 * factor)
+    np.testing.assert_allclose(obs[:, 0], xs, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(obs[:, 1], vs, rtol=1e-5, atol=1e-6)
+    keys = jax.random.split(jax.random.PRNGKey(0), 4000)
+    factors = np.asarray(jax.vmap(lambda k: env.reset(k).pipeline_state.scale)(keys))
+    assert factors.min() >= 0.1 and factors.max() <= 1.0
+    # log-uniform: half of the draws below the geometric midpoint sqrt(0.1) = 0.316
+    assert abs(np.mean(factors < np.sqrt(0.1)) - 0.5) < 0.03
+    np.testing.assert_array_equal(np.asarray(envs.make("simplified").reset(keys[0]).pipeline_state.scale), 1.0)
+
+
 def test_kinematic_dynamics():
     env = envs.make("simplified", simplified=SimplifiedConfig(dynamics="kinematic", a_max=0.5))
     obs, _ = _rollout(env, [1.0, 0.5, -2.0], make_task(1, -1.0))
