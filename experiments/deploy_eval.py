@@ -4,7 +4,7 @@ stride predictor (paper section `metareuse`, the protocol of its Experiments sec
     python experiments/deploy_eval.py --agent halfcheetah --meta runs/meta --low runs/low_halfcheetah --out runs/deploy
     python experiments/deploy_eval.py --agent ant --meta checkpoints/meta --low checkpoints/ant --out runs/deploy \\
         --targets 5 -5 2 -2          # one explicit target per task instead of sampled ones
-    python experiments/deploy_eval.py --agent halfcheetah --meta checkpoints/meta --low checkpoints/halfcheetah \
+    python experiments/deploy_eval.py --agent halfcheetah --meta checkpoints/meta --low checkpoints/halfcheetah \\
         --out runs/deploy_oracle --channel-source oracle   # diagnostic: the true task as the channel
 
 For each ``target_source`` (``--modes``, both by default) and each of ``deploy.seeds`` seeds
