@@ -30,7 +30,7 @@ from remap_jax.config import EnvConfig, SimplifiedConfig
 class PointState(NamedTuple):
     x: jax.Array
     v: jax.Array
-    scale: jax.Array | float = 1.0  # the episode's speed factor (``SimplifiedConfig.speed_scale``)
+    scale: jax.Array  # the episode's speed factor (``SimplifiedConfig.speed_scale``)
 
 
 def point_step(p: PointState, action: jax.Array, cfg: SimplifiedConfig) -> PointState:
@@ -58,9 +58,11 @@ class SimplifiedAgent(TaskEnv):
     def _body_reset(self, key: jax.Array) -> State:
         noise = self.scfg.reset_noise_scale * jax.random.uniform(key, (2,), jnp.float32, -1.0, 1.0)
         lo, hi = self.scfg.speed_scale
-        log_scale = jax.random.uniform(jax.random.fold_in(key, 1), (), jnp.float32, math.log(lo), math.log(hi))
-        scale = jnp.exp(log_scale) if lo != hi else jnp.float32(lo)
-        p = PointState(noise[0], noise[1], jnp.asarray(scale, jnp.float32))
+        if lo == hi:
+            scale = jnp.float32(lo)
+        else:
+            scale = jnp.exp(jax.random.uniform(jax.random.fold_in(key, 1), (), jnp.float32, math.log(lo), math.log(hi)))
+        p = PointState(noise[0], noise[1], scale)
         zero = jnp.zeros((), jnp.float32)
         return State(pipeline_state=p, obs=self._obs(p), reward=zero, done=zero, metrics={}, info={})
 
