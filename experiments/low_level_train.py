@@ -35,7 +35,7 @@ from remap_jax import plots
 from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
-from remap_jax.driver import resume_state, run_chunks
+from remap_jax.driver import continuation, record_continuation, resume_state, run_chunks
 from remap_jax.lowlevel import CommandSchedule, evaluate_commands, load_controller, make_low_level, save_controller
 from remap_jax.runlog import RunDir
 from remap_jax.sac.train import SACProgram, SACState
@@ -107,7 +107,7 @@ def train(
     state, start = resume_state(ck, state, to_dict(cfg), resume)
     if continue_dir is not None and start == 0:
         state, rec = continue_from(prog, cfg, state, continue_dir)
-        write_json(out / "continued_from.json", {"controller": str(continue_dir), "epochs": rec["epochs"], "env_steps": rec["env_steps"]})
+        record_continuation(out, continue_dir, rec["epochs"], rec["env_steps"])
 
     def epoch_of(st) -> int:
         return int(st.env_state.info["epoch"][0])
@@ -130,8 +130,8 @@ def train(
     # the controller, its evaluation and the plots are written also after a stop by
     # --max-wall-s ("finished": false): a partly trained controller is inspectable and deployable
     result = {"agent": cfg.env.name, "epochs_done": epoch_of(state), "finished": finished, "env_steps": int(state.env_steps)}
-    if (out / "continued_from.json").exists():
-        result["continued_from"] = json.loads((out / "continued_from.json").read_text())
+    if (origin := continuation(out)) is not None:
+        result["continued_from"] = origin
     steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
     fixed = ev(state.agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))

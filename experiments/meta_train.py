@@ -13,11 +13,20 @@ purity against the four tasks and the task counts per component; tracking error 
 the plots ``reward_curve.png``, ``latent_tsne.png``, ``confusion.png``, ``tracking.png`` (also
 after a stop by ``--max-wall-s``, with ``finished: false``; ``--resume`` then continues and
 rewrites them).
+
+``--continue-from DIR/meta_module`` goes on from a saved module when the run's checkpoints
+(which hold the replay buffer, too large to carry between machines) are gone: the encoder and
+decoder, the DPMM (already fitted, so it is warm-started) and the high-level agent (parameters,
+optimisers and observation statistics) are loaded, the epoch and env-step counters start at the
+module's; the replay buffer starts afresh with the usual prefill and the VAE's Adam moments at
+zero (the module does not keep them).  The hyperparameters (``--hp``) must be the module's.  The
+new run directory records where it came from (``continued_from.json``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -30,11 +39,11 @@ from sklearn.metrics import adjusted_rand_score
 
 from remap_jax import dpmm, plots
 from remap_jax import vae as V
-from remap_jax.checkpoint import Checkpointer, write_json
+from remap_jax.checkpoint import Checkpointer, ConfigMismatchError, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
-from remap_jax.driver import resume_state, run_chunks
-from remap_jax.meta import MetaProgram, MetaState, MetaSweep, component_task_counts, label_purity, make_meta, save_module
+from remap_jax.driver import continuation, record_continuation, resume_state, run_chunks
+from remap_jax.meta import MetaProgram, MetaState, MetaSweep, component_task_counts, label_purity, load_module, make_meta, save_module
 from remap_jax.runlog import RunDir
 
 
@@ -124,16 +133,39 @@ def parse_hparams(items: Sequence[str]) -> dict[str, float]:
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--hp", nargs="+", default=[], metavar="NAME=VALUE", help=f"hyperparameters, names {HP_NAMES}")
+        p.add_argument("--continue-from", default=None, help="a saved meta_module/ to go on from (see the module docstring)")
 
     run, cfg, ns = parse(argv, "meta_train.py", lambda ns: meta_preset(ns.preset), add)
-    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, parse_hparams(ns.hp))
+    return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, parse_hparams(ns.hp), ns.continue_from)
+
+
+def continue_from(cfg: MetaConfig, state: MetaState, directory: str | Path, hparams: dict) -> tuple[MetaState, dict]:
+    """``state`` with the module in ``directory`` (encoder + decoder, fitted DPMM, high-level
+    agent), the epoch at the module's, the env-step count at its own plus this prefill and a
+    key of its own; returns the module's record too.  ``hparams`` must be the module's."""
+    module = load_module(directory, cfg)
+    record = json.loads((Path(directory) / "meta_module.json").read_text())
+    if "hparams" in record and record["hparams"] != hparams:
+        raise ConfigMismatchError(f"{directory} was trained with hparams {record['hparams']}, this run has {hparams}")
+    epochs = int(record["epochs"])
+    state = state._replace(vae_params=module.vae_params, agent=module.policy, prior=module.prior, fitted=jnp.array(epochs > 0),
+                           key=jax.random.fold_in(state.key, epochs), env_steps=state.env_steps + int(record["env_steps"]),
+                           epoch=jnp.int32(epochs))  # fmt: skip
+    return state, record
 
 
 def train(
-    cfg: MetaConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None, hparams: dict | None = None
+    cfg: MetaConfig,
+    out: Path,
+    seed: int = 0,
+    resume: bool = False,
+    max_wall_s: float | None = None,
+    hparams: dict | None = None,
+    continue_dir: str | Path | None = None,
 ) -> dict:
     """The whole program for a config (``main`` parses the command line into it); ``hparams``
-    overrides the default :class:`MetaSweep` (names of :data:`HP_NAMES`)."""
+    overrides the default :class:`MetaSweep` (names of :data:`HP_NAMES`); ``continue_dir`` is
+    ``--continue-from``."""
     given = dict(hparams or {})
     rd = RunDir(out, cfg, resume=resume)
     hp = MetaSweep.default()
@@ -145,6 +177,14 @@ def train(
     chunk = jax.jit(prog.run_epochs, static_argnums=2)
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, ck_config, resume)
+    if continue_dir is not None and start == 0:
+        state, rec = continue_from(cfg, state, continue_dir, given)
+        if rec["epochs"] % cfg.epochs_per_chunk:
+            raise ConfigMismatchError(
+                f"{continue_dir} stopped at epoch {rec['epochs']}, not a multiple of epochs_per_chunk={cfg.epochs_per_chunk}"
+            )
+        start = int(rec["epochs"])
+        record_continuation(out, continue_dir, rec["epochs"], rec["env_steps"])
     write_json(out / "hparams.json", given)
     n_chunks = -(-cfg.epochs // cfg.epochs_per_chunk)
 
@@ -161,10 +201,12 @@ def train(
     # the module and its evaluation are written also when the run stopped early (--max-wall-s):
     # a partly trained module is inspectable and deployable; "finished" says which it is
     result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
+    if (origin := continuation(out)) is not None:
+        result["continued_from"] = origin
     ev = evaluate(prog, cfg, state, jax.random.PRNGKey(seed + 1_000))
     result.update(ev["summary"])
     write_json(out / "eval.json", result)
-    save_module(out / "meta_module", cfg, state, env_steps=int(state.env_steps), epochs=int(state.epoch), eval=ev["summary"])
+    save_module(out / "meta_module", cfg, state, env_steps=int(state.env_steps), epochs=int(state.epoch), eval=ev["summary"], hparams=given)
     plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["episode_return", "task_accuracy", "components"], title="meta")
     plots.latent_tsne(ev["z"], ev["y"], out / "latent_tsne.png", title=f"latents (ARI {ev['summary']['dpmm_ari']:.2f})")
     plots.confusion(ev["y"], ev["pred"], out / "confusion.png", title="decoder task prediction")

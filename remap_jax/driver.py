@@ -8,14 +8,16 @@ module only decides how often Python gets control back.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from remap_jax.checkpoint import Checkpointer
+from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.runlog import RunDir
 
 
@@ -30,6 +32,21 @@ def resume_state(ck: Checkpointer, state: Any, config: dict, resume: bool) -> tu
         state, meta = ck.restore(state, expect_config=config)
         return state, int(meta["step"])
     return state, 0
+
+
+CONTINUED_FROM = "continued_from.json"
+
+
+def record_continuation(out: str | Path, source: str | Path, epochs: int, env_steps: int) -> None:
+    """Note in ``out/continued_from.json`` that the run went on from the saved module in
+    ``source`` (its epochs and env steps), for programs' ``--continue-from``."""
+    write_json(Path(out) / CONTINUED_FROM, {"from": str(source), "epochs": int(epochs), "env_steps": int(env_steps)})
+
+
+def continuation(out: str | Path) -> dict | None:
+    """What :func:`record_continuation` wrote in ``out``, or ``None`` for a run from scratch."""
+    path = Path(out) / CONTINUED_FROM
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def run_chunks(

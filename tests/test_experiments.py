@@ -215,6 +215,7 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     argv = ["--preset", "smoke", "--out", str(out), "--hp", "beta_kl=0.002", "dpmm_alpha=3"]
     first = meta_train.main([*argv, "--max-wall-s", "1e-6"])
     assert first["epochs_done"] == 1 and not first["finished"] and json.loads((out / "eval.json").read_text())["finished"] is False
+    shutil.copytree(out / "meta_module", tmp_path / "first_module")  # the resume below overwrites it
     assert json.loads((out / "hparams.json").read_text()) == {"beta_kl": 0.002, "dpmm_alpha": 3.0}
     with pytest.raises(ConfigMismatchError, match="hparams"):  # a resume keeps the hyperparameters; the record stays
         meta_train.main([*argv[:-3], "--resume"])
@@ -247,3 +248,19 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     np.testing.assert_allclose(saved["dpmm_purity"], counts.max(1).sum() / counts.sum(), rtol=1e-6)
     module = load_module(out / "meta_module", meta_preset("smoke"))
     assert module.prior.active.shape == (8,)
+
+    # going on from the stopped run's module in a fresh directory (no checkpoints, no replay)
+    first_module = tmp_path / "first_module"
+    nxt = meta_train.main([*argv[:2], "--out", str(tmp_path / "next"), *argv[4:], "--continue-from", str(first_module)])
+    origin = json.loads((tmp_path / "next" / "continued_from.json").read_text())
+    assert origin == {"from": str(first_module), "epochs": 1, "env_steps": 4 * 32 * 2} and nxt["continued_from"] == origin
+    assert nxt["finished"] and nxt["epochs_done"] == 2
+    assert nxt["env_steps"] == 4 * 32 * 2 + 4 * 32 * 2  # the module's, then a fresh prefill episode and epoch 2
+    rows = [json.loads(line) for line in (tmp_path / "next" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2]
+    before, after = load_module(first_module, meta_preset("smoke")), load_module(tmp_path / "next" / "meta_module", meta_preset("smoke"))
+    assert int(after.policy.grad_steps) == int(before.policy.grad_steps) + 32  # the agent went on: one update per vectorized step
+    with pytest.raises(ConfigMismatchError, match="hparams"):
+        meta_train.main([*argv[:2], "--out", str(tmp_path / "other"), "--continue-from", str(first_module)])
+    with pytest.raises(CheckpointNotFoundError, match=r"meta_module\.json"):
+        meta_train.main([*argv[:2], "--out", str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
