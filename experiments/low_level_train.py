@@ -132,6 +132,9 @@ def train(
     result = {"agent": cfg.env.name, "epochs_done": epoch_of(state), "finished": finished, "env_steps": int(state.env_steps)}
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
+    # the controller first: a run killed during the evaluation below still leaves it
+    save_controller(out / "controller", cfg, state.agent, env_steps=int(state.env_steps), epochs=epoch_of(state),
+                    obs_size=int(prog.stack.observation_size), act_size=int(prog.stack.unwrapped.action_size))  # fmt: skip
     steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
     fixed = ev(state.agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))
@@ -155,8 +158,6 @@ def train(
         steps=steps, dt=dt,
     )  # fmt: skip
     write_json(out / "eval_commands.json", result)
-    save_controller(out / "controller", cfg, state.agent, env_steps=int(state.env_steps), epochs=epoch_of(state),
-                    obs_size=int(prog.stack.observation_size), act_size=int(prog.stack.unwrapped.action_size))  # fmt: skip
     plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["reward", "tracking_error", "epoch"], title=cfg.env.name)
     plots.command_tracking(jax.tree_util.tree_map(np.asarray, switching), out / "command_tracking.png", dt=dt,
                            title=f"{cfg.env.name}: commands with switches")  # fmt: skip
