@@ -203,10 +203,12 @@ def train(
     result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
+    record = {"env_steps": int(state.env_steps), "epochs": int(state.epoch), "hparams": given}
+    save_module(out / "meta_module", cfg, state, **record, eval=None)  # first: a kill during the evaluation keeps the module
     ev = evaluate(prog, cfg, state, jax.random.PRNGKey(seed + 1_000))
     result.update(ev["summary"])
     write_json(out / "eval.json", result)
-    save_module(out / "meta_module", cfg, state, env_steps=int(state.env_steps), epochs=int(state.epoch), eval=ev["summary"], hparams=given)
+    save_module(out / "meta_module", cfg, state, **record, eval=ev["summary"])
     plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["episode_return", "task_accuracy", "components"], title="meta")
     plots.latent_tsne(ev["z"], ev["y"], out / "latent_tsne.png", title=f"latents (ARI {ev['summary']['dpmm_ari']:.2f})")
     plots.confusion(ev["y"], ev["pred"], out / "confusion.png", title="decoder task prediction")
