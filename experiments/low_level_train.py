@@ -16,7 +16,10 @@ with switches), ``reward_curve.png`` and ``command_tracking.png`` (also after a 
 (which hold the replay buffer, too large to carry between machines) are gone: the agent
 (parameters, optimiser and observation statistics) is loaded, the curriculum starts at the
 controller's epoch and the counters at its env steps; the replay buffer starts afresh with the
-usual random-action prefill.  The new run directory records where it came from.
+usual random-action prefill.  The new run directory records where it came from.  The run may
+change how training goes on (``--epochs``, ``--sac.grad-updates-per-step``, ``--sac.num-envs``...,
+:data:`remap_jax.config.CONTINUE_MAY_DIFFER`), not what the controller is; ``continued_from.json``
+lists the changed fields.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import numpy as np
 from remap_jax import plots
 from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
+from remap_jax.config import BODIES, CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
 from remap_jax.driver import continuation, record_continuation, resume_state, run_chunks
 from remap_jax.lowlevel import CommandSchedule, evaluate_commands, load_controller, make_low_level, save_controller
 from remap_jax.runlog import RunDir
@@ -80,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, directory: str | Path) -> tuple[SACState, dict]:
     """``state`` with the agent of the controller in ``directory``, the curriculum at its epoch
     and the env-step count at its own plus this prefill; returns the controller's record too."""
-    agent = load_controller(directory, cfg, int(prog.stack.observation_size), int(prog.stack.unwrapped.action_size))
+    agent = load_controller(directory, cfg, int(prog.stack.observation_size), int(prog.stack.unwrapped.action_size), CONTINUE_MAY_DIFFER)
     record = json.loads((Path(directory) / "controller.json").read_text())
     episodes = int(record["epochs"]) * cfg.rollouts_per_epoch
     info = state.env_state.info
@@ -107,7 +110,7 @@ def train(
     state, start = resume_state(ck, state, to_dict(cfg), resume)
     if continue_dir is not None and start == 0:
         state, rec = continue_from(prog, cfg, state, continue_dir)
-        record_continuation(out, continue_dir, rec["epochs"], rec["env_steps"])
+        record_continuation(out, continue_dir, rec, cfg)
 
     def epoch_of(st) -> int:
         return int(st.env_state.info["epoch"][0])

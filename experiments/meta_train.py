@@ -19,8 +19,10 @@ rewrites them).
 decoder, the DPMM (already fitted, so it is warm-started) and the high-level agent (parameters,
 optimisers and observation statistics) are loaded, the epoch and env-step counters start at the
 module's; the replay buffer starts afresh with the usual prefill and the VAE's Adam moments at
-zero (the module does not keep them).  The hyperparameters (``--hp``) must be the module's.  The
-new run directory records where it came from (``continued_from.json``).
+zero (the module does not keep them).  The hyperparameters (``--hp``) must be the module's; the
+config may differ in how training goes on (``--epochs``, ``--sac.replay-size``...,
+:data:`remap_jax.config.CONTINUE_MAY_DIFFER`).  The new run directory records where it came from
+and the changed fields (``continued_from.json``).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from remap_jax import dpmm, plots
 from remap_jax import vae as V
 from remap_jax.checkpoint import Checkpointer, ConfigMismatchError, write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
+from remap_jax.config import CONTINUE_MAY_DIFFER, TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
 from remap_jax.driver import continuation, record_continuation, resume_state, run_chunks
 from remap_jax.meta import MetaProgram, MetaState, MetaSweep, component_task_counts, label_purity, load_module, make_meta, save_module
 from remap_jax.runlog import RunDir
@@ -143,7 +145,7 @@ def continue_from(cfg: MetaConfig, state: MetaState, directory: str | Path, hpar
     """``state`` with the module in ``directory`` (encoder + decoder, fitted DPMM, high-level
     agent), the epoch at the module's, the env-step count at its own plus this prefill and a
     key of its own; returns the module's record too.  ``hparams`` must be the module's."""
-    module = load_module(directory, cfg)
+    module = load_module(directory, cfg, CONTINUE_MAY_DIFFER)
     record = json.loads((Path(directory) / "meta_module.json").read_text())
     if "hparams" in record and record["hparams"] != hparams:
         raise ConfigMismatchError(f"{directory} was trained with hparams {record['hparams']}, this run has {hparams}")
@@ -184,7 +186,7 @@ def train(
                 f"{continue_dir} stopped at epoch {rec['epochs']}, not a multiple of epochs_per_chunk={cfg.epochs_per_chunk}"
             )
         start = int(rec["epochs"])
-        record_continuation(out, continue_dir, rec["epochs"], rec["env_steps"])
+        record_continuation(out, continue_dir, rec, cfg)
     write_json(out / "hparams.json", given)
     n_chunks = -(-cfg.epochs // cfg.epochs_per_chunk)
 

@@ -51,13 +51,19 @@ def json_ready(x: Any) -> Any:
     return x
 
 
-def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
+def config_diff(saved: Any, now: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """``(dotted field, saved value, current value)`` for every field where two JSON-ready
+    configs differ (a field one of them lacks reads ``"<missing>"``)."""
+    if isinstance(saved, dict) and isinstance(now, dict):
         out = []
-        for k in sorted(set(a) | set(b)):
-            out += _diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}.{k}" if prefix else str(k))
+        for k in sorted(set(saved) | set(now)):
+            out += config_diff(saved.get(k, "<missing>"), now.get(k, "<missing>"), f"{prefix}.{k}" if prefix else str(k))
         return out
-    return [] if a == b else [f"{prefix}: saved {a!r}, now {b!r}"]
+    return [] if saved == now else [(prefix, saved, now)]
+
+
+def _within(path: str, fields: tuple[str, ...]) -> bool:
+    return any(path == f or path.startswith(f + ".") for f in fields)
 
 
 def _fill_empty(tree: Any) -> Any:
@@ -98,7 +104,12 @@ class Checkpointer:
         return self.directory / str(step)
 
     def restore(
-        self, target: Any, step: int | None = None, expect_config: dict | None = None, config_type: type | None = None
+        self,
+        target: Any,
+        step: int | None = None,
+        expect_config: dict | None = None,
+        config_type: type | None = None,
+        may_differ: tuple[str, ...] = (),
     ) -> tuple[Any, dict]:
         """Restore ``(state, meta)`` into the structure of ``target`` (newest step by default).
 
@@ -106,7 +117,7 @@ class Checkpointer:
         else :class:`ConfigMismatchError` lists the differing fields.  With ``config_type`` (a
         config dataclass) the saved config is read through :func:`remap_jax.config.from_dict`
         first, so a module saved before a field was added (it takes its default) or renamed
-        still loads.
+        still loads.  Fields under the dotted names in ``may_differ`` are not compared.
         """
         steps = self.steps()
         if not steps:
@@ -129,9 +140,10 @@ class Checkpointer:
                     saved = to_dict(from_dict(config_type, saved))
                 except ConfigError as e:
                     raise ConfigMismatchError(f"checkpoint {where} was made with another config: {e}") from e
-            diffs = _diff(json_ready(saved), json_ready(expect_config))
+            diffs = [d for d in config_diff(json_ready(saved), json_ready(expect_config)) if not _within(d[0], may_differ)]
             if diffs:
-                raise ConfigMismatchError(f"checkpoint {where} was made with another config: " + "; ".join(diffs[:10]))
+                text = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in diffs[:10])
+                raise ConfigMismatchError(f"checkpoint {where} was made with another config: {text}")
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _fill_empty(target))
         try:
             state = self._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
@@ -169,15 +181,18 @@ def save_frozen(directory: str | Path, record: str, state: Any, config: Any, **m
     return d
 
 
-def restore_frozen(directory: str | Path, record: str, make_template: Callable[[], Any], config: Any, what: str) -> Any:
+def restore_frozen(
+    directory: str | Path, record: str, make_template: Callable[[], Any], config: Any, what: str, may_differ: tuple[str, ...] = ()
+) -> Any:
     """The state :func:`save_frozen` wrote for ``config`` (read through ``from_dict``, so older
-    saves with fewer fields load) into ``make_template()``, which is only called once ``record``
-    is there; a clear error names ``what`` when it is not."""
+    saves with fewer fields load; fields in ``may_differ`` are not compared) into
+    ``make_template()``, which is only called once ``record`` is there; a clear error names
+    ``what`` when it is not."""
     d = Path(directory)
     if not (d / record).exists():
         raise CheckpointNotFoundError(f"no {what} in {d} ({record} missing)")
     with Checkpointer(d / "params") as ck:
-        state, _ = ck.restore(make_template(), expect_config=to_dict(config), config_type=type(config))
+        state, _ = ck.restore(make_template(), expect_config=to_dict(config), config_type=type(config), may_differ=may_differ)
     return state
 
 

@@ -31,6 +31,23 @@ TASK_NAMES: tuple[str, ...] = (
 )
 PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
 PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
+# what ``--continue-from`` (a training program going on from a saved module) may change: how
+# long and how the module goes on training, never what it is (body, observation, networks,
+# reward, curriculum); the run records the changes in ``continued_from.json``
+CONTINUE_MAY_DIFFER: tuple[str, ...] = (
+    "epochs",
+    "chunk_steps",
+    "checkpoint_every",
+    "eval_rounds",
+    "sac.num_envs",
+    "sac.batch_size",
+    "sac.replay_size",
+    "sac.prefill_steps",
+    "sac.grad_updates_per_step",
+    "sac.update_unroll",
+    "sac.data_shards",
+    "sac.shard_placement",
+)
 
 
 class ConfigError(ValueError):

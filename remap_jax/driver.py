@@ -17,7 +17,8 @@ from typing import Any
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from remap_jax.checkpoint import Checkpointer, write_json
+from remap_jax.checkpoint import Checkpointer, config_diff, json_ready, write_json
+from remap_jax.config import from_dict, to_dict
 from remap_jax.runlog import RunDir
 
 
@@ -37,10 +38,16 @@ def resume_state(ck: Checkpointer, state: Any, config: dict, resume: bool) -> tu
 CONTINUED_FROM = "continued_from.json"
 
 
-def record_continuation(out: str | Path, source: str | Path, epochs: int, env_steps: int) -> None:
+def record_continuation(out: str | Path, source: str | Path, record: dict, cfg: Any) -> dict:
     """Note in ``out/continued_from.json`` that the run went on from the saved module in
-    ``source`` (its epochs and env steps), for programs' ``--continue-from``."""
-    write_json(Path(out) / CONTINUED_FROM, {"from": str(source), "epochs": int(epochs), "env_steps": int(env_steps)})
+    ``source`` (its ``record``: epochs, env steps, config) under ``cfg``: where from, and the
+    config fields that changed (``{field: [saved, now]}``, only those of
+    :data:`~remap_jax.config.CONTINUE_MAY_DIFFER`, the loader refuses others).  Returns the note."""
+    saved = to_dict(from_dict(type(cfg), record["config"]))
+    changed = {k: [a, b] for k, a, b in config_diff(json_ready(saved), json_ready(to_dict(cfg)))}
+    note = {"from": str(source), "epochs": int(record["epochs"]), "env_steps": int(record["env_steps"]), "changed": changed}
+    write_json(Path(out) / CONTINUED_FROM, note)
+    return note
 
 
 def continuation(out: str | Path) -> dict | None:

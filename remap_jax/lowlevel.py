@@ -208,10 +208,13 @@ def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: Age
     return save_frozen(directory, "controller.json", agent_state, cfg, **meta)
 
 
-def load_controller(directory: str | Path, cfg: LowLevelConfig, obs_size: int, act_size: int) -> AgentState:
-    """The agent state saved by :func:`save_controller` for ``cfg`` (checked against it)."""
+def load_controller(
+    directory: str | Path, cfg: LowLevelConfig, obs_size: int, act_size: int, may_differ: tuple[str, ...] = ()
+) -> AgentState:
+    """The agent state saved by :func:`save_controller` for ``cfg`` (checked against it, but
+    for the fields in ``may_differ``)."""
 
     def template() -> AgentState:
         return make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
 
-    return restore_frozen(directory, "controller.json", template, cfg, "trained controller")
+    return restore_frozen(directory, "controller.json", template, cfg, "trained controller", may_differ)

@@ -267,9 +267,9 @@ def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
     save_frozen(directory, "meta_module.json", MetaModule(state.vae_params, state.prior, state.agent), cfg, **meta)
 
 
-def load_module(directory, cfg: MetaConfig) -> MetaModule:
+def load_module(directory, cfg: MetaConfig, may_differ: tuple[str, ...] = ()) -> MetaModule:
     """The module saved by :func:`save_module` for ``cfg`` (clear errors when it is missing, made
-    with another config, or unreadable)."""
+    with another config but for the fields in ``may_differ``, or unreadable)."""
 
     def template() -> MetaModule:
         prog = make_meta(cfg)
@@ -284,4 +284,4 @@ def load_module(directory, cfg: MetaConfig) -> MetaModule:
         prior = dpmm.init(key, cfg.dpmm, jax.random.normal(key, (cfg.latent_buffer_size, cfg.latent_dim)))
         return MetaModule(params, prior, prog.agent.init(key, SACHParams.default()))
 
-    return restore_frozen(directory, "meta_module.json", template, cfg, "meta-knowledge module")
+    return restore_frozen(directory, "meta_module.json", template, cfg, "meta-knowledge module", may_differ)

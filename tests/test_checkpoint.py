@@ -12,6 +12,7 @@ from remap_jax.checkpoint import (
     CheckpointError,
     CheckpointNotFoundError,
     ConfigMismatchError,
+    config_diff,
 )
 
 
@@ -47,6 +48,23 @@ def test_round_trip_is_exact(tmp_path):
     ck.restore(_state(1), expect_config={"lr": 3e-4, "hidden": (32, 32)})  # same config: fine
     with pytest.raises(ConfigMismatchError, match="lr"):
         ck.restore(_state(1), expect_config={"lr": 1e-3, "hidden": (32, 32)})
+
+
+def test_config_diff_and_fields_that_may_differ(tmp_path):
+    saved = {"epochs": 300, "sac": {"hidden": [64, 64], "num_envs": 8}, "old": 1}
+    now = {"epochs": 400, "sac": {"hidden": [64, 64], "num_envs": 16}, "new": 2}
+    assert config_diff(saved, now) == [
+        ("epochs", 300, 400), ("new", "<missing>", 2), ("old", 1, "<missing>"), ("sac.num_envs", 8, 16)
+    ]  # fmt: skip
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(1, _state(), config={"epochs": 300, "sac": {"hidden": [64, 64], "num_envs": 8}})
+    ok = {"epochs": 400, "sac": {"hidden": [64, 64], "num_envs": 16}}
+    ck.restore(_state(1), expect_config=ok, may_differ=("epochs", "sac.num_envs"))
+    with pytest.raises(ConfigMismatchError, match=r"sac\.num_envs: saved 8, now 16"):  # only the named fields
+        ck.restore(_state(1), expect_config=ok, may_differ=("epochs",))
+    with pytest.raises(ConfigMismatchError, match=r"sac\.hidden"):  # a prefix of a name is no match
+        ck.restore(_state(1), expect_config={**ok, "sac": {"hidden": [32], "num_envs": 8}}, may_differ=("epochs", "sac.hid"))
+    ck.restore(_state(1), expect_config={**ok, "sac": {"hidden": [32], "num_envs": 16}}, may_differ=("epochs", "sac"))  # a whole group
 
 
 def test_missing_checkpoint(tmp_path):

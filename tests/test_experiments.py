@@ -191,6 +191,14 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     np.testing.assert_array_equal(
         again.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"], ctl.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
     )
+    # ... with one more epoch: a training-schedule field may change (and is recorded), the body may not
+    more = low_level_train.main(
+        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(first_ctl), "--epochs", str(meta["epochs"] + 1)]
+    )
+    assert more["continued_from"]["changed"] == {"epochs": [2, meta["epochs"] + 1]}
+    assert more["finished"] and more["epochs_done"] >= meta["epochs"] + 1 and more["env_steps"] > nxt["env_steps"]
+    with pytest.raises(ConfigMismatchError, match=r"sac\.hidden"):
+        low_level_train.main([*argv[:-1], str(tmp_path / "wider"), "--continue-from", str(first_ctl), "--sac.hidden", "64", "64"])
     with pytest.raises(CheckpointNotFoundError, match=r"controller\.json"):
         low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 
@@ -253,7 +261,7 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     first_module = tmp_path / "first_module"
     nxt = meta_train.main([*argv[:2], "--out", str(tmp_path / "next"), *argv[4:], "--continue-from", str(first_module)])
     origin = json.loads((tmp_path / "next" / "continued_from.json").read_text())
-    assert origin == {"from": str(first_module), "epochs": 1, "env_steps": 4 * 32 * 2} and nxt["continued_from"] == origin
+    assert origin == {"from": str(first_module), "epochs": 1, "env_steps": 4 * 32 * 2, "changed": {}} and nxt["continued_from"] == origin
     assert nxt["finished"] and nxt["epochs_done"] == 2
     assert nxt["env_steps"] == 4 * 32 * 2 + 4 * 32 * 2  # the module's, then a fresh prefill episode and epoch 2
     rows = [json.loads(line) for line in (tmp_path / "next" / "metrics.jsonl").read_text().splitlines()]
