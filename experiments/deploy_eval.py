@@ -18,7 +18,6 @@ frozen.  Writes ``OUT/<agent>/<target_source>/eval.json`` (SPEC section 3) and t
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,37 +28,18 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from remap_jax import plots
-from remap_jax.checkpoint import CheckpointNotFoundError, write_json
+from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, ConfigError, DeployConfig, LowLevelConfig, MetaConfig, deploy_preset, from_dict
 from remap_jax.deploy import Modules, episode_tasks, make_deploy, summarize
-from remap_jax.lowlevel import load_controller
-from remap_jax.meta import load_module
+from remap_jax.lowlevel import controller_record, load_controller
+from remap_jax.meta import load_module, module_record
 from remap_jax.runlog import device_name
 
 
-def find(directory: str | Path, marker: str, what: str) -> Path:
-    """``directory`` or its sub-folder holding ``marker`` (a run dir or the module dir itself)."""
-    d = Path(directory)
-    for c in (d, d / marker.split("/")[0]):
-        if (c / marker.split("/")[-1]).exists():
-            return c
-    raise CheckpointNotFoundError(f"no {what} in {d} (looked for {marker})")
-
-
-META, CONTROLLER = ("meta_module/meta_module.json", "meta-knowledge module"), ("controller/controller.json", "low-level controller")
-
-
-def module_record(directory: str | Path, kind: tuple[str, str]) -> tuple[Path, dict]:
-    """The module folder in ``directory`` (a run dir or the folder itself) and its JSON record
-    (config, env steps, ...); ``kind`` is :data:`META` or :data:`CONTROLLER`."""
-    d = find(directory, *kind)
-    return d, json.loads((d / kind[0].split("/")[-1]).read_text())
-
-
 def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple[MetaConfig, LowLevelConfig, Modules, dict]:
-    m_dir, m_json = module_record(meta_dir, META)
-    c_dir, c_json = module_record(low_dir, CONTROLLER)
+    m_dir, m_json = module_record(meta_dir)
+    c_dir, c_json = controller_record(low_dir)
     meta_cfg = from_dict(MetaConfig, m_json["config"])
     low_cfg = from_dict(LowLevelConfig, c_json["config"])
     if low_cfg.env.name != agent:

@@ -24,7 +24,6 @@ lists the changed fields.
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from collections.abc import Sequence
@@ -38,8 +37,8 @@ from remap_jax import plots
 from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
-from remap_jax.driver import continuation, record_continuation, resume_state, run_chunks
-from remap_jax.lowlevel import CommandSchedule, evaluate_commands, load_controller, make_low_level, save_controller
+from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
+from remap_jax.lowlevel import CommandSchedule, controller_record, evaluate_commands, load_controller, make_low_level, save_controller
 from remap_jax.runlog import RunDir
 from remap_jax.sac.train import SACProgram, SACState
 
@@ -80,11 +79,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, ns.continue_from)
 
 
-def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, directory: str | Path) -> tuple[SACState, dict]:
-    """``state`` with the agent of the controller in ``directory``, the curriculum at its epoch
-    and the env-step count at its own plus this prefill; returns the controller's record too."""
+def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, directory: str | Path, record: dict) -> SACState:
+    """``state`` with the agent of the controller in ``directory`` (``record``: its
+    ``controller.json``), the curriculum at its epoch and the env-step count at its own plus
+    this prefill."""
     agent = load_controller(directory, cfg, int(prog.stack.observation_size), int(prog.stack.unwrapped.action_size), CONTINUE_MAY_DIFFER)
-    record = json.loads((Path(directory) / "controller.json").read_text())
     episodes = int(record["epochs"]) * cfg.rollouts_per_epoch
     info = state.env_state.info
     info = {
@@ -94,13 +93,16 @@ def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, direct
     }
     state = state._replace(agent=agent, env_state=state.env_state.replace(info=info), env_steps=state.env_steps + int(record["env_steps"]),
                            episodes=state.episodes + episodes)  # fmt: skip
-    return state, record
+    return state
 
 
 def train(
     cfg: LowLevelConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None, continue_dir: str | None = None
 ) -> dict:
     """The whole program for a config (``main`` parses the command line into it)."""
+    if continue_dir is not None:
+        continue_dir, record = controller_record(continue_dir)
+        check_continuation(continue_dir, record, cfg)  # refused before anything is written
     rd = RunDir(out, cfg, resume=resume)
     hp = SACHParams.default()
     prog = make_low_level(cfg)
@@ -109,8 +111,8 @@ def train(
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, to_dict(cfg), resume)
     if continue_dir is not None and start == 0:
-        state, rec = continue_from(prog, cfg, state, continue_dir)
-        record_continuation(out, continue_dir, rec, cfg)
+        state = continue_from(prog, cfg, state, continue_dir, record)
+        record_continuation(out, continue_dir, record, cfg)
 
     def epoch_of(st) -> int:
         return int(st.env_state.info["epoch"][0])

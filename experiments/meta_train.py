@@ -28,7 +28,6 @@ and the changed fields (``continued_from.json``).
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,8 +43,18 @@ from remap_jax import vae as V
 from remap_jax.checkpoint import Checkpointer, ConfigMismatchError, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import CONTINUE_MAY_DIFFER, TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
-from remap_jax.driver import continuation, record_continuation, resume_state, run_chunks
-from remap_jax.meta import MetaProgram, MetaState, MetaSweep, component_task_counts, label_purity, load_module, make_meta, save_module
+from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
+from remap_jax.meta import (
+    MetaProgram,
+    MetaState,
+    MetaSweep,
+    component_task_counts,
+    label_purity,
+    load_module,
+    make_meta,
+    module_record,
+    save_module,
+)
 from remap_jax.runlog import RunDir
 
 
@@ -141,19 +150,29 @@ def main(argv: Sequence[str] | None = None) -> dict:
     return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, parse_hparams(ns.hp), ns.continue_from)
 
 
-def continue_from(cfg: MetaConfig, state: MetaState, directory: str | Path, hparams: dict) -> tuple[MetaState, dict]:
-    """``state`` with the module in ``directory`` (encoder + decoder, fitted DPMM, high-level
-    agent), the epoch at the module's, the env-step count at its own plus this prefill and a
-    key of its own; returns the module's record too.  ``hparams`` must be the module's."""
-    module = load_module(directory, cfg, CONTINUE_MAY_DIFFER)
-    record = json.loads((Path(directory) / "meta_module.json").read_text())
+def check_continue(directory: str | Path, record: dict, cfg: MetaConfig, hparams: dict) -> None:
+    """Refuse to go on from the module in ``directory`` (``record``: its ``meta_module.json``)
+    under another config (:func:`~remap_jax.driver.check_continuation`), other ``hparams``, or
+    from an epoch inside a chunk."""
+    check_continuation(directory, record, cfg)
     if "hparams" in record and record["hparams"] != hparams:
         raise ConfigMismatchError(f"{directory} was trained with hparams {record['hparams']}, this run has {hparams}")
+    if int(record["epochs"]) % cfg.epochs_per_chunk:
+        raise ConfigMismatchError(
+            f"{directory} stopped at epoch {record['epochs']}, not a multiple of epochs_per_chunk={cfg.epochs_per_chunk}"
+        )
+
+
+def continue_from(cfg: MetaConfig, state: MetaState, directory: str | Path, record: dict) -> MetaState:
+    """``state`` with the module in ``directory`` (``record``: its ``meta_module.json``;
+    encoder + decoder, fitted DPMM, high-level agent), the epoch at the module's, the env-step
+    count at its own plus this prefill and a key of its own."""
+    module = load_module(directory, cfg, CONTINUE_MAY_DIFFER)
     epochs = int(record["epochs"])
     state = state._replace(vae_params=module.vae_params, agent=module.policy, prior=module.prior, fitted=jnp.array(epochs > 0),
                            key=jax.random.fold_in(state.key, epochs), env_steps=state.env_steps + int(record["env_steps"]),
                            epoch=jnp.int32(epochs))  # fmt: skip
-    return state, record
+    return state
 
 
 def train(
@@ -169,6 +188,9 @@ def train(
     overrides the default :class:`MetaSweep` (names of :data:`HP_NAMES`); ``continue_dir`` is
     ``--continue-from``."""
     given = dict(hparams or {})
+    if continue_dir is not None:
+        continue_dir, record = module_record(continue_dir)
+        check_continue(continue_dir, record, cfg, given)  # refused before anything is written
     rd = RunDir(out, cfg, resume=resume)
     hp = MetaSweep.default()
     hp = hp._replace(meta=MetaHParams.default(**{k: v for k, v in given.items() if k != "dpmm_alpha"}),
@@ -180,13 +202,9 @@ def train(
     ck = Checkpointer(out / "checkpoints")
     state, start = resume_state(ck, state, ck_config, resume)
     if continue_dir is not None and start == 0:
-        state, rec = continue_from(cfg, state, continue_dir, given)
-        if rec["epochs"] % cfg.epochs_per_chunk:
-            raise ConfigMismatchError(
-                f"{continue_dir} stopped at epoch {rec['epochs']}, not a multiple of epochs_per_chunk={cfg.epochs_per_chunk}"
-            )
-        start = int(rec["epochs"])
-        record_continuation(out, continue_dir, rec, cfg)
+        state = continue_from(cfg, state, continue_dir, record)
+        start = int(record["epochs"])
+        record_continuation(out, continue_dir, record, cfg)
     write_json(out / "hparams.json", given)
     n_chunks = -(-cfg.epochs // cfg.epochs_per_chunk)
 

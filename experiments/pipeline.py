@@ -37,6 +37,8 @@ from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, ConfigError, PipelineConfig, get_preset, low_level_preset
+from remap_jax.lowlevel import controller_record
+from remap_jax.meta import module_record
 from remap_jax.runlog import RunDir, device_name, markdown_table
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
@@ -119,7 +121,7 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
 
     def meta():
         if given:
-            info = deploy_eval.module_record(given, deploy_eval.META)[1]
+            info = module_record(given)[1]
             return {"source": given, "trained": False, "env_steps": int(info.get("env_steps", 0))}
         res = meta_train.train(cfg.meta, out / "meta" / "run", seed)
         return {"source": str(out / "meta" / "run"), "trained": True, **res}
@@ -133,7 +135,7 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
 
         def low(agent=agent, low_cfg=low_cfg, src=src):
             if src:
-                info = deploy_eval.module_record(src, deploy_eval.CONTROLLER)[1]
+                info = controller_record(src)[1]
                 return {"source": src, "trained": False, "env_steps": int(info.get("env_steps", 0))}
             res = low_level_train.train(low_cfg, out / "low_level" / agent / "run", seed)
             return {"source": str(out / "low_level" / agent / "run"), "trained": True, **res}

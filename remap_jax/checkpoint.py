@@ -62,6 +62,23 @@ def config_diff(saved: Any, now: Any, prefix: str = "") -> list[tuple[str, Any, 
     return [] if saved == now else [(prefix, saved, now)]
 
 
+def check_config(saved: dict, expect: dict, where: str, config_type: type | None = None, may_differ: tuple[str, ...] = ()) -> None:
+    """Raise :class:`ConfigMismatchError` (naming ``where`` and up to ten differing fields)
+    unless the ``saved`` config equals ``expect`` after JSON conversion.  With ``config_type``
+    (a config dataclass) ``saved`` is read through :func:`remap_jax.config.from_dict` first,
+    so a save from before a field was added (it takes its default) or renamed still matches.
+    Fields under the dotted names in ``may_differ`` are not compared."""
+    if config_type is not None:
+        try:
+            saved = to_dict(from_dict(config_type, saved))
+        except ConfigError as e:
+            raise ConfigMismatchError(f"{where} was made with another config: {e}") from e
+    diffs = [d for d in config_diff(json_ready(saved), json_ready(expect)) if not _within(d[0], may_differ)]
+    if diffs:
+        text = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in diffs[:10])
+        raise ConfigMismatchError(f"{where} was made with another config: {text}")
+
+
 def _within(path: str, fields: tuple[str, ...]) -> bool:
     return any(path == f or path.startswith(f + ".") for f in fields)
 
@@ -134,16 +151,7 @@ class Checkpointer:
                 f"checkpoint {where} is unreadable (its metadata): {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
             ) from e
         if expect_config is not None:
-            saved = meta.get("config", {})
-            if config_type is not None:
-                try:
-                    saved = to_dict(from_dict(config_type, saved))
-                except ConfigError as e:
-                    raise ConfigMismatchError(f"checkpoint {where} was made with another config: {e}") from e
-            diffs = [d for d in config_diff(json_ready(saved), json_ready(expect_config)) if not _within(d[0], may_differ)]
-            if diffs:
-                text = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in diffs[:10])
-                raise ConfigMismatchError(f"checkpoint {where} was made with another config: {text}")
+            check_config(meta.get("config", {}), expect_config, f"checkpoint {where}", config_type, may_differ)
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _fill_empty(target))
         try:
             state = self._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))["state"]
@@ -181,6 +189,31 @@ def save_frozen(directory: str | Path, record: str, state: Any, config: Any, **m
     return d
 
 
+def read_record(directory: str | Path, record: str, what: str) -> dict:
+    """The JSON ``record`` that :func:`save_frozen` wrote in ``directory`` (its config and
+    metadata); a clear error names ``what`` when it is missing or unreadable."""
+    path = Path(directory) / record
+    if not path.exists():
+        raise CheckpointNotFoundError(f"no {what} in {directory} ({record} missing)")
+    try:
+        out = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointCorruptError(f"{what} record {path} is unreadable: {type(e).__name__}: {e}") from e
+    if not isinstance(out, dict) or "config" not in out:
+        raise CheckpointCorruptError(f"{what} record {path} holds no config")
+    return out
+
+
+def find_record(directory: str | Path, folder: str, record: str, what: str) -> tuple[Path, dict]:
+    """``(module folder, its record)``: ``directory`` itself when it holds ``record``, else its
+    sub-folder ``folder`` (``directory`` is then the run dir that saved the module there)."""
+    d = Path(directory)
+    for c in (d, d / folder):
+        if (c / record).exists():
+            return c, read_record(c, record, what)
+    raise CheckpointNotFoundError(f"no {what} in {d} (looked for {record} there and in {folder}/)")
+
+
 def restore_frozen(
     directory: str | Path, record: str, make_template: Callable[[], Any], config: Any, what: str, may_differ: tuple[str, ...] = ()
 ) -> Any:
@@ -189,8 +222,7 @@ def restore_frozen(
     ``make_template()``, which is only called once ``record`` is there; a clear error names
     ``what`` when it is not."""
     d = Path(directory)
-    if not (d / record).exists():
-        raise CheckpointNotFoundError(f"no {what} in {d} ({record} missing)")
+    read_record(d, record, what)
     with Checkpointer(d / "params") as ck:
         state, _ = ck.restore(make_template(), expect_config=to_dict(config), config_type=type(config), may_differ=may_differ)
     return state

@@ -17,8 +17,8 @@ from typing import Any
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-from remap_jax.checkpoint import Checkpointer, config_diff, json_ready, write_json
-from remap_jax.config import from_dict, to_dict
+from remap_jax.checkpoint import Checkpointer, check_config, config_diff, json_ready, write_json
+from remap_jax.config import CONTINUE_MAY_DIFFER, from_dict, to_dict
 from remap_jax.runlog import RunDir
 
 
@@ -36,6 +36,14 @@ def resume_state(ck: Checkpointer, state: Any, config: dict, resume: bool) -> tu
 
 
 CONTINUED_FROM = "continued_from.json"
+
+
+def check_continuation(source: str | Path, record: dict, cfg: Any) -> None:
+    """Refuse (:class:`~remap_jax.checkpoint.ConfigMismatchError`, naming the fields) to go on
+    under ``cfg`` from the saved module in ``source`` (its ``record``) when they differ in a
+    field outside :data:`~remap_jax.config.CONTINUE_MAY_DIFFER`.  The programs call it before
+    they make the run dir, so a refused ``--continue-from`` leaves nothing behind."""
+    check_config(record["config"], to_dict(cfg), f"--continue-from {source}", type(cfg), CONTINUE_MAY_DIFFER)
 
 
 def record_continuation(out: str | Path, source: str | Path, record: dict, cfg: Any) -> dict:

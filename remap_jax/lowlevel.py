@@ -35,7 +35,7 @@ from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import curriculum as C
 from remap_jax import parallel
-from remap_jax.checkpoint import restore_frozen, save_frozen
+from remap_jax.checkpoint import find_record, restore_frozen, save_frozen
 from remap_jax.config import LowLevelConfig, SACHParams, validate
 from remap_jax.sac.agent import AgentState, make_agent
 from remap_jax.sac.train import SACProgram, make_train
@@ -202,10 +202,19 @@ def evaluate_commands(prog: SACProgram, agent_state: AgentState, key: jax.Array,
     return out
 
 
+CONTROLLER_RECORD, CONTROLLER_WHAT = "controller.json", "trained controller"
+
+
 def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: AgentState, **meta) -> Path:
     """The trained controller as deployment loads it: the agent state and ``controller.json``
     (its config and ``meta``: env steps, ...)."""
-    return save_frozen(directory, "controller.json", agent_state, cfg, **meta)
+    return save_frozen(directory, CONTROLLER_RECORD, agent_state, cfg, **meta)
+
+
+def controller_record(directory: str | Path) -> tuple[Path, dict]:
+    """The controller folder in ``directory`` (the folder itself or a run dir's ``controller/``)
+    and its ``controller.json`` (config, epochs, env steps, observation and action sizes)."""
+    return find_record(directory, "controller", CONTROLLER_RECORD, CONTROLLER_WHAT)
 
 
 def load_controller(
@@ -217,4 +226,4 @@ def load_controller(
     def template() -> AgentState:
         return make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
 
-    return restore_frozen(directory, "controller.json", template, cfg, "trained controller", may_differ)
+    return restore_frozen(directory, CONTROLLER_RECORD, template, cfg, CONTROLLER_WHAT, may_differ)

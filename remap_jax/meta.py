@@ -23,6 +23,7 @@ is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task rewar
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -32,7 +33,7 @@ import optax
 import envs
 from remap_jax import dpmm, parallel, replay
 from remap_jax import vae as V
-from remap_jax.checkpoint import restore_frozen, save_frozen
+from remap_jax.checkpoint import find_record, restore_frozen, save_frozen
 from remap_jax.config import ConfigError, DPMMHParams, MetaConfig, MetaHParams, SACHParams, validate
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
@@ -262,9 +263,18 @@ class MetaModule(NamedTuple):
     policy: AgentState
 
 
+MODULE_RECORD, MODULE_WHAT = "meta_module.json", "meta-knowledge module"
+
+
 def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
     """``directory/params`` (orbax) + ``directory/meta_module.json`` (config and ``meta``)."""
-    save_frozen(directory, "meta_module.json", MetaModule(state.vae_params, state.prior, state.agent), cfg, **meta)
+    save_frozen(directory, MODULE_RECORD, MetaModule(state.vae_params, state.prior, state.agent), cfg, **meta)
+
+
+def module_record(directory: str | Path) -> tuple[Path, dict]:
+    """The module folder in ``directory`` (the folder itself or a run dir's ``meta_module/``)
+    and its ``meta_module.json`` (config, epochs, env steps, hparams, evaluation)."""
+    return find_record(directory, "meta_module", MODULE_RECORD, MODULE_WHAT)
 
 
 def load_module(directory, cfg: MetaConfig, may_differ: tuple[str, ...] = ()) -> MetaModule:
@@ -284,4 +294,4 @@ def load_module(directory, cfg: MetaConfig, may_differ: tuple[str, ...] = ()) ->
         prior = dpmm.init(key, cfg.dpmm, jax.random.normal(key, (cfg.latent_buffer_size, cfg.latent_dim)))
         return MetaModule(params, prior, prog.agent.init(key, SACHParams.default()))
 
-    return restore_frozen(directory, "meta_module.json", template, cfg, "meta-knowledge module", may_differ)
+    return restore_frozen(directory, MODULE_RECORD, template, cfg, MODULE_WHAT, may_differ)

@@ -12,7 +12,11 @@ from remap_jax.checkpoint import (
     CheckpointError,
     CheckpointNotFoundError,
     ConfigMismatchError,
+    check_config,
     config_diff,
+    find_record,
+    restore_frozen,
+    save_frozen,
 )
 
 
@@ -132,3 +136,28 @@ def test_module_saved_before_a_field_was_added_or_renamed_still_loads(tmp_path):
         other = dataclasses.replace(cfg, epochs=cfg.epochs + 1)
         with pytest.raises(ConfigMismatchError, match="epochs"):
             ck.restore(state, expect_config=to_dict(other), config_type=LowLevelConfig)
+
+
+def test_frozen_module_is_found_in_its_folder_or_its_run_dir(tmp_path):
+    """``find_record`` takes the module folder itself or the run dir that saved it; a missing,
+    truncated or config-less record is a clear error; ``check_config`` names the field."""
+    from remap_jax.config import LowLevelConfig, low_level_preset, to_dict
+
+    cfg = low_level_preset("smoke", "halfcheetah")
+    save_frozen(tmp_path / "run" / "controller", "controller.json", _state(), cfg, epochs=7)
+    for where in (tmp_path / "run", tmp_path / "run" / "controller"):
+        d, rec = find_record(where, "controller", "controller.json", "trained controller")
+        assert d == tmp_path / "run" / "controller" and rec["epochs"] == 7 and rec["config"] == to_dict(cfg)
+    _assert_equal(restore_frozen(d, "controller.json", _state, cfg, "trained controller"), _state())
+    check_config(rec["config"], to_dict(cfg), "here", LowLevelConfig)
+    with pytest.raises(ConfigMismatchError, match=r"^there was made with another config: epochs: saved 2, now 3"):
+        check_config(rec["config"], {**to_dict(cfg), "epochs": 3}, "there", LowLevelConfig)
+    check_config(rec["config"], {**to_dict(cfg), "epochs": 3}, "there", LowLevelConfig, may_differ=("epochs",))
+    with pytest.raises(CheckpointNotFoundError, match=r"no trained controller in .*empty.*controller\.json.*controller/"):
+        find_record(tmp_path / "empty", "controller", "controller.json", "trained controller")
+    (d / "controller.json").write_text('{"config": {"epochs"')
+    with pytest.raises(CheckpointCorruptError, match="unreadable"):
+        find_record(d, "controller", "controller.json", "trained controller")
+    (d / "controller.json").write_text('{"epochs": 7}')
+    with pytest.raises(CheckpointCorruptError, match="holds no config"):
+        restore_frozen(d, "controller.json", _state, cfg, "trained controller")

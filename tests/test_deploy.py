@@ -131,11 +131,14 @@ def test_missing_modules_give_clear_errors(tmp_path):
     import deploy_eval
     import pytest
 
-    from remap_jax.checkpoint import CheckpointNotFoundError
+    from remap_jax.checkpoint import CheckpointCorruptError, CheckpointNotFoundError
 
     with pytest.raises(CheckpointNotFoundError, match="meta-knowledge module"):
         deploy_eval.load_modules(tmp_path, tmp_path, "halfcheetah")
     (tmp_path / "meta_module").mkdir()
     (tmp_path / "meta_module" / "meta_module.json").write_text("{}")
+    with pytest.raises(CheckpointCorruptError, match=r"meta-knowledge module record .*meta_module\.json holds no config"):
+        deploy_eval.load_modules(tmp_path, tmp_path, "halfcheetah")
+    (tmp_path / "meta_module" / "meta_module.json").write_text('{"config": {}}')
     with pytest.raises(CheckpointNotFoundError, match="controller"):
         deploy_eval.load_modules(tmp_path, tmp_path / "nothing", "halfcheetah")

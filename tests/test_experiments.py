@@ -193,12 +193,14 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     )
     # ... with one more epoch: a training-schedule field may change (and is recorded), the body may not
     more = low_level_train.main(
-        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(first_ctl), "--epochs", str(meta["epochs"] + 1)]
-    )
+        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(out), "--epochs", str(meta["epochs"] + 1)]
+    )  # a run dir is found to hold its controller/
     assert more["continued_from"]["changed"] == {"epochs": [2, meta["epochs"] + 1]}
+    assert more["continued_from"]["from"] == str(out / "controller")
     assert more["finished"] and more["epochs_done"] >= meta["epochs"] + 1 and more["env_steps"] > nxt["env_steps"]
     with pytest.raises(ConfigMismatchError, match=r"sac\.hidden"):
         low_level_train.main([*argv[:-1], str(tmp_path / "wider"), "--continue-from", str(first_ctl), "--sac.hidden", "64", "64"])
+    assert not (tmp_path / "wider").exists()  # refused before the run dir is made
     with pytest.raises(CheckpointNotFoundError, match=r"controller\.json"):
         low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 
@@ -270,5 +272,6 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     assert int(after.policy.grad_steps) == int(before.policy.grad_steps) + 32  # the agent went on: one update per vectorized step
     with pytest.raises(ConfigMismatchError, match="hparams"):
         meta_train.main([*argv[:2], "--out", str(tmp_path / "other"), "--continue-from", str(first_module)])
+    assert not (tmp_path / "other").exists()  # refused before the run dir is made
     with pytest.raises(CheckpointNotFoundError, match=r"meta_module\.json"):
         meta_train.main([*argv[:2], "--out", str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
