@@ -73,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--agent", required=True, choices=BODIES)
 
-        p.add_argument("--continue-from", default=None, help="a saved controller/ to go on from (see the module docstring)")
+        p.add_argument("--continue-from", default=None, help="a saved controller/ or its run dir (see the module docstring)")
 
     run, cfg, ns = parse(argv, "low_level_train.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
     return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, ns.continue_from)

@@ -144,7 +144,7 @@ def parse_hparams(items: Sequence[str]) -> dict[str, float]:
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--hp", nargs="+", default=[], metavar="NAME=VALUE", help=f"hyperparameters, names {HP_NAMES}")
-        p.add_argument("--continue-from", default=None, help="a saved meta_module/ to go on from (see the module docstring)")
+        p.add_argument("--continue-from", default=None, help="a saved meta_module/ or its run dir (see the module docstring)")
 
     run, cfg, ns = parse(argv, "meta_train.py", lambda ns: meta_preset(ns.preset), add)
     return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, parse_hparams(ns.hp), ns.continue_from)

@@ -589,16 +589,18 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             env=env_config(agent, horizon=max(cur.horizons)),
             epochs=_BODY_EPOCHS[agent],
             rollouts_per_epoch=20,
-            # 1024 envs x 64 updates per vectorized step (update-to-data 1/16): the MJX step costs
-            # about the same at 128 and 1024 envs, so this runs 3.3x the env steps/s of 128 x 8
-            # on an H100 (docs/benchmarks.md)
+            # 1024 envs (the MJX step costs about the same at 128 and 1024 envs on an H100,
+            # docs/benchmarks.md) x 256 updates of batch 1024 per vectorized step: update-to-data
+            # 1/4 but 256 sampled transitions per env step, as many as the authors' SAC (batch
+            # 256, one update per env step).  1/16 with batch 256 (the preset until 2026-12-14)
+            # learned far slower per env step (docs/results.md, "Update-to-data study")
             sac=SACConfig(
                 hidden=(300, 300, 300, 300),
                 num_envs=1024,
-                batch_size=256,
+                batch_size=1024,
                 replay_size=1_024_000,
                 prefill_steps=100,
-                grad_updates_per_step=64,
+                grad_updates_per_step=256,
                 flat_optimizer=True,
             ),
             curriculum=cur,

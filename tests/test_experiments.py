@@ -275,3 +275,33 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     assert not (tmp_path / "other").exists()  # refused before the run dir is made
     with pytest.raises(CheckpointNotFoundError, match=r"meta_module\.json"):
         meta_train.main([*argv[:2], "--out", str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
+
+
+def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path):
+    """A finished run is read, not trained again; the windows and the mean over seeds are the
+    hand-computed ones; a malformed setting is a clear error."""
+    import utd_study
+
+    from remap_jax.config import low_level_preset
+
+    errors = {"goal_forward": 1.0, "goal_backward": 2.0, "velocity_forward": 3.0, "velocity_backward": 4.0}
+    for seed, scale in ((0, 1.0), (1, 3.0)):
+        d = tmp_path / f"u2_b32_s{seed}"
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"device": {"device_kind": "cpu", "platform": "cpu"}, "config": {}}))
+        rows = [{"env_steps": 10 * i, "grad_steps": 5 * i, "wall_s": float(i), "tracking_error": scale * i, "reward": -float(i)}
+                for i in range(1, 7)]  # fmt: skip
+        (d / "metrics.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+        (d / "eval_commands.json").write_text(json.dumps({"finished": True, "fixed_commands": {"abs_error_mean": errors}}))
+    argv = ["--agent", "halfcheetah", "--preset", "smoke", "--out", str(tmp_path), "--settings", "2:32", "--seeds", "0", "1", "--no-docs"]
+    got = utd_study.main(argv)
+    # env steps 10..60 in windows (0, 20], (20, 40], (40, 60]: rows {1, 2}, {3, 4}, {5, 6}
+    assert [r["tracking_error"] for r in got] == [[1.5, 3.5, 5.5], [4.5, 10.5, 16.5]]
+    assert got[0]["reward"] == [-1.5, -3.5, -5.5] and got[0]["grad_steps"] == 30 and got[0]["env_steps"] == 60
+    assert got[0]["utd"] == 2 / 4 and got[0]["samples_per_env_step"] == 2 * 32 / 4  # the smoke preset's 4 envs
+    assert json.loads((tmp_path / "utd_study.json").read_text()) == got
+    table = utd_study.write_docs(got, low_level_preset("smoke", "halfcheetah"), "smoke")
+    mean = next(line for line in table.splitlines() if "mean of 2" in line).split(" | ")
+    assert mean[1:4] == ["1/2", "32", "16"] and mean[6:10] == ["3", "7", "11", "-5.5"] and mean[-1].rstrip(" |") == "4"
+    with pytest.raises(ConfigError, match="UPDATES:BATCH"):
+        utd_study.main([*argv[:6], "--settings", "4x1024"])
