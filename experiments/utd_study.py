@@ -8,7 +8,8 @@ steps::
 
 Each ``U:B`` runs ``low_level_train.py`` with ``--sac.grad-updates-per-step U --sac.batch-size B``
 on the config the preset and the remaining flags give, into ``OUT/u{U}_b{B}_s{seed}``; a run that
-already finished there is read, not run again (a stopped one resumes).  With ``N`` envs an
+already finished there is read, not run again (a stopped one resumes); a run that diverges
+(a non-finite critic loss) is listed as such and the others go on.  With ``N`` envs an
 update-to-data ratio is ``U / N`` and the transitions sampled per env step ``U * B / N``.  The
 table (training tracking error and reward averaged over three equal windows of env steps, the
 fixed-command errors of ``eval_commands.json``, wall time, and the mean over seeds per setting)
@@ -30,7 +31,8 @@ import numpy as np
 
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, TASK_NAMES, ConfigError, LowLevelConfig, low_level_preset
+from remap_jax.config import BODIES, TASK_NAMES, ConfigError, LowLevelConfig, low_level_preset, validate
+from remap_jax.driver import DivergedError
 from remap_jax.plots import read_metrics
 from remap_jax.runlog import markdown_table, update_markdown_section
 
@@ -83,6 +85,7 @@ def summarize(run_dir: Path, updates: int, batch: int, seed: int, num_envs: int)
         "tracking_error": windows(rows, "tracking_error", total),
         "reward": windows(rows, "reward", total),
         "fixed_abs_error": ev["fixed_commands"]["abs_error_mean"],
+        "finished": bool(ev.get("finished")),
     }
 
 
@@ -108,11 +111,16 @@ def write_docs(rows: list[dict], cfg: LowLevelConfig, preset: str) -> str:
 
     table = []
     for u, b in settings:
-        rs = [r for r in rows if (r["updates"], r["batch"]) == (u, b)]
+        rs = [r for r in rows if (r["updates"], r["batch"]) == (u, b) and "diverged" not in r]
         table += [line(f"{u}:{b} seed {r['seed']}", [r]) for r in rs]
-        table.append(line(f"**{u}:{b} mean of {len(rs)}**", rs))
-    steps = max(r["env_steps"] for r in rows)
-    device = ", ".join(sorted({r["device"] for r in rows}))
+        table += [
+            {"setting": f"{u}:{b} seed {r['seed']}: diverged"} for r in rows if (r["updates"], r["batch"]) == (u, b) and "diverged" in r
+        ]
+        if rs:
+            table.append(line(f"**{u}:{b} mean of {len(rs)}**", rs))
+    ran = [r for r in rows if "diverged" not in r]
+    steps = max((r["env_steps"] for r in ran), default=0)
+    device = ", ".join(sorted({r["device"] for r in ran}))
     body = (
         f"`experiments/utd_study.py --agent {cfg.env.name} --preset {preset}` on {device}: {cfg.sac.num_envs} envs, "
         f"networks {cfg.sac.hidden}, {cfg.epochs} epochs (about {steps:,} env steps) per run. Setting `U:B` = gradient "
@@ -120,7 +128,7 @@ def write_docs(rows: list[dict], cfg: LowLevelConfig, preset: str) -> str:
         f"in {WINDOWS} equal windows of env steps; fixed commands: mean absolute error over "
         f"{min(cfg.env.horizon, 400)} steps (goal +-3 m, velocity +-2 m/s).\n\n"
     )
-    return body + markdown_table(table, list(table[0]))
+    return body + markdown_table(table, list(next(t for t in table if len(t) > 1)) if ran else ["setting"])
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
@@ -134,21 +142,28 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
 
     run, base, ns = parse(argv, "utd_study.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
     settings = [parse_setting(s) for s in ns.settings]
+    configs = {
+        (u, b): dataclasses.replace(base, sac=dataclasses.replace(base.sac, grad_updates_per_step=u, batch_size=b)) for u, b in settings
+    }
+    for c in configs.values():  # every setting is checked before the first run
+        validate(c)
     out = Path(run.out)
     rows = []
-    for u, b in settings:
-        cfg = dataclasses.replace(base, sac=dataclasses.replace(base.sac, grad_updates_per_step=u, batch_size=b))
+    for (u, b), cfg in configs.items():
         for seed in ns.seeds:
             d = out / f"u{u}_b{b}_s{seed}"
             done = (d / "eval_commands.json").exists() and json.loads((d / "eval_commands.json").read_text()).get("finished")
-            if not done:
-                low_level_train.train(cfg, d, seed, resume=(d / "config.json").exists(), max_wall_s=run.max_wall_s)
-            rows.append(summarize(d, u, b, seed, cfg.sac.num_envs))
+            try:
+                if not done:
+                    low_level_train.train(cfg, d, seed, resume=(d / "config.json").exists(), max_wall_s=run.max_wall_s)
+                rows.append(summarize(d, u, b, seed, cfg.sac.num_envs))
+            except DivergedError as e:  # recorded; the other runs go on
+                rows.append({"updates": u, "batch": b, "seed": seed, "diverged": str(e)})
             print(json.dumps(rows[-1]), flush=True)
             write_json(out / "utd_study.json", rows)
     if not ns.no_docs:
         body = write_docs(rows, base, run.preset)
-        platforms = "_".join(sorted({r["platform"] for r in rows}))
+        platforms = "_".join(sorted({r["platform"] for r in rows if "platform" in r})) or "none"
         update_markdown_section(DOCS, f"utd_study_{base.env.name}_{platforms}", body)
         print(body)
     return rows

@@ -277,7 +277,7 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
         meta_train.main([*argv[:2], "--out", str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 
 
-def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path):
+def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path, monkeypatch):
     """A finished run is read, not trained again; the windows and the mean over seeds are the
     hand-computed ones; a malformed setting is a clear error."""
     import utd_study
@@ -305,3 +305,23 @@ def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path):
     assert mean[1:4] == ["1/2", "32", "16"] and mean[6:10] == ["3", "7", "11", "-5.5"] and mean[-1].rstrip(" |") == "4"
     with pytest.raises(ConfigError, match="UPDATES:BATCH"):
         utd_study.main([*argv[:6], "--settings", "4x1024"])
+    with pytest.raises(ConfigError, match="batch_size"):  # checked before any run
+        utd_study.main([*argv[:6], "--settings", "2:32", "1:100000", "--no-docs"])
+
+    # a run that diverges is listed as such; the finished ones are still read
+    import low_level_train
+
+    from remap_jax.driver import DivergedError
+
+    def diverge(cfg, out, *a, **kw):
+        raise DivergedError("low-level halfcheetah: critic_loss is nan at step 10")
+
+    monkeypatch.setattr(low_level_train, "train", diverge)
+    got = utd_study.main([*argv[:6], "--settings", "2:32", "3:32", "--seeds", "0", "--no-docs"])
+    assert got[0]["tracking_error"] == [1.5, 3.5, 5.5] and got[1] == {
+        "updates": 3,
+        "batch": 32,
+        "seed": 0,
+        "diverged": "low-level halfcheetah: critic_loss is nan at step 10",
+    }
+    assert "| 3:32 seed 0: diverged |" in utd_study.write_docs(got, low_level_preset("smoke", "halfcheetah"), "smoke")
