@@ -38,7 +38,15 @@ from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
 from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
-from remap_jax.lowlevel import CommandSchedule, controller_record, evaluate_commands, load_controller, make_low_level, save_controller
+from remap_jax.lowlevel import (
+    CONTROLLER_DIR,
+    CommandSchedule,
+    controller_record,
+    evaluate_commands,
+    load_controller,
+    make_low_level,
+    save_controller,
+)
 from remap_jax.runlog import RunDir
 from remap_jax.sac.train import SACProgram, SACState
 
@@ -138,7 +146,7 @@ def train(
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
     # the controller first: a run killed during the evaluation below still leaves it
-    save_controller(out / "controller", cfg, state.agent, env_steps=int(state.env_steps), epochs=epoch_of(state),
+    save_controller(out / CONTROLLER_DIR, cfg, state.agent, env_steps=int(state.env_steps), epochs=epoch_of(state),
                     obs_size=int(prog.stack.observation_size), act_size=int(prog.stack.unwrapped.action_size))  # fmt: skip
     steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))

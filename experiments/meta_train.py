@@ -45,6 +45,7 @@ from remap_jax.cli import main_guard, parse
 from remap_jax.config import CONTINUE_MAY_DIFFER, TASK_NAMES, ConfigError, DPMMHParams, MetaConfig, MetaHParams, meta_preset, to_dict
 from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.meta import (
+    MODULE_DIR,
     MetaProgram,
     MetaState,
     MetaSweep,
@@ -224,11 +225,11 @@ def train(
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
     record = {"env_steps": int(state.env_steps), "epochs": int(state.epoch), "hparams": given}
-    save_module(out / "meta_module", cfg, state, **record, eval=None)  # first: a kill during the evaluation keeps the module
+    save_module(out / MODULE_DIR, cfg, state, **record, eval=None)  # first: a kill during the evaluation keeps the module
     ev = evaluate(prog, cfg, state, jax.random.PRNGKey(seed + 1_000))
     result.update(ev["summary"])
     write_json(out / "eval.json", result)
-    save_module(out / "meta_module", cfg, state, **record, eval=ev["summary"])
+    save_module(out / MODULE_DIR, cfg, state, **record, eval=ev["summary"])
     plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["episode_return", "task_accuracy", "components"], title="meta")
     plots.latent_tsne(ev["z"], ev["y"], out / "latent_tsne.png", title=f"latents (ARI {ev['summary']['dpmm_ari']:.2f})")
     plots.confusion(ev["y"], ev["pred"], out / "confusion.png", title="decoder task prediction")

@@ -37,8 +37,8 @@ from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, ConfigError, PipelineConfig, get_preset, low_level_preset
-from remap_jax.lowlevel import controller_record
-from remap_jax.meta import module_record
+from remap_jax.lowlevel import CONTROLLER_DIR, controller_record
+from remap_jax.meta import MODULE_DIR, module_record
 from remap_jax.runlog import RunDir, device_name, markdown_table
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
@@ -117,7 +117,7 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
     import meta_train
 
     stages: dict = {}
-    given = meta_dir or (str(CHECKPOINTS / "meta") if train == "auto" and (CHECKPOINTS / "meta" / "meta_module").exists() else None)
+    given = meta_dir or (str(CHECKPOINTS / "meta") if train == "auto" and (CHECKPOINTS / "meta" / MODULE_DIR).exists() else None)
 
     def meta():
         if given:
@@ -130,7 +130,7 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
     for agent in cfg.agents:
         low_cfg = cfg.low_level if agent == cfg.agents[0] else low_level_preset(cfg.preset, agent)
         src = low_dirs.get(agent) or (
-            str(CHECKPOINTS / agent) if train == "auto" and (CHECKPOINTS / agent / "controller").exists() else None
+            str(CHECKPOINTS / agent) if train == "auto" and (CHECKPOINTS / agent / CONTROLLER_DIR).exists() else None
         )
 
         def low(agent=agent, low_cfg=low_cfg, src=src):

@@ -202,7 +202,8 @@ def evaluate_commands(prog: SACProgram, agent_state: AgentState, key: jax.Array,
     return out
 
 
-CONTROLLER_RECORD, CONTROLLER_WHAT = "controller.json", "trained controller"
+# a run dir saves its controller in CONTROLLER_DIR/, as params/ + CONTROLLER_RECORD
+CONTROLLER_DIR, CONTROLLER_RECORD, CONTROLLER_WHAT = "controller", "controller.json", "trained controller"
 
 
 def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: AgentState, **meta) -> Path:
@@ -214,7 +215,7 @@ def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: Age
 def controller_record(directory: str | Path) -> tuple[Path, dict]:
     """The controller folder in ``directory`` (the folder itself or a run dir's ``controller/``)
     and its ``controller.json`` (config, epochs, env steps, observation and action sizes)."""
-    return find_record(directory, "controller", CONTROLLER_RECORD, CONTROLLER_WHAT)
+    return find_record(directory, CONTROLLER_DIR, CONTROLLER_RECORD, CONTROLLER_WHAT)
 
 
 def load_controller(

@@ -263,7 +263,8 @@ class MetaModule(NamedTuple):
     policy: AgentState
 
 
-MODULE_RECORD, MODULE_WHAT = "meta_module.json", "meta-knowledge module"
+# a run dir saves its module in MODULE_DIR/, as params/ + MODULE_RECORD
+MODULE_DIR, MODULE_RECORD, MODULE_WHAT = "meta_module", "meta_module.json", "meta-knowledge module"
 
 
 def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
@@ -274,7 +275,7 @@ def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
 def module_record(directory: str | Path) -> tuple[Path, dict]:
     """The module folder in ``directory`` (the folder itself or a run dir's ``meta_module/``)
     and its ``meta_module.json`` (config, epochs, env steps, hparams, evaluation)."""
-    return find_record(directory, "meta_module", MODULE_RECORD, MODULE_WHAT)
+    return find_record(directory, MODULE_DIR, MODULE_RECORD, MODULE_WHAT)
 
 
 def load_module(directory, cfg: MetaConfig, may_differ: tuple[str, ...] = ()) -> MetaModule:
