@@ -19,7 +19,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from remap_jax.config import ConfigError, from_dict, to_dict
+from remap_jax.config import ConfigError, normalized, to_dict
 
 
 class CheckpointError(RuntimeError):
@@ -65,12 +65,12 @@ def config_diff(saved: Any, now: Any, prefix: str = "") -> list[tuple[str, Any, 
 def check_config(saved: dict, expect: dict, where: str, config_type: type | None = None, may_differ: tuple[str, ...] = ()) -> None:
     """Raise :class:`ConfigMismatchError` (naming ``where`` and up to ten differing fields)
     unless the ``saved`` config equals ``expect`` after JSON conversion.  With ``config_type``
-    (a config dataclass) ``saved`` is read through :func:`remap_jax.config.from_dict` first,
+    (a config dataclass) ``saved`` is read through :func:`remap_jax.config.normalized` first,
     so a save from before a field was added (it takes its default) or renamed still matches.
     Fields under the dotted names in ``may_differ`` are not compared."""
     if config_type is not None:
         try:
-            saved = to_dict(from_dict(config_type, saved))
+            saved = normalized(config_type, saved)
         except ConfigError as e:
             raise ConfigMismatchError(f"{where} was made with another config: {e}") from e
     diffs = [d for d in config_diff(json_ready(saved), json_ready(expect)) if not _within(d[0], may_differ)]

@@ -740,3 +740,10 @@ def from_dict(cls: type, data: dict) -> Any:
         else:
             values[f.name] = v
     return dataclasses.replace(base, **values)
+
+
+def normalized(cls: type, data: dict) -> dict:
+    """A saved config ``data`` as the current ``cls`` writes it: read through
+    :func:`from_dict` (missing fields take their defaults, renamed ones their new names) and
+    back through :func:`to_dict`, so saves from older versions compare field by field."""
+    return to_dict(from_dict(cls, data))

@@ -18,7 +18,7 @@ from typing import Any
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from remap_jax.checkpoint import Checkpointer, check_config, config_diff, json_ready, write_json
-from remap_jax.config import CONTINUE_MAY_DIFFER, from_dict, to_dict
+from remap_jax.config import CONTINUE_MAY_DIFFER, normalized, to_dict
 from remap_jax.runlog import RunDir
 
 
@@ -51,7 +51,7 @@ def record_continuation(out: str | Path, source: str | Path, record: dict, cfg: 
     ``source`` (its ``record``: epochs, env steps, config) under ``cfg``: where from, and the
     config fields that changed (``{field: [saved, now]}``, only those of
     :data:`~remap_jax.config.CONTINUE_MAY_DIFFER`, the loader refuses others).  Returns the note."""
-    saved = to_dict(from_dict(type(cfg), record["config"]))
+    saved = normalized(type(cfg), record["config"])
     changed = {k: [a, b] for k, a, b in config_diff(json_ready(saved), json_ready(to_dict(cfg)))}
     note = {"from": str(source), "epochs": int(record["epochs"]), "env_steps": int(record["env_steps"]), "changed": changed}
     write_json(Path(out) / CONTINUED_FROM, note)
