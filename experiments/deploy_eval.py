@@ -104,9 +104,9 @@ def figures(rec: dict, out: Path, title: str) -> dict:
     z = rec["z"][:, :, warm:].reshape(-1, rec["z"].shape[-1])
     labels = np.broadcast_to(rec["task_id"][:, :, None], rec["z"].shape[:3])[:, :, warm:].reshape(-1)
     plots.latent_tsne(z, labels, out / "latent_tsne.png", title=f"{title}: deployed latents")
-    pred = rec["channel"].reshape(-1)
-    true = np.broadcast_to(rec["task_id"][:, :, None], rec["channel"].shape).reshape(-1)
-    plots.confusion(true, pred, out / "confusion.png", title=f"{title}: channel")
+    pred = rec["decoded"].reshape(-1)  # the decoder's reading, also where the oracle channel was acted on
+    true = np.broadcast_to(rec["task_id"][:, :, None], rec["decoded"].shape).reshape(-1)
+    plots.confusion(true, pred, out / "confusion.png", title=f"{title}: decoded task")
     from sklearn.linear_model import LinearRegression
 
     r2 = {}

@@ -19,7 +19,9 @@ a contextual bandit); everything else is an argument of the jitted program and c
 ``target_source``: ``task`` feeds the episode's true target as ``m*``; ``inferred`` estimates
 it from the context (:func:`infer_target`).  Falls freeze the body at its last state.
 ``channel_source = "oracle"`` (a diagnostic only) takes the true task as the channel, so that
-tracking errors of the controller can be told from task-inference errors.
+tracking errors of the controller can be told from task-inference errors; the decoder's
+argmax is still computed and scored (``correct``, ``task_accuracy``), so the same run says how
+well the decoder reads contexts of a body that tracks its commands.
 """
 
 from __future__ import annotations
@@ -143,7 +145,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         s0 = stack.reset_with_task(k_reset, task)
         rec = {"sq_error": jnp.zeros((n, HL)), "correct": jnp.zeros((n, HL)), "z": jnp.zeros((n, HL, meta_cfg.latent_dim)),
                "stride": jnp.zeros((n, HL), jnp.int32), "x": jnp.zeros((n, HL)), "vx": jnp.zeros((n, HL)), "command": jnp.zeros((n, HL)),
-               "channel": jnp.zeros((n, HL), jnp.int32), "fell": jnp.zeros((n,))}  # fmt: skip
+               "channel": jnp.zeros((n, HL), jnp.int32), "decoded": jnp.zeros((n, HL), jnp.int32), "fell": jnp.zeros((n,))}  # fmt: skip
         zf, zi = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32)
         c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, jnp.zeros((n, 4)), zi, zi, jnp.zeros((n, 2)),
                    jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key, jnp.int32(0), jnp.int32(0))  # fmt: skip
@@ -163,7 +165,8 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             z = vae.apply(mods.meta.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
             a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
             logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
-            u = jnp.argmax(logits, -1).astype(jnp.int32) if cfg.channel_source == "model" else true_id
+            decoded = jnp.argmax(logits, -1).astype(jnp.int32)
+            u = decoded if cfg.channel_source == "model" else true_id
             q_u = stack.task_quantity(c.s, u)
             m_prev = jnp.where((c.hl == 0) | (u != c.u), q_u, c.m)
             m_star = true_target if cfg.target_source == "task" else infer_target(c.ctx, c.mask, u, q_u)
@@ -176,7 +179,13 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             new = (m, u, g, k, sbar, p_obs, p_act)
             old = (c.m, c.u, c.g, c.k_left, c.sbar0, c.p_obs, c.p_act)
             m, u, g, k, sbar, p_obs, p_act = select(need, new, old)
-            rec = {**c.records, "z": write(c.records["z"], c.hl, need, z)}
+            # the decoder's reading is scored in both channel sources (with "oracle" it is not acted on)
+            rec = {
+                **c.records,
+                "z": write(c.records["z"], c.hl, need, z),
+                "decoded": write(c.records["decoded"], c.hl, need, decoded),
+                "correct": write(c.records["correct"], c.hl, need, (decoded == true_id) * 1.0),
+            }
             return c._replace(m=m, u=u, g=g, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec)
 
         def body_fn(c: Carry) -> Carry:
@@ -202,7 +211,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
 
             k_used = stride_of(c.p_act, K)  # the stride that just ended
 
-            rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2), "correct": put("correct", (c.u == true_id) * 1.0),
+            rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2),
                    "stride": put("stride", k_used), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
                    "command": put("command", c.m), "channel": put("channel", c.u), "fell": jnp.maximum(c.records["fell"], fell * 1.0)}  # fmt: skip
             q_u = stack.task_quantity(s, c.u)
@@ -230,7 +239,8 @@ def summarize(records: dict) -> dict:
     """The ``eval.json`` numbers (SPEC section 3) from records with a leading seed axis:
     ``sq_error (S, E, HL)``, ``correct (S, E, HL)``, ``fell (S, E)``, ``task_id (S, E)``,
     ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
-    seeds; per-task curves: mean and std over all episodes of all seeds."""
+    seeds; per-task curves (MSE mean and std, the decoder's accuracy): over all episodes of all
+    seeds."""
     sq, cor = np.asarray(records["sq_error"], np.float64), np.asarray(records["correct"], np.float64)
     tid = np.asarray(records["task_id"])
     out: dict = {}
@@ -251,6 +261,8 @@ def summarize(records: dict) -> dict:
     for i, name in enumerate(TASK_NAMES):
         m = tid[0] == i
         eps = sq[:, m, :].reshape(-1, sq.shape[-1])  # every episode of every seed
+        acc = cor[:, m, :].reshape(-1, cor.shape[-1])
         out["per_task"][name] = {"targets": np.asarray(records["target"])[0, m].tolist(), "mse_per_step": eps.mean(axis=0).tolist(),
-                                 "mse_std_per_step": eps.std(axis=0).tolist()}  # fmt: skip
+                                 "mse_std_per_step": eps.std(axis=0).tolist(), "accuracy": float(acc.mean()),
+                                 "accuracy_per_step": acc.mean(axis=0).tolist()}  # fmt: skip
     return out

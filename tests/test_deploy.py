@@ -57,6 +57,10 @@ def test_summary_matches_direct_numpy():
     np.testing.assert_allclose(out["fall_rate"], rec["fell"].mean())
     np.testing.assert_allclose(out["per_task"]["velocity_forward"]["mse_per_step"], sq[:, task == 2].reshape(-1, HL).mean(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["mse_std_per_step"], sq[:, task == 1].reshape(-1, HL).std(0))
+    np.testing.assert_allclose(out["per_task"]["goal_backward"]["accuracy"], rec["correct"][:, task == 1].mean())
+    np.testing.assert_allclose(
+        out["per_task"]["velocity_backward"]["accuracy_per_step"], rec["correct"][:, task == 3].reshape(-1, HL).mean(0)
+    )
 
 
 def _tiny_modules():
@@ -104,8 +108,9 @@ def test_only_the_stride_predictor_changes_during_adaptation():
 
 
 def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argmax():
-    """``channel_source="oracle"`` records the true task at every high-level step (accuracy 1);
-    with ``model`` the channel is the decoder's argmax at the decision, checked at the first
+    """``channel_source="oracle"`` records the true task as the channel at every high-level step
+    and still scores the decoder's argmax; with ``model`` the channel is the decoder's argmax at
+    the decision (and ``correct`` says whether it is the true task), checked at the first
     decision, where the context is empty and ``z`` is the encoder's output on it."""
     meta_cfg, low_cfg, mods = _tiny_modules()
     base = DeployConfig(episodes_per_task=2, high_level_steps=4, max_stride=2, seeds=1, adaptation_episodes=2, stride_hidden=(8,))
@@ -116,7 +121,8 @@ def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argma
         st, buf = prog.init_stride(jax.random.PRNGKey(2))
         recs[source] = prog.run(mods, st, buf, jax.random.PRNGKey(4), task, False)[2]
     np.testing.assert_array_equal(recs["oracle"]["channel"], np.broadcast_to(np.asarray(task.task_id)[:, None], (8, 4)))
-    np.testing.assert_array_equal(recs["oracle"]["correct"], 1.0)
+    # the decoder's reading is scored in both sources: at the first decision (same empty context) they agree
+    np.testing.assert_array_equal(recs["oracle"]["correct"][:, 0], recs["model"]["correct"][:, 0])
     vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
     H, n = meta_cfg.context_len, 8
     z = vae.apply(mods.meta.vae_params, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), method=V.VAE.encode)[0]
@@ -125,6 +131,10 @@ def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argma
     a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
     logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
     np.testing.assert_array_equal(recs["model"]["channel"][:, 0], np.argmax(np.asarray(logits), -1))
+    np.testing.assert_array_equal(recs["model"]["correct"][:, 0], np.argmax(np.asarray(logits), -1) == np.asarray(task.task_id))
+    np.testing.assert_array_equal(recs["model"]["decoded"], recs["model"]["channel"])
+    np.testing.assert_array_equal(recs["model"]["correct"], recs["model"]["channel"] == np.asarray(task.task_id)[:, None])
+    np.testing.assert_array_equal(recs["oracle"]["correct"], recs["oracle"]["decoded"] == np.asarray(task.task_id)[:, None])
 
 
 def test_missing_modules_give_clear_errors(tmp_path):
