@@ -20,7 +20,7 @@ a contextual bandit); everything else is an argument of the jitted program and c
 it from the context (:func:`infer_target`).  Falls freeze the body at its last state.
 ``channel_source = "oracle"`` (a diagnostic only) takes the true task as the channel, so that
 tracking errors of the controller can be told from task-inference errors; the decoder's
-argmax is still computed and scored (``correct``, ``task_accuracy``), so the same run says how
+argmax is still computed and scored (``decoded``, ``task_accuracy``), so the same run says how
 well the decoder reads contexts of a body that tracks its commands.
 """
 
@@ -143,7 +143,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         stack = envs.wrap(body, n, horizon=max_low + 1, auto_reset=False)
         k_reset, key = jax.random.split(key)
         s0 = stack.reset_with_task(k_reset, task)
-        rec = {"sq_error": jnp.zeros((n, HL)), "correct": jnp.zeros((n, HL)), "z": jnp.zeros((n, HL, meta_cfg.latent_dim)),
+        rec = {"sq_error": jnp.zeros((n, HL)), "z": jnp.zeros((n, HL, meta_cfg.latent_dim)),
                "stride": jnp.zeros((n, HL), jnp.int32), "x": jnp.zeros((n, HL)), "vx": jnp.zeros((n, HL)), "command": jnp.zeros((n, HL)),
                "channel": jnp.zeros((n, HL), jnp.int32), "decoded": jnp.zeros((n, HL), jnp.int32), "fell": jnp.zeros((n,))}  # fmt: skip
         zf, zi = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32)
@@ -184,7 +184,6 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                 **c.records,
                 "z": write(c.records["z"], c.hl, need, z),
                 "decoded": write(c.records["decoded"], c.hl, need, decoded),
-                "correct": write(c.records["correct"], c.hl, need, (decoded == true_id) * 1.0),
             }
             return c._replace(m=m, u=u, g=g, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec)
 
@@ -237,12 +236,13 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
 
 def summarize(records: dict) -> dict:
     """The ``eval.json`` numbers (SPEC section 3) from records with a leading seed axis:
-    ``sq_error (S, E, HL)``, ``correct (S, E, HL)``, ``fell (S, E)``, ``task_id (S, E)``,
-    ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
+    ``sq_error (S, E, HL)``, ``decoded (S, E, HL)`` (the decoder's task at each high-level step),
+    ``fell (S, E)``, ``task_id (S, E)``, ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
     seeds; per-task curves (MSE mean and std, the decoder's accuracy): over all episodes of all
     seeds."""
-    sq, cor = np.asarray(records["sq_error"], np.float64), np.asarray(records["correct"], np.float64)
+    sq = np.asarray(records["sq_error"], np.float64)
     tid = np.asarray(records["task_id"])
+    cor = (np.asarray(records["decoded"]) == tid[..., None]).astype(np.float64)  # the decoder read the true task
     out: dict = {}
 
     def pooled(ids):

@@ -43,9 +43,10 @@ def test_summary_matches_direct_numpy():
     rng = np.random.default_rng(0)
     S, E, HL = 3, 8, 12
     task = np.repeat(np.arange(4), 2)
-    rec = {"sq_error": rng.random((S, E, HL)), "correct": rng.random((S, E, HL)) > 0.3, "fell": rng.random((S, E)) > 0.8,
+    rec = {"sq_error": rng.random((S, E, HL)), "decoded": rng.integers(0, 4, (S, E, HL)), "fell": rng.random((S, E)) > 0.8,
            "task_id": np.broadcast_to(task, (S, E)), "target": rng.random((S, E))}  # fmt: skip
     out = summarize(rec)
+    correct = rec["decoded"] == task[None, :, None]
     sq = rec["sq_error"]
     goal = np.stack([sq[s][task < 2].mean(0) for s in range(S)])
     vel = np.stack([sq[s][task >= 2].mean(0) for s in range(S)])
@@ -53,14 +54,12 @@ def test_summary_matches_direct_numpy():
     np.testing.assert_allclose(out["goal_mse_final"], goal[:, -1].mean())
     np.testing.assert_allclose(out["vel_mse_first10"], vel[:, :10].mean())
     np.testing.assert_allclose(out["vel_mse_final_std"], vel[:, -1].std())
-    np.testing.assert_allclose(out["task_accuracy"], rec["correct"].mean())
+    np.testing.assert_allclose(out["task_accuracy"], correct.mean())
     np.testing.assert_allclose(out["fall_rate"], rec["fell"].mean())
     np.testing.assert_allclose(out["per_task"]["velocity_forward"]["mse_per_step"], sq[:, task == 2].reshape(-1, HL).mean(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["mse_std_per_step"], sq[:, task == 1].reshape(-1, HL).std(0))
-    np.testing.assert_allclose(out["per_task"]["goal_backward"]["accuracy"], rec["correct"][:, task == 1].mean())
-    np.testing.assert_allclose(
-        out["per_task"]["velocity_backward"]["accuracy_per_step"], rec["correct"][:, task == 3].reshape(-1, HL).mean(0)
-    )
+    np.testing.assert_allclose(out["per_task"]["goal_backward"]["accuracy"], correct[:, task == 1].mean())
+    np.testing.assert_allclose(out["per_task"]["velocity_backward"]["accuracy_per_step"], correct[:, task == 3].reshape(-1, HL).mean(0))
 
 
 def _tiny_modules():
@@ -110,7 +109,7 @@ def test_only_the_stride_predictor_changes_during_adaptation():
 def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argmax():
     """``channel_source="oracle"`` records the true task as the channel at every high-level step
     and still scores the decoder's argmax; with ``model`` the channel is the decoder's argmax at
-    the decision (and ``correct`` says whether it is the true task), checked at the first
+    the decision (``decoded`` is the same class in both sources), checked at the first
     decision, where the context is empty and ``z`` is the encoder's output on it."""
     meta_cfg, low_cfg, mods = _tiny_modules()
     base = DeployConfig(episodes_per_task=2, high_level_steps=4, max_stride=2, seeds=1, adaptation_episodes=2, stride_hidden=(8,))
@@ -122,7 +121,7 @@ def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argma
         recs[source] = prog.run(mods, st, buf, jax.random.PRNGKey(4), task, False)[2]
     np.testing.assert_array_equal(recs["oracle"]["channel"], np.broadcast_to(np.asarray(task.task_id)[:, None], (8, 4)))
     # the decoder's reading is scored in both sources: at the first decision (same empty context) they agree
-    np.testing.assert_array_equal(recs["oracle"]["correct"][:, 0], recs["model"]["correct"][:, 0])
+    np.testing.assert_array_equal(recs["oracle"]["decoded"][:, 0], recs["model"]["decoded"][:, 0])
     vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
     H, n = meta_cfg.context_len, 8
     z = vae.apply(mods.meta.vae_params, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), method=V.VAE.encode)[0]
@@ -131,10 +130,7 @@ def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argma
     a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
     logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
     np.testing.assert_array_equal(recs["model"]["channel"][:, 0], np.argmax(np.asarray(logits), -1))
-    np.testing.assert_array_equal(recs["model"]["correct"][:, 0], np.argmax(np.asarray(logits), -1) == np.asarray(task.task_id))
     np.testing.assert_array_equal(recs["model"]["decoded"], recs["model"]["channel"])
-    np.testing.assert_array_equal(recs["model"]["correct"], recs["model"]["channel"] == np.asarray(task.task_id)[:, None])
-    np.testing.assert_array_equal(recs["oracle"]["correct"], recs["oracle"]["decoded"] == np.asarray(task.task_id)[:, None])
 
 
 def test_missing_modules_give_clear_errors(tmp_path):
