@@ -111,11 +111,10 @@ def write_docs(rows: list[dict], cfg: LowLevelConfig, preset: str) -> str:
 
     table = []
     for u, b in settings:
-        rs = [r for r in rows if (r["updates"], r["batch"]) == (u, b) and "diverged" not in r]
+        group = [r for r in rows if (r["updates"], r["batch"]) == (u, b)]
+        rs = [r for r in group if "diverged" not in r]
         table += [line(f"{u}:{b} seed {r['seed']}", [r]) for r in rs]
-        table += [
-            {"setting": f"{u}:{b} seed {r['seed']}: diverged"} for r in rows if (r["updates"], r["batch"]) == (u, b) and "diverged" in r
-        ]
+        table += [{"setting": f"{u}:{b} seed {r['seed']}: diverged"} for r in group if "diverged" in r]
         if rs:
             table.append(line(f"**{u}:{b} mean of {len(rs)}**", rs))
     ran = [r for r in rows if "diverged" not in r]
