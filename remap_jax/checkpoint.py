@@ -120,6 +120,23 @@ class Checkpointer:
         self._mngr.wait_until_finished()
         return self.directory / str(step)
 
+    def meta(self, step: int | None = None) -> tuple[int, dict]:
+        """``(step, meta)`` of checkpoint ``step`` (the newest by default), without its state."""
+        steps = self.steps()
+        if not steps:
+            raise CheckpointNotFoundError(f"no checkpoint in {self.directory}")
+        if step is None:
+            step = steps[-1]
+        if step not in steps:
+            raise CheckpointNotFoundError(f"no checkpoint step {step} in {self.directory} (have {steps})")
+        try:
+            return step, self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        except Exception as e:  # orbax raises many types for unreadable files
+            raise CheckpointCorruptError(
+                f"checkpoint {self.directory / str(step)} is unreadable (its metadata): {type(e).__name__}: {str(e)[:400]}. "
+                f"Other steps: {[s for s in steps if s != step]}"
+            ) from e
+
     def restore(
         self,
         target: Any,
@@ -136,20 +153,9 @@ class Checkpointer:
         first, so a module saved before a field was added (it takes its default) or renamed
         still loads.  Fields under the dotted names in ``may_differ`` are not compared.
         """
+        step, meta = self.meta(step)
         steps = self.steps()
-        if not steps:
-            raise CheckpointNotFoundError(f"no checkpoint in {self.directory}")
-        if step is None:
-            step = steps[-1]
-        if step not in steps:
-            raise CheckpointNotFoundError(f"no checkpoint step {step} in {self.directory} (have {steps})")
         where = self.directory / str(step)
-        try:
-            meta = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        except Exception as e:  # orbax raises many types for unreadable files
-            raise CheckpointCorruptError(
-                f"checkpoint {where} is unreadable (its metadata): {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
-            ) from e
         if expect_config is not None:
             check_config(meta.get("config", {}), expect_config, f"checkpoint {where}", config_type, may_differ)
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, _fill_empty(target))

@@ -86,13 +86,16 @@ def run_chunks(
     Steps (the log's and the checkpoints') count ``steps_per_chunk`` per chunk; ``start`` is a
     chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
     to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every``
-    chunks, at the end, and before ``max_wall_s``.  A non-finite value under ``finite_keys``
+    chunks, at the end, and before ``max_wall_s`` (this process's seconds) runs out.  The logged
+    ``wall_s`` goes on from the resumed checkpoint's, so it counts the whole run.  A non-finite value under ``finite_keys``
     raises :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds
     values (e.g. env steps) to the checkpoint's metadata; ``stop(state)`` ends the run early
     (after a checkpoint), e.g. once a curriculum has run its epochs.  Returns
     ``(state, chunks_done)``.
     """
-    t0 = time.perf_counter()
+    # wall time counts over every process of a resumed run: the checkpoint it resumes records it
+    t0 = time.perf_counter() - (float(ck.meta(start * steps_per_chunk)[1].get("wall_s", 0.0)) if start else 0.0)
+    limit = None if max_wall_s is None else time.perf_counter() + max_wall_s
     done = start
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
                TimeRemainingColumn())  # fmt: skip
@@ -108,10 +111,10 @@ def run_chunks(
                 raise DivergedError(
                     f"{desc}: {bad[0]} is {metrics[bad[0]]} at step {done * steps_per_chunk}; last good checkpoint: {ck.latest_step()}"
                 )
-            out_of_time = max_wall_s is not None and time.perf_counter() - t0 > max_wall_s
+            out_of_time = limit is not None and time.perf_counter() > limit
             finished = stop is not None and stop(state)
             if done % checkpoint_every == 0 or done == n_chunks or out_of_time or finished:
-                ck.save(done * steps_per_chunk, state, config=config, **(extra(state) if extra else {}))
+                ck.save(done * steps_per_chunk, state, config=config, wall_s=time.perf_counter() - t0, **(extra(state) if extra else {}))
             if out_of_time or finished:
                 break
     return state, done

@@ -161,3 +161,29 @@ def test_frozen_module_is_found_in_its_folder_or_its_run_dir(tmp_path):
     (d / "controller.json").write_text('{"epochs": 7}')
     with pytest.raises(CheckpointCorruptError, match="holds no config"):
         restore_frozen(d, "controller.json", _state, cfg, "trained controller")
+
+
+def test_run_chunks_counts_wall_time_over_a_resumed_run(tmp_path):
+    """The logged ``wall_s`` of a resumed run goes on from the seconds its checkpoint recorded
+    (here 1000 s, written by hand); ``--max-wall-s`` stays a budget of this process."""
+    import json
+
+    from remap_jax.driver import run_chunks
+    from remap_jax.runlog import RunDir
+
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(2, _state(), config={"a": 1}, wall_s=1000.0)
+    assert ck.meta()[1]["wall_s"] == 1000.0 and ck.meta(2)[0] == 2
+
+    def chunk(state, c):
+        return state._replace(step=state.step + 1), {"loss": float(c)}
+
+    with RunDir(tmp_path / "run", {"a": 1}, tensorboard=False) as rd:
+        state, done = run_chunks(_state(), chunk, n_chunks=4, start=1, rd=rd, ck=ck, config={"a": 1}, steps_per_chunk=2,
+                                 max_wall_s=60.0, checkpoint_every=1)  # fmt: skip
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert done == 4 and [r["step"] for r in rows] == [4, 6, 8] and int(state.step) == 17 + 3
+    assert all(1000.0 < r["wall_s"] < 1060.0 for r in rows)
+    assert [ck.meta(s)[1]["wall_s"] >= 1000.0 for s in (4, 6, 8)] == [True] * 3
+    with pytest.raises(CheckpointNotFoundError, match="no checkpoint step 5"):
+        ck.meta(5)
