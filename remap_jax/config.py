@@ -589,15 +589,15 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             env=env_config(agent, horizon=max(cur.horizons)),
             epochs=_BODY_EPOCHS[agent],
             rollouts_per_epoch=20,
-            # 1024 envs (the MJX step costs about the same at 128 and 1024 envs on an H100,
-            # docs/benchmarks.md) x 256 updates of batch 1024 per vectorized step: update-to-data
-            # 1/4 but 256 sampled transitions per env step, as many as the authors' SAC (batch
-            # 256, one update per env step).  1/16 with batch 256 (the preset until 2026-12-14)
-            # learned far slower per env step (docs/results.md, "Update-to-data study")
+            # 256 envs x 256 updates of batch 256 per vectorized step: one update per env step,
+            # the authors' update-to-data ratio.  Fewer updates learned far slower per env step,
+            # also with a wider batch (1/16 at batch 256, the preset until 2026-12-14, and 1/4 at
+            # batch 1024, until 2026-12-15: docs/results.md, "Update-to-data study"); at this
+            # ratio the updates, not the MJX step, set the GPU time (docs/choices.md)
             sac=SACConfig(
                 hidden=(300, 300, 300, 300),
-                num_envs=1024,
-                batch_size=1024,
+                num_envs=256,
+                batch_size=256,
                 replay_size=1_024_000,
                 prefill_steps=100,
                 grad_updates_per_step=256,
