@@ -94,7 +94,9 @@ def run_chunks(
     ``(state, chunks_done)``.
     """
     # wall time counts over every process of a resumed run: the checkpoint it resumes records it
-    t0 = time.perf_counter() - (float(ck.meta(start * steps_per_chunk)[1].get("wall_s", 0.0)) if start else 0.0)
+    # (a run that goes on from a saved module starts at its epochs with no checkpoint: from 0 s)
+    resumed = start * steps_per_chunk
+    t0 = time.perf_counter() - (float(ck.meta(resumed)[1].get("wall_s", 0.0)) if start and resumed in ck.steps() else 0.0)
     limit = None if max_wall_s is None else time.perf_counter() + max_wall_s
     done = start
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),

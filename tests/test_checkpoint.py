@@ -187,3 +187,7 @@ def test_run_chunks_counts_wall_time_over_a_resumed_run(tmp_path):
     assert [ck.meta(s)[1]["wall_s"] >= 1000.0 for s in (4, 6, 8)] == [True] * 3
     with pytest.raises(CheckpointNotFoundError, match="no checkpoint step 5"):
         ck.meta(5)
+    # a run that starts at a later chunk without a checkpoint there (--continue-from) counts from 0 s
+    with RunDir(tmp_path / "next", {"a": 1}, tensorboard=False) as rd:
+        run_chunks(_state(), chunk, n_chunks=2, start=1, rd=rd, ck=Checkpointer(tmp_path / "ck2"), config={"a": 1})
+    assert json.loads((tmp_path / "next" / "metrics.jsonl").read_text())["wall_s"] < 60.0
