@@ -237,9 +237,9 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
 def summarize(records: dict) -> dict:
     """The ``eval.json`` numbers (SPEC section 3) from records with a leading seed axis:
     ``sq_error (S, E, HL)``, ``decoded (S, E, HL)`` (the decoder's task at each high-level step),
-    ``fell (S, E)``, ``task_id (S, E)``, ``target (S, E)``.  Scalars: means over episodes per seed, then mean (and ``*_std``) over
-    seeds; per-task curves (MSE mean and std, the decoder's accuracy): over all episodes of all
-    seeds."""
+    ``fell (S, E)``, ``task_id (S, E)``, ``target (S, E)``.  Scalars: means over episodes per
+    seed, then mean (and ``*_std``) over seeds; per-task curves (MSE mean and std, the decoder's
+    accuracy): over all episodes of all seeds."""
     sq = np.asarray(records["sq_error"], np.float64)
     tid = np.asarray(records["task_id"])
     cor = (np.asarray(records["decoded"]) == tid[..., None]).astype(np.float64)  # the decoder read the true task

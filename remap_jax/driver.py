@@ -88,10 +88,10 @@ def run_chunks(
     to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every``
     chunks, at the end, and before ``max_wall_s`` (this process's seconds) runs out.  The logged
     ``wall_s`` goes on from the resumed checkpoint's, so it counts the whole run.  A non-finite
-    value under ``finite_keys`` raises :class:`DivergedError` without checkpointing the bad state.  ``extra(state)`` adds
-    values (e.g. env steps) to the checkpoint's metadata; ``stop(state)`` ends the run early
-    (after a checkpoint), e.g. once a curriculum has run its epochs.  Returns
-    ``(state, chunks_done)``.
+    value under ``finite_keys`` raises :class:`DivergedError` without checkpointing the bad
+    state.  ``extra(state)`` adds values (e.g. env steps) to the checkpoint's metadata;
+    ``stop(state)`` ends the run early (after a checkpoint), e.g. once a curriculum has run its
+    epochs.  Returns ``(state, chunks_done)``.
     """
     # wall time counts over every process of a resumed run: the checkpoint it resumes records it
     # (a run that goes on from a saved module starts at its epochs with no checkpoint: from 0 s)

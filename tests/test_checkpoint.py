@@ -184,7 +184,7 @@ def test_run_chunks_counts_wall_time_over_a_resumed_run(tmp_path):
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert done == 4 and [r["step"] for r in rows] == [4, 6, 8] and int(state.step) == 17 + 3
     assert all(1000.0 < r["wall_s"] < 1060.0 for r in rows)
-    assert [ck.meta(s)[1]["wall_s"] >= 1000.0 for s in (4, 6, 8)] == [True] * 3
+    assert all(ck.meta(s)[1]["wall_s"] >= 1000.0 for s in (4, 6, 8))
     with pytest.raises(CheckpointNotFoundError, match="no checkpoint step 5"):
         ck.meta(5)
     # a run that starts at a later chunk without a checkpoint there (--continue-from) counts from 0 s
