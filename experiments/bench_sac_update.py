@@ -10,6 +10,9 @@ sizes (the benchmark's (256, 256) with batch 512 and the low-level controllers' 
 
 * ``unroll``: ``lax.scan(..., unroll=n)`` of the inner update scan (``SACConfig.update_unroll``);
 * ``flat Adam``: each network's Adam over its raveled parameters (``SACConfig.flat_optimizer``);
+* ``stacked critics``: the twin critics as one vmapped ensemble, each layer of both one batched
+  matmul (``SACConfig.stacked_critics``; ``--stacked-only`` times just flat Adam with and
+  without it, into a table of its own);
 * XLA flag sets, each in a fresh interpreter (``--child``) since flags are read once at start:
   ``default`` and ``graphs`` (loops and conditionals captured as CUDA graphs through
   ``--xla_gpu_enable_command_buffer``, so one launch replays a whole loop body).
@@ -45,7 +48,7 @@ SIZES = {
 }  # fmt: skip
 
 
-def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = False) -> dict:
+def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = False, stacked: bool = False) -> dict:
     """Updates/s of ``size['steps']`` x ``size['updates']`` updates with the inner scan unrolled."""
     import dataclasses
 
@@ -59,7 +62,7 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
     from remap_jax.sac.train import update_scan
 
     cfg = dataclasses.replace(SACConfig(), hidden=size["hidden"], batch_size=size["batch"], grad_updates_per_step=size["updates"],
-                              update_unroll=unroll, replay_size=100_000, flat_optimizer=flat)  # fmt: skip
+                              update_unroll=unroll, replay_size=100_000, flat_optimizer=flat, stacked_critics=stacked)  # fmt: skip
     agent, hp = make_agent(size["obs"], size["act"], cfg), SACHParams.default()
     k = jax.random.split(jax.random.PRNGKey(seed), 6)
     n = cfg.replay_size
@@ -86,11 +89,20 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
     per_call = sorted(times)[len(times) // 2]
     n_up = size["steps"] * size["updates"]
     finite = bool(jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(state.critic_params)[0])))
-    return {"size": size["name"], "unroll": unroll, "flat_optimizer": flat, "updates_per_s": n_up / per_call, "ms_per_update": 1e3 * per_call / n_up,
-            "compile_s": compile_s, "finite": finite}  # fmt: skip
+    return {"size": size["name"], "unroll": unroll, "flat_optimizer": flat, "stacked_critics": stacked, "updates_per_s": n_up / per_call,
+            "ms_per_update": 1e3 * per_call / n_up, "compile_s": compile_s, "finite": finite}  # fmt: skip
 
 
-def child(preset: str, flags: str, unrolls: Sequence[int], repeats: int, seed: int) -> list[dict]:
+def variants(unrolls: Sequence[int], stacked_only: bool = False) -> list[tuple[int, bool, bool]]:
+    """``(unroll, flat Adam, stacked critics)`` to time: every unroll with the default layout,
+    then flat Adam and flat Adam with stacked critics at unroll 1 and the largest unroll."""
+    ends = sorted({1, max(unrolls)})
+    if stacked_only:
+        return [(1, True, False), (1, True, True)]
+    return [*((u, False, False) for u in unrolls), *((u, True, False) for u in ends), *((u, True, True) for u in ends)]
+
+
+def child(preset: str, flags: str, unrolls: Sequence[int], repeats: int, seed: int, stacked_only: bool = False) -> list[dict]:
     import jax
     import jax.flatten_util
 
@@ -98,28 +110,32 @@ def child(preset: str, flags: str, unrolls: Sequence[int], repeats: int, seed: i
 
     rows = []
     for size in SIZES[preset]:
-        for u, flat in [*((u, False) for u in unrolls), (1, True), (max(unrolls), True)]:
-            row = {"flags": flags, "device": device_name(), "jax": jax.__version__, **time_variant(size, u, repeats, seed, flat)}
+        for u, flat, stacked in variants(unrolls, stacked_only):
+            row = {"flags": flags, "device": device_name(), "jax": jax.__version__, **time_variant(size, u, repeats, seed, flat, stacked)}
             print(json.dumps(row), flush=True)
             rows.append(row)
     return rows
 
 
-def write_docs(rows: list[dict], preset: str) -> str:
+def write_docs(rows: list[dict], preset: str, section: str) -> str:
     from remap_jax.runlog import markdown_table, update_markdown_section
 
-    base = {r["size"]: r["ms_per_update"] for r in rows if r["flags"] == "default" and r["unroll"] == 1 and not r["flat_optimizer"]}
+    # the baseline: the default layout at unroll 1 (flat Adam in the --stacked-only table)
+    flat_base = all(r["flat_optimizer"] for r in rows)
+    base = {r["size"]: r["ms_per_update"] for r in rows
+            if r["flags"] == "default" and r["unroll"] == 1 and r["flat_optimizer"] == flat_base and not r.get("stacked_critics")}  # fmt: skip
     table = [{"device": r["device"], "networks, batch": r["size"], "XLA flags": r["flags"], "unroll": r["unroll"],
-              "flat Adam": "yes" if r["flat_optimizer"] else "no",
+              "flat Adam": "yes" if r["flat_optimizer"] else "no", "stacked critics": "yes" if r.get("stacked_critics") else "no",
               "updates/s": f"{r['updates_per_s']:,.0f}", "ms/update": f"{r['ms_per_update']:.3f}",
-              "vs default": f"{base[r['size']] / r['ms_per_update']:.2f}x" if r["size"] in base else "-",
+              "vs base": f"{base[r['size']] / r['ms_per_update']:.2f}x" if r["size"] in base else "-",
               "compile s": f"{r['compile_s']:.1f}"} for r in rows]  # fmt: skip
     flag_text = ", ".join(f"`{k}` = `{v or '(none)'}`" for k, v in FLAG_SETS.items())
     body = ("SAC gradient updates alone (`experiments/bench_sac_update.py`, random replay, no env): the nest "
             "of the trainer (env-step scan over an update scan of 8), median of timed calls after a compiling "
-            f"warm-up. Flag sets: {flag_text}.\n\n"
+            f"warm-up. Flag sets: {flag_text}. 'vs base': against the {'flat Adam' if flat_base else 'default'} layout, "
+            "unroll 1, default flags.\n\n"
             + markdown_table(table, list(table[0])))  # fmt: skip
-    update_markdown_section(DOCS, f"bench_sac_update_{preset}", body, title="Benchmarks")
+    update_markdown_section(DOCS, section, body, title="Benchmarks")
     return body
 
 
@@ -129,11 +145,12 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--unrolls", nargs="+", type=int, default=[1, 8])
         p.add_argument("--repeats", type=int, default=5)
         p.add_argument("--no-docs", action="store_true")
+        p.add_argument("--stacked-only", action="store_true", help="only flat Adam with and without stacked critics (a table of its own)")
         p.add_argument("--child", default=None, help=argparse.SUPPRESS)
 
     _, _, ns = parse(argv, "bench_sac_update.py", None, add)
     if ns.child is not None:
-        rows = child(ns.preset, ns.child, ns.unrolls, ns.repeats, ns.seed)
+        rows = child(ns.preset, ns.child, ns.unrolls, ns.repeats, ns.seed, ns.stacked_only)
         Path(ns.out).write_text(json.dumps(rows))
         return rows
     out = Path(ns.out)
@@ -143,7 +160,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         part = out / f"rows_{name}.json"
         env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " " + FLAG_SETS[name]).strip()}
         cmd = [sys.executable, __file__, "--preset", ns.preset, "--out", str(part), "--child", name, "--repeats", str(ns.repeats),
-               "--seed", str(ns.seed), "--unrolls", *map(str, ns.unrolls)]  # fmt: skip
+               "--seed", str(ns.seed), "--unrolls", *map(str, ns.unrolls), *(["--stacked-only"] if ns.stacked_only else [])]  # fmt: skip
         proc = subprocess.run(cmd, env=env)
         if proc.returncode != 0:
             print(f"flag set {name!r} failed (exit {proc.returncode}); its rows are missing", flush=True)
@@ -152,7 +169,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         part.unlink()
         (out / "bench_sac_update.json").write_text(json.dumps(rows, indent=1))
     if rows and not ns.no_docs:
-        print(write_docs(rows, ns.preset))
+        print(write_docs(rows, ns.preset, f"bench_sac_update_{ns.preset}" + ("_stacked" if ns.stacked_only else "")))
     return rows
 
 

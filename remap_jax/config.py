@@ -160,6 +160,7 @@ class SACConfig:
     shard_placement: Literal["devices", "vmap"] = "devices"
     update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
     flat_optimizer: bool = False  # Adam over raveled parameters (optax.flatten; speed only, other opt-state layout)
+    stacked_critics: bool = False  # the twin critics as one vmapped ensemble (batched matmuls; speed only, other parameter layout)
 
 
 @struct.dataclass

@@ -123,7 +123,7 @@ def test_module_saved_before_a_field_was_added_or_renamed_still_loads(tmp_path):
     cfg = low_level_preset("smoke", "halfcheetah")
     old = to_dict(cfg)
     old["sac"]["num_devices"] = old["sac"].pop("data_shards")
-    for added in ("update_unroll", "flat_optimizer", "shard_placement"):
+    for added in ("update_unroll", "flat_optimizer", "shard_placement", "stacked_critics"):
         del old["sac"][added]
     state = {"w": jnp.arange(3.0)}
     with Checkpointer(tmp_path / "ck") as ck:

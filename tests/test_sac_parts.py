@@ -136,16 +136,22 @@ def test_replay_add_masked_packs_valid_rows_and_wraps():
     np.testing.assert_array_equal(same.data["x"], buf.data["x"])
 
 
-def test_flat_optimizer_and_unroll_change_speed_not_numbers():
-    """``flat_optimizer`` (Adam over raveled parameters) and ``update_unroll`` give the updates
-    of the default layout: Adam is elementwise, unrolling only reorders the loop's code."""
+def test_flat_optimizer_unroll_and_stacked_critics_change_speed_not_numbers():
+    """``flat_optimizer`` (Adam over raveled parameters), ``update_unroll`` and
+    ``stacked_critics`` (started from the default run's critics, stacked) give the updates of
+    the default layout: Adam is elementwise, unrolling only reorders the loop's code, and the
+    stacked ensemble computes the same two networks."""
     import dataclasses
 
     from jax.flatten_util import ravel_pytree
 
     from remap_jax.config import SACConfig, SACHParams
-    from remap_jax.sac.agent import make_agent
+    from remap_jax.sac.agent import make_agent, optimizers
+    from remap_jax.sac.networks import stack_critics
     from remap_jax.sac.train import update_scan
+
+    def unstack(p):
+        return {"params": {f"q{i}": jax.tree_util.tree_map(lambda x, i=i: x[i], p["params"]["qs"]) for i in range(2)}}
 
     k = jax.random.split(jax.random.PRNGKey(0), 6)
     n, hp = 256, SACHParams.default()
@@ -154,13 +160,22 @@ def test_flat_optimizer_and_unroll_change_speed_not_numbers():
     buf = replay.add(replay.init(jax.tree_util.tree_map(lambda x: x[0], data), n), data)
     base = SACConfig(hidden=(8, 8), batch_size=32, grad_updates_per_step=4)
     params = {}
-    for name, cfg in {"default": base, "flat": dataclasses.replace(base, flat_optimizer=True),
-                      "unrolled": dataclasses.replace(base, update_unroll=4)}.items():  # fmt: skip
-        agent = make_agent(3, 2, cfg)
-        state, _ = jax.jit(lambda s, key, a=agent, c=cfg: update_scan(a, c, s, buf, hp, key))(agent.init(k[4], hp), k[5])
-        params[name] = ravel_pytree((state.actor_params, state.critic_params, state.target_params, state.log_alpha))[0]
     init = make_agent(3, 2, base).init(k[4], hp)
+    stacked = stack_critics(init.critic_params)
+    for name, cfg in {"default": base, "flat": dataclasses.replace(base, flat_optimizer=True),
+                      "unrolled": dataclasses.replace(base, update_unroll=4),
+                      "stacked": dataclasses.replace(base, stacked_critics=True, flat_optimizer=True)}.items():  # fmt: skip
+        agent = make_agent(3, 2, cfg)
+        start = agent.init(k[4], hp)
+        if cfg.stacked_critics:
+            start = start._replace(critic_params=stacked, target_params=stacked, critic_opt=optimizers(hp, True)[1].init(stacked))
+        state, _ = jax.jit(lambda s, key, a=agent, c=cfg: update_scan(a, c, s, buf, hp, key))(start, k[5])
+        critic, target = state.critic_params, state.target_params
+        if cfg.stacked_critics:
+            critic, target = unstack(critic), unstack(target)
+        params[name] = ravel_pytree((state.actor_params, critic, target, state.log_alpha))[0]
     moved = params["default"] - ravel_pytree((init.actor_params, init.critic_params, init.target_params, init.log_alpha))[0]
     assert float(jnp.max(jnp.abs(moved))) > 1e-4  # the four updates did change the parameters
     np.testing.assert_allclose(params["flat"], params["default"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(params["unrolled"], params["default"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(params["stacked"], params["default"], rtol=1e-5, atol=1e-6)

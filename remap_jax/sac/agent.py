@@ -61,7 +61,7 @@ def optimizers(hp: SACHParams, flat: bool = False) -> tuple[optax.GradientTransf
 
 
 def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
-    actor, critic = Actor(cfg.hidden, act_size), TwinCritic(cfg.hidden)
+    actor, critic = Actor(cfg.hidden, act_size), TwinCritic(cfg.hidden, cfg.stacked_critics)
 
     def normalize(state: AgentState, obs: jax.Array) -> jax.Array:
         if not cfg.normalize_observations:

@@ -39,14 +39,31 @@ class Actor(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Two independent Q networks ``(obs, action) -> (..., 2)`` (clipped double-Q)."""
+    """Two independent Q networks ``(obs, action) -> (..., 2)`` (clipped double-Q).
+
+    ``stacked`` (``SACConfig.stacked_critics``) holds the two networks as one ensemble whose
+    parameters have a leading axis of 2 (``nn.vmap``), so each layer of both is one batched
+    matmul instead of two: the same functions, half the kernels (speed only; parameter layout
+    ``{"qs": leaf[2, ...]}`` instead of ``{"q0": leaf, "q1": leaf}``, see :func:`stack_critics`).
+    """
 
     hidden: Sequence[int]
+    stacked: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
+        if self.stacked:
+            ensemble = nn.vmap(MLP, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=-1, axis_size=2)
+            return ensemble(self.hidden, 1, name="qs")(x)[..., 0, :]
         return jnp.concatenate([MLP(self.hidden, 1, name=f"q{i}")(x) for i in range(2)], axis=-1)
+
+
+def stack_critics(params):
+    """Separate-layout :class:`TwinCritic` parameters in the ``stacked`` layout: the same two
+    networks, so both layouts can be run from one set of parameters."""
+    inner = params["params"]
+    return {"params": {"qs": jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), inner["q0"], inner["q1"])}}
 
 
 def squashed_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distribution:
