@@ -78,6 +78,9 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
         return jax.lax.scan(one, state, jax.random.split(key, size["steps"]))[0]
 
     state = agent.init(k[4], hp)
+    # matrix multiplications in one update (each a kernel launch on the GPU, where the update is latency-bound)
+    batch = jax.tree_util.tree_map(lambda x: x[: cfg.batch_size], data)
+    matmuls = str(jax.make_jaxpr(lambda st: agent.update(st, batch, hp, k[5]))(state)).count("dot_general")
     t0 = time.perf_counter()
     state = jax.block_until_ready(chunk(state, k[5]))
     compile_s = time.perf_counter() - t0
@@ -90,7 +93,7 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
     n_up = size["steps"] * size["updates"]
     finite = bool(jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(state.critic_params)[0])))
     return {"size": size["name"], "unroll": unroll, "flat_optimizer": flat, "stacked_critics": stacked, "updates_per_s": n_up / per_call,
-            "ms_per_update": 1e3 * per_call / n_up, "compile_s": compile_s, "finite": finite}  # fmt: skip
+            "ms_per_update": 1e3 * per_call / n_up, "matmuls_per_update": matmuls, "compile_s": compile_s, "finite": finite}  # fmt: skip
 
 
 def variants(unrolls: Sequence[int], stacked_only: bool = False) -> list[tuple[int, bool, bool]]:
@@ -126,7 +129,7 @@ def write_docs(rows: list[dict], preset: str, section: str) -> str:
             if r["flags"] == "default" and r["unroll"] == 1 and r["flat_optimizer"] == flat_base and not r.get("stacked_critics")}  # fmt: skip
     table = [{"device": r["device"], "networks, batch": r["size"], "XLA flags": r["flags"], "unroll": r["unroll"],
               "flat Adam": "yes" if r["flat_optimizer"] else "no", "stacked critics": "yes" if r.get("stacked_critics") else "no",
-              "updates/s": f"{r['updates_per_s']:,.0f}", "ms/update": f"{r['ms_per_update']:.3f}",
+              "matmuls/update": r.get("matmuls_per_update", "-"), "updates/s": f"{r['updates_per_s']:,.0f}", "ms/update": f"{r['ms_per_update']:.3f}",
               "vs base": f"{base[r['size']] / r['ms_per_update']:.2f}x" if r["size"] in base else "-",
               "compile s": f"{r['compile_s']:.1f}"} for r in rows]  # fmt: skip
     flag_text = ", ".join(f"`{k}` = `{v or '(none)'}`" for k, v in FLAG_SETS.items())
@@ -169,7 +172,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         part.unlink()
         (out / "bench_sac_update.json").write_text(json.dumps(rows, indent=1))
     if rows and not ns.no_docs:
-        print(write_docs(rows, ns.preset, f"bench_sac_update_{ns.preset}" + ("_stacked" if ns.stacked_only else "")))
+        # the --stacked-only tables are kept per device (the full table keeps its older, device-less key)
+        section = f"bench_sac_update_{ns.preset}" + (f"_stacked {rows[0]['device']}" if ns.stacked_only else "")
+        print(write_docs(rows, ns.preset, section))
     return rows
 
 
