@@ -43,7 +43,7 @@ class TwinCritic(nn.Module):
 
     ``stacked`` (``SACConfig.stacked_critics``) holds the two networks as one ensemble whose
     parameters have a leading axis of 2 (``nn.vmap``), so each layer of both is one batched
-    matmul instead of two: the same functions, half the kernels (speed only; parameter layout
+    matmul instead of two: the same functions, half the critics' matmuls (speed only; layout
     ``{"qs": leaf[2, ...]}`` instead of ``{"q0": leaf, "q1": leaf}``, see :func:`stack_critics`).
     """
 
@@ -59,7 +59,7 @@ class TwinCritic(nn.Module):
         return jnp.concatenate([MLP(self.hidden, 1, name=f"q{i}")(x) for i in range(2)], axis=-1)
 
 
-def stack_critics(params):
+def stack_critics(params: dict) -> dict:
     """Separate-layout :class:`TwinCritic` parameters in the ``stacked`` layout: the same two
     networks, so both layouts can be run from one set of parameters."""
     inner = params["params"]
