@@ -98,10 +98,11 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
 
 def variants(unrolls: Sequence[int], stacked_only: bool = False) -> list[tuple[int, bool, bool]]:
     """``(unroll, flat Adam, stacked critics)`` to time: every unroll with the default layout,
-    then flat Adam and flat Adam with stacked critics at unroll 1 and the largest unroll."""
-    ends = sorted({1, max(unrolls)})
+    then flat Adam and flat Adam with stacked critics at unroll 1 and the largest unroll; with
+    ``stacked_only`` just flat Adam with and without stacked critics at unroll 1."""
     if stacked_only:
         return [(1, True, False), (1, True, True)]
+    ends = sorted({1, max(unrolls)})
     return [*((u, False, False) for u in unrolls), *((u, True, False) for u in ends), *((u, True, True) for u in ends)]
 
 
