@@ -117,7 +117,7 @@ def train(
     init, chunk = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2)
     state = init(jax.random.PRNGKey(seed), hp)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, to_dict(cfg), resume)
+    state, start, wall_s = resume_state(ck, state, to_dict(cfg), resume)
     if continue_dir is not None and start == 0:
         state = continue_from(prog, cfg, state, continue_dir, record)
         record_continuation(out, continue_dir, record, cfg)
@@ -134,7 +134,7 @@ def train(
     if epoch_of(state) < cfg.epochs:
         state, _ = run_chunks(
             state, chunk_fn, n_chunks=max_chunks(cfg), start=start // cfg.chunk_steps, steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
-            config=to_dict(cfg), max_wall_s=max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
+            config=to_dict(cfg), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
             finite_keys=("critic_loss",), extra=lambda st: {"env_steps": int(st.env_steps), "epoch": epoch_of(st)},
             stop=lambda st: epoch_of(st) >= cfg.epochs,
         )  # fmt: skip

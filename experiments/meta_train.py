@@ -201,7 +201,7 @@ def train(
     state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)
     chunk = jax.jit(prog.run_epochs, static_argnums=2)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, ck_config, resume)
+    state, start, wall_s = resume_state(ck, state, ck_config, resume)
     if continue_dir is not None and start == 0:
         state = continue_from(cfg, state, continue_dir, record)
         start = int(record["epochs"])
@@ -215,7 +215,7 @@ def train(
 
     state, done = run_chunks(
         state, chunk_fn, n_chunks=n_chunks, start=start // cfg.epochs_per_chunk, steps_per_chunk=cfg.epochs_per_chunk, rd=rd, ck=ck,
-        config=ck_config, max_wall_s=max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
+        config=ck_config, wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=1, desc="meta-knowledge", finite_keys=("inference_loss", "critic_loss"),
         extra=lambda st: {"env_steps": int(st.env_steps)},
     )  # fmt: skip
     rd.close()

@@ -72,7 +72,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     init, round_, evaluate = jax.jit(prog.init), jax.jit(prog.run_round, static_argnums=3), jax.jit(prog.evaluate)
     state = init(jax.random.PRNGKey(run.seed), hp)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+    state, start, wall_s = resume_state(ck, state, to_dict(cfg), run.resume)
 
     def chunk_fn(state, c):
         state, m = round_(state, hp, jax.random.PRNGKey(10_000 + c), cfg.chunk_steps)
@@ -81,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     state, chunks = run_chunks(
         state, chunk_fn, n_chunks=cfg.total_steps // cfg.chunk_steps, start=start // cfg.chunk_steps,
-        steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck, config=to_dict(cfg),
+        steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck, config=to_dict(cfg), wall_s=wall_s,
         max_wall_s=run.max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"SAC {cfg.env.name}", finite_keys=("critic_loss",),
         extra=lambda st: {"env_steps": int(st.env_steps)},
     )  # fmt: skip

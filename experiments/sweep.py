@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     fold_v = jax.jit(jax.vmap(jax.random.fold_in, in_axes=(0, None)))
     state = init_v(keys, hps)
     ck = Checkpointer(out / "checkpoints")
-    state, start = resume_state(ck, state, to_dict(cfg), run.resume)
+    state, start, wall_s = resume_state(ck, state, to_dict(cfg), run.resume)
     last: dict[str, np.ndarray] = {}
 
     def chunk_fn(state, r):
@@ -115,8 +115,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
                        "eval_return_best": float(last["eval_return"][ok].max()) if ok.any() else float("nan")}  # fmt: skip
 
     state, _ = run_chunks(
-        state, chunk_fn, n_chunks=cfg.rounds, start=start, rd=rd, ck=ck, config=to_dict(cfg), max_wall_s=run.max_wall_s,
-        checkpoint_every=1, desc=f"sweep {cfg.env.name} x{len(rows)}", extra=lambda st: {"env_steps": int(st.env_steps[0])},
+        state, chunk_fn, n_chunks=cfg.rounds, start=start, rd=rd, ck=ck, config=to_dict(cfg), wall_s=wall_s,
+        max_wall_s=run.max_wall_s, checkpoint_every=1, desc=f"sweep {cfg.env.name} x{len(rows)}", extra=lambda st: {"env_steps": int(st.env_steps[0])},
     )  # fmt: skip
     rd.close()
     if not last:  # resumed a finished sweep: evaluate once more for the table

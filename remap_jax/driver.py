@@ -13,7 +13,7 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -26,13 +26,22 @@ class DivergedError(FloatingPointError):
     """A training chunk produced a non-finite loss; the last good checkpoint is kept."""
 
 
-def resume_state(ck: Checkpointer, state: Any, config: dict, resume: bool) -> tuple[Any, int]:
-    """``(state, step)``: the newest checkpoint when resuming (it must have been written
-    by the same config), else the fresh ``state`` and 0."""
+class Resumed(NamedTuple):
+    """Where a run starts: its state, the step it is at, and the wall seconds already spent."""
+
+    state: Any
+    step: int
+    wall_s: float
+
+
+def resume_state(ck: Checkpointer, state: Any, config: dict, resume: bool) -> Resumed:
+    """The newest checkpoint (state, step and the ``wall_s`` it recorded) when resuming (it
+    must have been written by the same config), else the fresh ``state`` at step 0 and 0 s.
+    Hand ``wall_s`` on to :func:`run_chunks`, so the logged wall time counts the whole run."""
     if resume and ck.latest_step() is not None:
         state, meta = ck.restore(state, expect_config=config)
-        return state, int(meta["step"])
-    return state, 0
+        return Resumed(state, int(meta["step"]), float(meta.get("wall_s", 0.0)))
+    return Resumed(state, 0, 0.0)
 
 
 CONTINUED_FROM = "continued_from.json"
@@ -74,6 +83,7 @@ def run_chunks(
     ck: Checkpointer,
     config: dict,
     steps_per_chunk: int = 1,
+    wall_s: float = 0.0,
     max_wall_s: float | None = None,
     checkpoint_every: int = 10,
     desc: str = "train",
@@ -87,16 +97,14 @@ def run_chunks(
     chunk index (a restored step // steps_per_chunk).  Each chunk's metrics (Python numbers) go
     to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every``
     chunks, at the end, and before ``max_wall_s`` (this process's seconds) runs out.  The logged
-    ``wall_s`` goes on from the resumed checkpoint's, so it counts the whole run.  A non-finite
+    wall time goes on from ``wall_s`` (a resumed run's :attr:`Resumed.wall_s`; 0 for a fresh
+    run or one that goes on from a saved module), so it counts the whole run.  A non-finite
     value under ``finite_keys`` raises :class:`DivergedError` without checkpointing the bad
     state.  ``extra(state)`` adds values (e.g. env steps) to the checkpoint's metadata;
     ``stop(state)`` ends the run early (after a checkpoint), e.g. once a curriculum has run its
     epochs.  Returns ``(state, chunks_done)``.
     """
-    # wall time counts over every process of a resumed run: the checkpoint it resumes records it
-    # (a run that goes on from a saved module starts at its epochs with no checkpoint: from 0 s)
-    resumed = start * steps_per_chunk
-    t0 = time.perf_counter() - (float(ck.meta(resumed)[1].get("wall_s", 0.0)) if start and resumed in ck.steps() else 0.0)
+    t0 = time.perf_counter() - wall_s
     limit = None if max_wall_s is None else time.perf_counter() + max_wall_s
     done = start
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),

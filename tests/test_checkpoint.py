@@ -165,29 +165,34 @@ def test_frozen_module_is_found_in_its_folder_or_its_run_dir(tmp_path):
 
 def test_run_chunks_counts_wall_time_over_a_resumed_run(tmp_path):
     """The logged ``wall_s`` of a resumed run goes on from the seconds its checkpoint recorded
-    (here 1000 s, written by hand); ``--max-wall-s`` stays a budget of this process."""
+    (here 1000 s, written by hand), which ``resume_state`` hands on; ``--max-wall-s`` stays a
+    budget of this process."""
     import json
 
-    from remap_jax.driver import run_chunks
+    from remap_jax.driver import resume_state, run_chunks
     from remap_jax.runlog import RunDir
 
     ck = Checkpointer(tmp_path / "ck")
     ck.save(2, _state(), config={"a": 1}, wall_s=1000.0)
     assert ck.meta()[1]["wall_s"] == 1000.0 and ck.meta(2)[0] == 2
+    assert resume_state(ck, _state(), {"a": 1}, resume=False)[1:] == (0, 0.0)
+    resumed = resume_state(ck, _state(), {"a": 1}, resume=True)
+    assert (resumed.step, resumed.wall_s, int(resumed.state.step)) == (2, 1000.0, 17)
 
     def chunk(state, c):
         return state._replace(step=state.step + 1), {"loss": float(c)}
 
     with RunDir(tmp_path / "run", {"a": 1}, tensorboard=False) as rd:
-        state, done = run_chunks(_state(), chunk, n_chunks=4, start=1, rd=rd, ck=ck, config={"a": 1}, steps_per_chunk=2,
-                                 max_wall_s=60.0, checkpoint_every=1)  # fmt: skip
+        state, done = run_chunks(resumed.state, chunk, n_chunks=4, start=resumed.step // 2, rd=rd, ck=ck, config={"a": 1},
+                                 steps_per_chunk=2, wall_s=resumed.wall_s, max_wall_s=60.0, checkpoint_every=1)  # fmt: skip
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert done == 4 and [r["step"] for r in rows] == [4, 6, 8] and int(state.step) == 17 + 3
     assert all(1000.0 < r["wall_s"] < 1060.0 for r in rows)
     assert all(ck.meta(s)[1]["wall_s"] >= 1000.0 for s in (4, 6, 8))
+    assert resume_state(ck, _state(), {"a": 1}, resume=True).wall_s == ck.meta(8)[1]["wall_s"]
     with pytest.raises(CheckpointNotFoundError, match="no checkpoint step 5"):
         ck.meta(5)
-    # a run that starts at a later chunk without a checkpoint there (--continue-from) counts from 0 s
+    # a run that starts at a later chunk with no wall time handed on (--continue-from) counts from 0 s
     with RunDir(tmp_path / "next", {"a": 1}, tensorboard=False) as rd:
         run_chunks(_state(), chunk, n_chunks=2, start=1, rd=rd, ck=Checkpointer(tmp_path / "ck2"), config={"a": 1})
     assert json.loads((tmp_path / "next" / "metrics.jsonl").read_text())["wall_s"] < 60.0
