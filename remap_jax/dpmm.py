@@ -388,12 +388,17 @@ def _full_resp(state: DPMMState, xs: jax.Array) -> jax.Array:
 
 
 def birth(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, jax.Array]:
-    """Split the worst-explained component among fresh ones; keep it if the full-data ELBO rises.
+    """Split a component among fresh ones; keep it if the full-data ELBO rises.
 
-    The target is the active component whose points have the lowest expected log-likelihood
-    per unit of mass (the one that explains its data worst).  Its mass is divided among itself
-    and up to ``birth_components`` free slots by restricted VI seeded at points drawn by
-    weight, and the proposal is judged on the full-data statistics it implies.
+    Targets rotate over the active components ranked by the expected log-likelihood of their
+    points per unit of mass, worst first: pass ``p`` targets rank ``p mod n`` (``n`` the
+    components holding more than 2 points).  The worst-explained component is not always the
+    one to split: a broad single Gaussian can fit worse per point than a component that holds
+    two tight clusters, and re-proposing the same target after a rejection would leave the
+    second one merged forever; rotating tries every component within ``n`` passes.  The
+    target's mass is divided among itself and up to ``birth_components`` free slots by
+    restricted VI seeded at points drawn by weight, and the proposal is judged on the
+    full-data statistics it implies.
     """
     cfg = state.cfg
     key, k_seed = jax.random.split(state.key)
@@ -403,7 +408,9 @@ def birth(state: DPMMState, xs: jax.Array, ws: jax.Array) -> tuple[DPMMState, ja
     cur = _sum_stats(cur_batches)
     ell = expected_log_lik(state.post, flat)
     fit_per_mass = jnp.sum(r * wflat[:, None] * ell, axis=0) / jnp.maximum(cur.N, 1e-12)
-    target = jnp.argmin(jnp.where(state.active & (cur.N > 2.0), fit_per_mass, jnp.inf))
+    eligible = state.active & (cur.N > 2.0)
+    ranked = jnp.argsort(jnp.where(eligible, fit_per_mass, jnp.inf))  # worst first, ineligible last
+    target = ranked[state.passes % jnp.maximum(jnp.sum(eligible), 1)]
     free_rank = jnp.cumsum(~state.active) * (~state.active)  # 1, 2, ... on free slots, 0 elsewhere
     n_new = jnp.minimum(cfg.birth_components, jnp.sum(~state.active))
     pieces = jnp.where(free_rank <= n_new, free_rank, 0)  # piece index of each slot (0: none)
@@ -521,9 +528,11 @@ def update(state: DPMMState, data: jax.Array) -> tuple[DPMMState, dict[str, jax.
 
 
 def fit(key: jax.Array, data: jax.Array, cfg: DPMMConfig, hparams: DPMMHParams | None = None) -> tuple[DPMMState, dict[str, jax.Array]]:
-    """A whole fit: passes of :func:`update` until the relative ELBO gain of a pass is below
-    ``cfg.tol`` (or ``cfg.max_iters`` passes).  ``info["elbo_trace"]`` has one entry per pass
-    (NaN after the stop)."""
+    """A whole fit: at least 3 passes of :func:`update`, then until the relative ELBO gain of
+    a pass has stayed at most ``cfg.tol`` for as many passes in a row as there are active
+    components (``dpmm``: each has been a birth target once; the other priors: one pass), or
+    ``cfg.max_iters`` passes.  ``info["elbo_trace"]`` has one entry per pass (NaN after the
+    stop)."""
     check_data(data)
     state = init(key, cfg, data, hparams)
     return _fit_loop(state, jnp.asarray(data, jnp.float32))
@@ -536,18 +545,24 @@ def _fit_loop(state: DPMMState, data: jax.Array) -> tuple[DPMMState, dict[str, j
     zero = jnp.int32(0)
     counts0 = {"births_accepted": zero, "births_rejected": zero, "merges_accepted": zero, "merges_rejected": zero}
 
+    def patience(st: DPMMState) -> jax.Array:
+        # dpmm: a birth target per component must have been tried (see `birth`) before a
+        # stalled ELBO means the fit is done; the other priors have no moves to wait for
+        return jnp.sum(st.active) if cfg.prior == "dpmm" else jnp.int32(1)
+
     def cond(c):
-        _, i, prev, cur, _, _ = c
-        gain = (cur - prev) / jnp.maximum(jnp.abs(cur), 1e-30)
-        return (i < cfg.max_iters) & ((i < 3) | (gain > cfg.tol) | ~jnp.isfinite(gain))
+        st, i, _, stale, _, _ = c
+        return (i < cfg.max_iters) & ((i < 3) | (stale < patience(st)))
 
     def body(c):
-        st, i, _, cur, trace, counts = c
+        st, i, prev, stale, trace, counts = c
         st, info = update(st, data)
         counts = {k: counts[k] + info[k] for k in counts}
-        return st, i + 1, cur, info["elbo"], trace.at[i].set(info["elbo"]), counts
+        gain = (info["elbo"] - prev) / jnp.maximum(jnp.abs(info["elbo"]), 1e-30)
+        stale = jnp.where((gain > cfg.tol) | ~jnp.isfinite(gain), 0, stale + 1)
+        return st, i + 1, info["elbo"], stale, trace.at[i].set(info["elbo"]), counts
 
-    st, n, _, last, trace, counts = jax.lax.while_loop(cond, body, (state, zero, -jnp.inf, -jnp.inf, trace0, counts0))
+    st, n, last, _, trace, counts = jax.lax.while_loop(cond, body, (state, zero, -jnp.inf, zero, trace0, counts0))
     return st, {
         "elbo": last,
         "elbo_trace": trace,

@@ -123,6 +123,39 @@ def test_birth_from_one_component_finds_true_k():
     assert int(info["n_effective"]) == 4
 
 
+def test_birth_targets_rotate_past_a_component_that_only_fits_worst():
+    """A broad Gaussian explains its points worse per unit of mass than a component holding two
+    tight clusters, so a birth aimed at the worst-explained component alone would try (and
+    reject) the broad one forever and leave the pair merged; the rotating target splits the
+    pair within a pass per component, and the ELBO agrees that it should."""
+    rng = np.random.default_rng(0)
+    broad = rng.normal(0.0, 3.0, (1000, 3))
+    pair = [rng.normal(0.0, 0.3, (300, 3)) + np.array([c, 0.0, 0.0]) for c in (12.0, 14.0)]
+    x = np.concatenate([broad, *pair]).astype(np.float32)
+    y = np.repeat([0, 1, 2], [1000, 300, 300])
+    cfg = DPMMConfig(prior="dpmm", k_max=8, num_batches=2, sF=0.01)
+    st = dpmm.init(KEY, cfg, x)
+    xs, ws = dpmm._prepare(st, x)
+    pad = xs.shape[0] * xs.shape[1] - len(y)  # the batches keep the points' order, then padding
+
+    def hard(labels, k):  # statistics, posterior and ELBO of a hard assignment onto k components
+        cache = dpmm._batch_stats_of(jax.nn.one_hot(np.concatenate([labels, np.zeros(pad, int)]), 8), xs, ws)
+        stats, active = dpmm._sum_stats(cache), jnp.arange(8) < k
+        return cache, stats, active, float(dpmm.elbo_of_stats(stats, active, st.alpha, cfg))
+
+    cache, stats, active, elbo_merged = hard(np.minimum(y, 1), 2)
+    assert hard(y, 3)[3] > elbo_merged + 100.0  # splitting the pair is worth it
+    st = st.replace(batch_stats=cache, stats=stats, active=active, post=dpmm.global_step(stats, active, st.alpha, cfg))
+    r, flat = dpmm._full_resp(st, xs), xs.reshape(-1, 3)
+    fit_per_mass = jnp.sum(r * ws.reshape(-1)[:, None] * dpmm.expected_log_lik(st.post, flat), 0) / stats.N
+    assert float(fit_per_mass[0]) < float(fit_per_mass[1])  # the broad component fits worst
+    update = jax.jit(dpmm.update)
+    for _ in range(3):
+        st, info = update(st, x)
+    assert adjusted_rand_score(y, np.asarray(dpmm.predict(st, x))) > 0.99
+    assert float(info["elbo"]) > elbo_merged + 100.0 and int(info["n_effective"]) == 3
+
+
 def test_merge_collapses_duplicated_components():
     rng = np.random.default_rng(4)
     x = rng.normal(0.0, 1.0, (800, 3)).astype(np.float32)
@@ -164,8 +197,11 @@ def test_fit_never_nan(case):
     if case == "empty_components":
         cfg = dataclasses.replace(cfg, prior="stick_breaking", k_max=16)
     elif case == "duplicates":
+        # 501 copies of one point are a cluster of their own: a near-zero-variance component
+        # (its variance floored, see `global_step`) raises the ELBO by about 1000 nats here
         x = np.concatenate([x, np.repeat(x[:1], 500, axis=0)])
-        y = np.concatenate([y, np.repeat(y[:1], 500)])
+        y = np.concatenate([y, np.full(500, 3)])
+        y[0] = 3
     else:
         x = x * 1e4
     st, info = dpmm.fit(KEY, x, cfg)
