@@ -91,7 +91,7 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
 
 def run_ours(
     name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1, flat: bool = False,
-    placement: str = "devices",
+    placement: str = "devices", stacked: bool = False,
 ) -> dict:  # fmt: skip
     """Our trainer; ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the
     batch (weak scaling: each shard keeps the preset's share), one shard per device or, with
@@ -103,7 +103,7 @@ def run_ours(
     cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
                     replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
                     normalize_observations=True, data_shards=shards, shard_placement=placement, update_unroll=unroll,
-                    flat_optimizer=flat)  # fmt: skip
+                    flat_optimizer=flat, stacked_critics=stacked)  # fmt: skip
     prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
@@ -128,6 +128,7 @@ def run_ours(
 def write_docs(rows: list[dict], preset: str) -> str:
     def options(r: dict) -> str:
         o = [f"unroll {r['unroll']}" if r.get("unroll", 1) > 1 else "", "flat Adam" if r.get("flat_optimizer") else "",
+             "stacked critics" if r.get("stacked_critics") else "",
              "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else ""]  # fmt: skip
         return ", ".join(x for x in o if x) or "default"
 
@@ -163,6 +164,7 @@ def scaling(ns, s: dict, run, out: Path) -> list[dict]:
                 else:
                     row["ours"] = run_ours(
                         name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll, flat=ns.flat_optimizer,
+                        stacked=ns.stacked_critics,
                         placement=ns.placement,
                     )  # fmt: skip
                 print(json.dumps(row), flush=True)
@@ -193,6 +195,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
         p.add_argument("--unroll", type=int, default=1, help="SACConfig.update_unroll for our trainer")
         p.add_argument("--flat-optimizer", action="store_true", help="SACConfig.flat_optimizer for our trainer")
+        p.add_argument("--stacked-critics", action="store_true", help="SACConfig.stacked_critics for our trainer")
         p.add_argument("--placement", default="devices", choices=("devices", "vmap"), help="--scaling shards on devices or vmapped on one")
         p.add_argument(
             "--scaling",
@@ -220,8 +223,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         for u in ns.updates or s["updates"]:
             steps = ns.env_steps or (s["env_steps"] if u <= 8 else s["env_steps"] // 10)
             row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "drop_in_device_put_replicated": patched,
-                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                   "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll, flat=ns.flat_optimizer)}  # fmt: skip
+                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                   "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll, flat=ns.flat_optimizer, stacked=ns.stacked_critics)}  # fmt: skip
             print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
             if not ns.no_brax:
                 row["brax"] = run_brax(name, s, u, steps, run.seed)

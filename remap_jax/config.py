@@ -603,6 +603,10 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
                 prefill_steps=100,
                 grad_updates_per_step=256,
                 flat_optimizer=True,
+                # 1.25x the updates/s of separate critics on an H100 (docs/benchmarks.md, "Stacked
+                # critics"); controllers saved before 2026-12-15 (checkpoints/halfcheetah) have
+                # separate critics, so going on from one needs --sac.no-stacked-critics
+                stacked_critics=True,
             ),
             curriculum=cur,
             stagger_starts=True,

@@ -592,6 +592,19 @@ def predict(state: DPMMState, z: jax.Array) -> jax.Array:
     return jnp.argmax(responsibilities(state, z), axis=-1)
 
 
+def partition_elbo(state: DPMMState, z: jax.Array, labels: jax.Array) -> jax.Array:
+    """The ELBO (:func:`elbo`) of the hard assignment of points ``z`` (N, D) to components
+    ``labels`` (N,) under the prior, standardisation and concentration of ``state``: the global
+    step given the one-hot statistics, then the bound there, over the components that hold a
+    point.  A fit whose own ELBO is below that of the partition by true class has been stopped
+    by its search; one above it means the prior itself prefers the fit
+    (``experiments/dpmm_refit.py``)."""
+    x = (jnp.asarray(z, jnp.float32) - state.loc) / state.scale
+    r = jax.nn.one_hot(labels, state.active.shape[0])
+    stats = suff_stats(r, x)
+    return elbo_of_stats(stats, stats.N > 0, state.alpha, state.cfg)
+
+
 def component_gaussians(state: DPMMState) -> tuple[jax.Array, jax.Array]:
     """Means ``m_k`` and variances ``E[sigma_k^2] = b / (a - 1)`` in the data's own units."""
     var = state.post.b / jnp.maximum(state.post.a[:, None] - 1.0, 1e-6)

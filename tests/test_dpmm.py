@@ -123,6 +123,26 @@ def test_birth_from_one_component_finds_true_k():
     assert int(info["n_effective"]) == 4
 
 
+def test_partition_elbo_matches_the_fit_and_the_one_component_evidence():
+    """On separated blobs the fit's ELBO equals that of its own hard labels (up to the
+    responsibilities' softness) and of the true classes (up to the sticks' order); merging two
+    classes costs far more; one label over all points gives the log evidence of the hand-checked
+    test above, in the fit's standardised units."""
+    x, y = blobs(seed=3)
+    st, info = dpmm.fit(KEY, x, DPMMConfig(prior="dpmm", k_max=12, num_batches=4))
+    trace = np.asarray(info["elbo_trace"])
+    fit_elbo = float(trace[np.isfinite(trace)][-1])
+    own = float(dpmm.partition_elbo(st, x, dpmm.predict(st, x)))
+    true = float(dpmm.partition_elbo(st, x, jnp.asarray(y)))
+    assert own == pytest.approx(fit_elbo, abs=1.0) and true == pytest.approx(fit_elbo, abs=5.0)
+    assert float(dpmm.partition_elbo(st, x, jnp.asarray(np.minimum(y, 2)))) < fit_elbo - 1000.0
+    one = dpmm.partition_elbo(st, x, jnp.zeros(len(x), jnp.int32))
+    xs = (jnp.asarray(x) - st.loc) / st.scale
+    stats = dpmm.suff_stats(jnp.ones((len(x), 1)), xs)
+    one_cfg = dataclasses.replace(st.cfg, k_max=1)
+    assert float(one) == pytest.approx(float(dpmm.elbo_of_stats(stats, jnp.ones(1, bool), st.alpha, one_cfg)), rel=1e-5)
+
+
 def test_birth_targets_rotate_past_a_component_that_only_fits_worst():
     """A broad Gaussian explains its points worse per unit of mass than a component holding two
     tight clusters, so a birth aimed at the worst-explained component alone would try (and

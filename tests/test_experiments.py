@@ -259,6 +259,18 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     module = load_module(out / "meta_module", meta_preset("smoke"))
     assert module.prior.active.shape == (8,)
 
+    # the module's held-out latents refitted under two priors (experiments/dpmm_refit.py)
+    import dpmm_refit
+
+    refit = dpmm_refit.main(["--meta", str(out), "--out", str(tmp_path / "refit"), "--points", "64", "--subsamples", "2", "--priors", "10:4", "1:1"])  # fmt: skip
+    assert [(r["a0"], r["sF"], r["b0"]) for r in refit] == [(10.0, 4.0, 40.0), (1.0, 1.0, 1.0)]
+    assert all(len(r["ari"]) == 2 and -1 <= r["ari_mean"] <= 1 and np.isfinite(r["fit_elbo"] + r["task_split_elbo"]).all() for r in refit)
+    assert json.loads((tmp_path / "refit" / "dpmm_refit.json").read_text())["rows"] == refit
+    with pytest.raises(ConfigError, match="a0:sF"):
+        dpmm_refit.main(["--meta", str(out), "--out", str(tmp_path / "bad"), "--priors", "10"])
+    with pytest.raises(CheckpointNotFoundError):
+        dpmm_refit.main(["--meta", str(tmp_path / "missing"), "--out", str(tmp_path / "bad")])
+
     # going on from the stopped run's module in a fresh directory (no checkpoints, no replay)
     first_module = tmp_path / "first_module"
     nxt = meta_train.main([*argv[:2], "--out", str(tmp_path / "next"), *argv[4:], "--continue-from", str(first_module)])
