@@ -22,7 +22,6 @@ import dataclasses
 import json
 from collections.abc import Sequence
 from pathlib import Path
-from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -62,10 +61,9 @@ def refit(cfg: DPMMConfig, z: np.ndarray, y: np.ndarray, points: int, subsamples
         aris, comps, fit_elbo, task_elbo = [], [], [], []
         for s, sub in enumerate(subsets):
             state, info = fit(jax.random.PRNGKey(seed + s), z_all[sub])
-            trace = np.asarray(info["elbo_trace"])
             aris.append(float(adjusted_rand_score(y, np.asarray(dpmm.predict(state, z_all)))))
             comps.append(int(dpmm.n_effective(state)))
-            fit_elbo.append(float(trace[np.isfinite(trace)][-1]))
+            fit_elbo.append(float(info["elbo"]))
             task_elbo.append(float(dpmm.partition_elbo(state, z_all[sub], jnp.asarray(y[sub]))))
         rows.append({"a0": a0, "sF": sf, "b0": a0 * sf, "points": points, "ari": aris, "ari_mean": float(np.mean(aris)),
                      "components": comps, "fit_elbo": fit_elbo, "task_split_elbo": task_elbo})  # fmt: skip
@@ -99,8 +97,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     cfg = from_dict(MetaConfig, record["config"])
     module = load_module(meta_dir, cfg)
     prog = make_meta(cfg)
-    state = SimpleNamespace(vae_params=module.vae_params, agent=module.policy, prior=module.prior)
-    ev = meta_train.evaluate(prog, cfg, state, jax.random.PRNGKey(run.seed + 1_000))
+    ev = meta_train.evaluate(prog, cfg, module, jax.random.PRNGKey(run.seed + 1_000))
     print(f"device: {device_name()}; {len(ev['z'])} held-out latents of {meta_dir}; module's own ARI {ev['summary']['dpmm_ari']:.3f}")
     rows = refit(cfg.dpmm, np.asarray(ev["z"]), np.asarray(ev["y"]), ns.points, ns.subsamples, priors, run.seed)
     out = Path(run.out)

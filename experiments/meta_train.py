@@ -46,6 +46,7 @@ from remap_jax.config import CONTINUE_MAY_DIFFER, TASK_NAMES, ConfigError, DPMMH
 from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.meta import (
     MODULE_DIR,
+    MetaModule,
     MetaProgram,
     MetaState,
     MetaSweep,
@@ -53,20 +54,22 @@ from remap_jax.meta import (
     label_purity,
     load_module,
     make_meta,
+    module_of,
     module_record,
     save_module,
 )
 from remap_jax.runlog import RunDir
 
 
-def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Array) -> dict:
-    """Deterministic episodes on fresh task instances: per step the true task, the decoder's
-    prediction, the latent, and the tracked quantity; summary numbers."""
+def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Array) -> dict:
+    """Deterministic episodes of the meta-knowledge ``module`` on fresh task instances: per
+    step the true task, the decoder's prediction, the latent, and the tracked quantity; summary
+    numbers."""
 
     @jax.jit
     def one(k):
-        _, (row, z, info, _) = prog.rollout(state.vae_params, state.agent, k, True)
-        logits = prog.vae.apply(state.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)[2]
+        _, (row, z, info, _) = prog.rollout(module.vae_params, module.policy, k, True)
+        logits = prog.vae.apply(module.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)[2]
         return row, z, info, jnp.argmax(logits, -1)
 
     outs = [one(k) for k in jax.random.split(key, cfg.eval_rounds)]
@@ -76,7 +79,7 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Arra
     warm = min(10, cfg.context_len)  # steps of context before the prediction is judged
     acc_all, acc_warm = float(np.mean(pred[1:] == y[1:])), float(np.mean(pred[warm:] == y[warm:]))
     zs, ys = z[warm:].reshape(-1, z.shape[-1]), y[warm:].reshape(-1)
-    labels = np.asarray(dpmm.predict(state.prior, jnp.asarray(zs)))
+    labels = np.asarray(dpmm.predict(module.prior, jnp.asarray(zs)))
     counts = np.asarray(component_task_counts(labels, ys, cfg.dpmm.k_max)).astype(int)
     quantity = np.where(np.isin(y, (2, 3)), info["v"], info["x"])
     err = np.abs(quantity - info["target"])
@@ -86,7 +89,7 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, state: MetaState, key: jax.Arra
         "summary": {
             "task_accuracy": acc_all,
             f"task_accuracy_after_{warm}_steps": acc_warm,
-            "dpmm_components": float(dpmm.n_effective(state.prior)),
+            "dpmm_components": float(dpmm.n_effective(module.prior)),
             "dpmm_ari": float(adjusted_rand_score(ys, labels)),
             "dpmm_purity": float(label_purity(labels, ys, cfg.dpmm.k_max)),
             # held-out latents per component (the components that hold any), one count per task
@@ -226,7 +229,7 @@ def train(
         result["continued_from"] = origin
     record = {"env_steps": int(state.env_steps), "epochs": int(state.epoch), "hparams": given}
     save_module(out / MODULE_DIR, cfg, state, **record, eval=None)  # first: a kill during the evaluation keeps the module
-    ev = evaluate(prog, cfg, state, jax.random.PRNGKey(seed + 1_000))
+    ev = evaluate(prog, cfg, module_of(state), jax.random.PRNGKey(seed + 1_000))
     result.update(ev["summary"])
     write_json(out / "eval.json", result)
     save_module(out / MODULE_DIR, cfg, state, **record, eval=ev["summary"])

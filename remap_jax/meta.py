@@ -267,9 +267,14 @@ class MetaModule(NamedTuple):
 MODULE_DIR, MODULE_RECORD, MODULE_WHAT = "meta_module", "meta_module.json", "meta-knowledge module"
 
 
+def module_of(state: MetaState) -> MetaModule:
+    """The frozen module's parts of a training state."""
+    return MetaModule(state.vae_params, state.prior, state.agent)
+
+
 def save_module(directory, cfg: MetaConfig, state: MetaState, **meta) -> None:
     """``directory/params`` (orbax) + ``directory/meta_module.json`` (config and ``meta``)."""
-    save_frozen(directory, MODULE_RECORD, MetaModule(state.vae_params, state.prior, state.agent), cfg, **meta)
+    save_frozen(directory, MODULE_RECORD, module_of(state), cfg, **meta)
 
 
 def module_record(directory: str | Path) -> tuple[Path, dict]:

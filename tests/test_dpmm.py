@@ -130,8 +130,7 @@ def test_partition_elbo_matches_the_fit_and_the_one_component_evidence():
     test above, in the fit's standardised units."""
     x, y = blobs(seed=3)
     st, info = dpmm.fit(KEY, x, DPMMConfig(prior="dpmm", k_max=12, num_batches=4))
-    trace = np.asarray(info["elbo_trace"])
-    fit_elbo = float(trace[np.isfinite(trace)][-1])
+    fit_elbo = float(info["elbo"])
     own = float(dpmm.partition_elbo(st, x, dpmm.predict(st, x)))
     true = float(dpmm.partition_elbo(st, x, jnp.asarray(y)))
     assert own == pytest.approx(fit_elbo, abs=1.0) and true == pytest.approx(fit_elbo, abs=5.0)
