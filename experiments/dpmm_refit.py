@@ -33,7 +33,7 @@ from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import ConfigError, DPMMConfig, MetaConfig, from_dict
 from remap_jax.meta import load_module, make_meta, module_record
-from remap_jax.runlog import device_name, markdown_table
+from remap_jax.runlog import RunDirError, device_name, markdown_table
 
 
 def parse_prior(text: str) -> tuple[float, float]:
@@ -90,6 +90,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     import meta_train  # its evaluation gives the held-out latents (experiments/ is on the path)
 
     run, _, ns = parse(argv, "dpmm_refit.py", None, add)
+    out = Path(run.out)
+    if (out / "dpmm_refit.json").exists():
+        raise RunDirError(f"{out} already holds a refit (dpmm_refit.json); choose another --out")
     priors = [parse_prior(p) for p in ns.priors]
     if ns.points < 2 or ns.subsamples < 1:
         raise ConfigError("--points/--subsamples", (ns.points, ns.subsamples), "points >= 2 and subsamples >= 1")
@@ -100,7 +103,6 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     ev = meta_train.evaluate(prog, cfg, module, jax.random.PRNGKey(run.seed + 1_000))
     print(f"device: {device_name()}; {len(ev['z'])} held-out latents of {meta_dir}; module's own ARI {ev['summary']['dpmm_ari']:.3f}")
     rows = refit(cfg.dpmm, np.asarray(ev["z"]), np.asarray(ev["y"]), ns.points, ns.subsamples, priors, run.seed)
-    out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(
         out / "dpmm_refit.json", {"meta": str(meta_dir), "held_out": len(ev["z"]), "module_ari": ev["summary"]["dpmm_ari"], "rows": rows}

@@ -265,7 +265,11 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     refit = dpmm_refit.main(["--meta", str(out), "--out", str(tmp_path / "refit"), "--points", "64", "--subsamples", "2", "--priors", "10:4", "1:1"])  # fmt: skip
     assert [(r["a0"], r["sF"], r["b0"]) for r in refit] == [(10.0, 4.0, 40.0), (1.0, 1.0, 1.0)]
     assert all(len(r["ari"]) == 2 and -1 <= r["ari_mean"] <= 1 and np.isfinite(r["fit_elbo"] + r["task_split_elbo"]).all() for r in refit)
-    assert json.loads((tmp_path / "refit" / "dpmm_refit.json").read_text())["rows"] == refit
+    saved_refit = (tmp_path / "refit" / "dpmm_refit.json").read_text()
+    assert json.loads(saved_refit)["rows"] == refit
+    with pytest.raises(RunDirError, match="already holds a refit"):  # a rerun into the same folder keeps what is there
+        dpmm_refit.main(["--meta", str(out), "--out", str(tmp_path / "refit")])
+    assert (tmp_path / "refit" / "dpmm_refit.json").read_text() == saved_refit
     with pytest.raises(ConfigError, match="a0:sF"):
         dpmm_refit.main(["--meta", str(out), "--out", str(tmp_path / "bad"), "--priors", "10"])
     with pytest.raises(CheckpointNotFoundError):
