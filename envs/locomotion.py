@@ -71,6 +71,7 @@ class Locomotion(TaskEnv):
         mujoco.mj_forward(mj_model, mj_data)
         self._com_x0 = float(np.asarray(mj_data.subtree_com[0, 0]))
         self._root_x0 = float(np.asarray(mj_model.qpos0[0]))
+        self._obs_size: int | None = None
 
     def _body_reset(self, key: jax.Array) -> State:
         return self.brax_env.reset(key)
@@ -110,7 +111,11 @@ class Locomotion(TaskEnv):
 
     @property
     def observation_size(self) -> int:
-        return int(self.brax_env.observation_size)
+        # brax's own property runs reset() op by op: hundreds of small compiles, about 30 s per
+        # body on a CPU; the shape alone needs only a trace
+        if self._obs_size is None:
+            self._obs_size = int(jax.eval_shape(self.brax_env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
+        return self._obs_size
 
     @property
     def action_size(self) -> int:

@@ -48,6 +48,7 @@ from remap_jax.lowlevel import (
     save_controller,
 )
 from remap_jax.runlog import RunDir
+from remap_jax.sac.agent import AgentState
 from remap_jax.sac.train import SACProgram, SACState
 
 # fixed evaluation commands per channel (goal fwd, goal bwd, vel fwd, vel bwd)
@@ -139,19 +140,28 @@ def train(
             stop=lambda st: epoch_of(st) >= cfg.epochs,
         )  # fmt: skip
     rd.close()
-    finished = epoch_of(state) >= cfg.epochs
-    # the controller, its evaluation and the plots are written also after a stop by
-    # --max-wall-s ("finished": false): a partly trained controller is inspectable and deployable
-    result = {"agent": cfg.env.name, "epochs_done": epoch_of(state), "finished": finished, "env_steps": int(state.env_steps)}
+    result = {
+        "agent": cfg.env.name,
+        "epochs_done": epoch_of(state),
+        "finished": epoch_of(state) >= cfg.epochs,
+        "env_steps": int(state.env_steps),
+    }
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
-    # the controller first: a run killed during the evaluation below still leaves it
-    save_controller(out / CONTROLLER_DIR, cfg, state.agent, env_steps=int(state.env_steps), epochs=epoch_of(state),
+    return finish(prog, cfg, state.agent, out, result)
+
+
+def finish(prog: SACProgram, cfg: LowLevelConfig, agent: AgentState, out: Path, result: dict) -> dict:
+    """A run's end, also after a stop by --max-wall-s (``result["finished"]`` false: a partly
+    trained controller is inspectable and deployable): ``out/controller/`` first (a run killed
+    during the evaluation still leaves it), then ``eval_commands.json`` (``result`` plus the
+    fixed and switching commands' errors) and the plots from ``out/metrics.jsonl``."""
+    save_controller(out / CONTROLLER_DIR, cfg, agent, env_steps=result["env_steps"], epochs=result["epochs_done"],
                     obs_size=int(prog.stack.observation_size), act_size=int(prog.stack.unwrapped.action_size))  # fmt: skip
     steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
-    fixed = ev(state.agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))
-    switching = ev(state.agent, jax.random.PRNGKey(8), switching_schedule(cfg.sac.num_envs, steps))
+    fixed = ev(agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))
+    switching = ev(agent, jax.random.PRNGKey(8), switching_schedule(cfg.sac.num_envs, steps))
 
     def per_channel(o):
         return {
@@ -164,6 +174,7 @@ def train(
         return {n: float(err[ch == i].mean()) if np.any(ch == i) else None for i, n in enumerate(TASK_NAMES)}
 
     dt = float(prog.stack.unwrapped.dt)
+    result = {**result}
     result.update(
         fixed_commands={"targets": dict(zip(TASK_NAMES, FIXED_TARGETS, strict=True)), "abs_error_mean": per_channel(fixed),
                         "abs_error_last20": final_error(fixed), "fall_rate": float(1.0 - np.asarray(fixed["alive"])[-1].mean())},

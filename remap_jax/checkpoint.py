@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -81,6 +82,23 @@ def check_config(saved: dict, expect: dict, where: str, config_type: type | None
 
 def _within(path: str, fields: tuple[str, ...]) -> bool:
     return any(path == f or path.startswith(f + ".") for f in fields)
+
+
+def _like(restored: Any, target: Any) -> Any:
+    """A restored leaf in the kind of the target's, so that a jitted program compiled for the
+    target's kind serves the resumed state without compiling anew: zero-size leaves from the
+    target; weakly typed scalars (e.g. brax's ``RunningStatisticsState.std_eps``, a Python
+    float) weak again and leaves the target holds uncommitted to a device uncommitted again
+    (orbax gives both back strongly typed and committed, which lowers to another program)."""
+    if np.size(target) == 0:
+        return target
+    if isinstance(target, (bool, int, float)):
+        return type(target)(np.asarray(restored).item())
+    if getattr(target, "weak_type", False) and np.ndim(target) == 0:
+        return jnp.asarray(np.asarray(restored).item())
+    if isinstance(target, jax.Array) and not target.committed and isinstance(restored, jax.Array) and restored.committed:
+        return jnp.asarray(np.asarray(restored))
+    return restored
 
 
 def _fill_empty(tree: Any) -> Any:
@@ -165,7 +183,7 @@ class Checkpointer:
             raise CheckpointCorruptError(
                 f"checkpoint {where} cannot be restored into the expected state: {type(e).__name__}: {str(e)[:400]}. Other steps: {[s for s in steps if s != step]}"
             ) from e
-        state = jax.tree_util.tree_map(lambda r, t: t if np.size(t) == 0 else r, state, target)
+        state = jax.tree_util.tree_map(_like, state, target)
         bad = [
             jax.tree_util.keystr(p)
             for (p, a), b in zip(jax.tree_util.tree_leaves_with_path(state), jax.tree_util.tree_leaves(target), strict=True)

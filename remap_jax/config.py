@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, Literal
 
@@ -298,6 +299,15 @@ class LowLevelConfig:
 
 
 @dataclass(frozen=True)
+class LowLevelGroupConfig:
+    """Several bodies' controllers trained side by side in one jitted program
+    (:mod:`remap_jax.lowlevel_group`): each body keeps its own env, reward and curriculum; the
+    SAC settings and the chunking must be the same for all, since their updates are one vmap."""
+
+    bodies: tuple[LowLevelConfig, ...] = ()
+
+
+@dataclass(frozen=True)
 class DeployConfig:
     """Deployment / reutilization (paper section `metareuse`)."""
 
@@ -499,6 +509,22 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     validate_curriculum(cfg.curriculum, f"{prefix}.curriculum")
 
 
+def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") -> None:
+    if not cfg.bodies:
+        raise ConfigError(f"{prefix}.bodies", cfg.bodies, "at least one body")
+    names = [b.env.name for b in cfg.bodies]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{prefix}.bodies", names, "each body once")
+    first = cfg.bodies[0]
+    for i, b in enumerate(cfg.bodies):
+        validate_low_level(b, f"{prefix}.bodies[{i}]")
+        for name in ("sac", "chunk_steps", "checkpoint_every"):
+            if getattr(b, name) != getattr(first, name):
+                raise ConfigError(f"{prefix}.bodies[{i}].{name}", getattr(b, name), f"the same as {names[0]}'s (the bodies share one update)")
+    if first.sac.data_shards != 1:
+        raise ConfigError(f"{prefix}.sac.data_shards", first.sac.data_shards, "1 (a group runs on one device)")
+
+
 def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
     _positive_ints(
         prefix,
@@ -532,6 +558,7 @@ _VALIDATORS = {
     MetaConfig: validate_meta,
     CurriculumConfig: validate_curriculum,
     LowLevelConfig: validate_low_level,
+    LowLevelGroupConfig: validate_low_level_group,
     DeployConfig: validate_deploy,
     PipelineConfig: validate_pipeline,
 }
@@ -640,6 +667,11 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
         sac=SACConfig(hidden=(128, 128), num_envs=16, batch_size=256, replay_size=100_000, prefill_steps=50, grad_updates_per_step=1),
         curriculum=small,
     )
+
+
+def low_level_group_preset(preset: str, agents: Sequence[str]) -> LowLevelGroupConfig:
+    """The bodies' own presets side by side (every preset gives all bodies the same SAC settings)."""
+    return LowLevelGroupConfig(tuple(low_level_preset(preset, a) for a in agents))
 
 
 # The meta presets' Normal-Gamma prior on the latents: component variances near 4x the latent

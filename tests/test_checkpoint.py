@@ -54,6 +54,23 @@ def test_round_trip_is_exact(tmp_path):
         ck.restore(_state(1), expect_config={"lr": 1e-3, "hidden": (32, 32)})
 
 
+def test_restored_state_keeps_weak_types_so_a_resumed_program_is_not_compiled_anew(tmp_path):
+    # brax's running statistics hold std_eps as a Python float: a weakly typed leaf in jit outputs
+    from brax.training.acme import running_statistics, specs
+
+    step = jax.jit(lambda s, x: running_statistics.update(s, x))
+    stats = step(running_statistics.init_state(specs.Array((3,), jnp.dtype("float32"))), jnp.ones((4, 3)))
+    assert stats.std_eps.weak_type
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(1, stats)
+    restored, _ = ck.restore(stats)
+    assert restored.std_eps.weak_type and float(restored.std_eps) == float(stats.std_eps)
+    np.testing.assert_array_equal(np.asarray(restored.mean), np.asarray(stats.mean))
+    # the same program for the restored state as for the one the update returned: no new compile
+    x = jnp.ones((4, 3))
+    assert step.lower(restored, x).as_text() == step.lower(stats, x).as_text()
+
+
 def test_config_diff_and_fields_that_may_differ(tmp_path):
     saved = {"epochs": 300, "sac": {"hidden": [64, 64], "num_envs": 8}, "old": 1}
     now = {"epochs": 400, "sac": {"hidden": [64, 64], "num_envs": 16}, "new": 2}

@@ -60,8 +60,16 @@ def optimizers(hp: SACHParams, flat: bool = False) -> tuple[optax.GradientTransf
     return wrap(optax.adam(hp.lr_actor)), wrap(optax.adam(hp.lr_critic)), optax.adam(hp.lr_alpha)
 
 
-def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
+def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Array | None = None) -> Agent:
+    """The learner for ``obs_size``-dim observations and ``act_size``-dim actions.
+
+    ``action_mask`` (``(act_size,)`` of 0/1, may be traced) trains a policy padded to
+    ``act_size`` dimensions as one over the unmasked ones: masked dimensions are 0 in every
+    action and absent from the log-probabilities, and the target entropy counts only the
+    unmasked ones (:func:`~remap_jax.sac.networks.sample_action`).  Several bodies'
+    controllers share one vmapped update that way (:mod:`remap_jax.lowlevel_group`)."""
     actor, critic = Actor(cfg.hidden, act_size), TwinCritic(cfg.hidden, cfg.stacked_critics)
+    act_dims = act_size if action_mask is None else jnp.sum(action_mask)
 
     def normalize(state: AgentState, obs: jax.Array) -> jax.Array:
         if not cfg.normalize_observations:
@@ -93,17 +101,19 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
         o_a, o_c, o_al = optimizers(hp, cfg.flat_optimizer)
         batch = batch._replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
         (_, c_info), g = jax.value_and_grad(L.critic_loss, has_aux=True)(
-            state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic
+            state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic, action_mask
         )
         upd, critic_opt = o_c.update(parallel.mean(g, cfg), state.critic_opt)
         critic_params = optax.apply_updates(state.critic_params, upd)
         (_, a_info), g = jax.value_and_grad(L.actor_loss, has_aux=True)(
-            state.actor_params, critic_params, state.log_alpha, batch, k_a, actor, critic
+            state.actor_params, critic_params, state.log_alpha, batch, k_a, actor, critic, action_mask
         )
         upd, actor_opt = o_a.update(parallel.mean(g, cfg), state.actor_opt)
         actor_params = optax.apply_updates(state.actor_params, upd)
-        target_entropy = -hp.target_entropy_scale * act_size
-        (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(state.log_alpha, actor_params, batch, k_al, target_entropy, actor)
+        target_entropy = -hp.target_entropy_scale * act_dims
+        (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(
+            state.log_alpha, actor_params, batch, k_al, target_entropy, actor, action_mask
+        )
         upd, alpha_opt = o_al.update(parallel.mean(g, cfg), state.alpha_opt)
         log_alpha = optax.apply_updates(state.log_alpha, upd)
         state = state._replace(
@@ -113,9 +123,9 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig) -> Agent:
         return state, {**c_info, **a_info, **al_info}
 
     def act(state: AgentState, obs: jax.Array, key: jax.Array) -> jax.Array:
-        return sample_action(actor, state.actor_params, normalize(state, obs), key)[0]
+        return sample_action(actor, state.actor_params, normalize(state, obs), key, action_mask)[0]
 
     def act_deterministic(state: AgentState, obs: jax.Array) -> jax.Array:
-        return mean_action(actor, state.actor_params, normalize(state, obs))
+        return mean_action(actor, state.actor_params, normalize(state, obs), action_mask)
 
     return Agent(init, update, observe, act, act_deterministic, normalize, actor, critic)

@@ -38,9 +38,11 @@ def critic_loss(
     gamma: jax.Array,
     actor: Actor,
     critic: TwinCritic,
+    action_mask: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
-    """``0.5 sum_i E[(Q_i(s, a) - y)^2]``, ``y = r + d (min_i Qtarg_i(s', a') - alpha log pi(a'|s'))``."""
-    next_a, next_logp = sample_action(actor, actor_params, t.next_obs, key)
+    """``0.5 sum_i E[(Q_i(s, a) - y)^2]``, ``y = r + d (min_i Qtarg_i(s', a') - alpha log pi(a'|s'))``
+    (``action_mask``: see :func:`~remap_jax.sac.networks.sample_action`, here and below)."""
+    next_a, next_logp = sample_action(actor, actor_params, t.next_obs, key, action_mask)
     next_q = jnp.min(critic.apply(target_critic_params, t.next_obs, next_a), axis=-1)
     alpha = jnp.exp(log_alpha)
     target = jax.lax.stop_gradient(t.reward + bootstrap_discount(t, gamma) * (next_q - alpha * next_logp))
@@ -50,10 +52,17 @@ def critic_loss(
 
 
 def actor_loss(
-    actor_params, critic_params, log_alpha: jax.Array, t: Transition, key: jax.Array, actor: Actor, critic: TwinCritic
+    actor_params,
+    critic_params,
+    log_alpha: jax.Array,
+    t: Transition,
+    key: jax.Array,
+    actor: Actor,
+    critic: TwinCritic,
+    action_mask: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
     """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``, ``a ~ pi`` reparameterized."""
-    a, logp = sample_action(actor, actor_params, t.obs, key)
+    a, logp = sample_action(actor, actor_params, t.obs, key, action_mask)
     q = jnp.min(critic.apply(critic_params, t.obs, a), axis=-1)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
     loss = jnp.mean(alpha * logp - q)
@@ -61,11 +70,17 @@ def actor_loss(
 
 
 def alpha_loss(
-    log_alpha: jax.Array, actor_params, t: Transition, key: jax.Array, target_entropy: jax.Array, actor: Actor
+    log_alpha: jax.Array,
+    actor_params,
+    t: Transition,
+    key: jax.Array,
+    target_entropy: jax.Array,
+    actor: Actor,
+    action_mask: jax.Array | None = None,
 ) -> tuple[jax.Array, dict]:
     """``E[alpha (-log pi(a|s) - target_entropy)]`` with the policy held fixed: alpha grows
     when the entropy is below its target and shrinks above it."""
-    _, logp = sample_action(actor, actor_params, t.obs, key)
+    _, logp = sample_action(actor, actor_params, t.obs, key, action_mask)
     alpha = jnp.exp(log_alpha)
     loss = jnp.mean(alpha * jax.lax.stop_gradient(-logp - target_entropy))
     return loss, {"alpha_loss": loss, "alpha": alpha}

@@ -72,12 +72,23 @@ def squashed_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distributi
     return distrax.Transformed(distrax.MultivariateNormalDiag(mean, jnp.exp(log_std)), distrax.Block(distrax.Tanh(), ndims=1))
 
 
-def sample_action(actor: Actor, params, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """A reparameterized action in ``(-1, 1)`` and its log-probability."""
+def sample_action(
+    actor: Actor, params, obs: jax.Array, key: jax.Array, action_mask: jax.Array | None = None
+) -> tuple[jax.Array, jax.Array]:
+    """A reparameterized action in ``(-1, 1)`` and its log-probability.
+
+    ``action_mask`` (0/1 per action dimension) makes the masked dimensions absent: they are 0
+    in the action and left out of the log-probability, so a policy padded to a wider action
+    space (:mod:`remap_jax.lowlevel_group`) is the policy over the unmasked dimensions."""
     mean, log_std = actor.apply(params, obs)
-    return squashed_gaussian(mean, log_std).sample_and_log_prob(seed=key)
+    if action_mask is None:
+        return squashed_gaussian(mean, log_std).sample_and_log_prob(seed=key)
+    per_dim = distrax.Transformed(distrax.Normal(mean, jnp.exp(log_std)), distrax.Tanh())
+    a, logp = per_dim.sample_and_log_prob(seed=key)
+    return a * action_mask, jnp.sum(logp * action_mask, axis=-1)
 
 
-def mean_action(actor: Actor, params, obs: jax.Array) -> jax.Array:
-    """The deterministic (evaluation) action ``tanh(mean)``."""
-    return jnp.tanh(actor.apply(params, obs)[0])
+def mean_action(actor: Actor, params, obs: jax.Array, action_mask: jax.Array | None = None) -> jax.Array:
+    """The deterministic (evaluation) action ``tanh(mean)`` (masked dimensions 0)."""
+    a = jnp.tanh(actor.apply(params, obs)[0])
+    return a if action_mask is None else a * action_mask

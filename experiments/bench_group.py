@@ -1,0 +1,108 @@
+"""Bodies' controllers trained as one program (:mod:`remap_jax.lowlevel_group`) against each
+body trained alone (:func:`remap_jax.lowlevel.make_low_level`), in one process.
+
+    python experiments/bench_group.py --preset paper --agents halfcheetah ant walker2d hopper --out runs/bench_group
+
+Every program is initialised (prefill included), runs one chunk of ``--steps`` vectorized env
+steps to compile, then ``--repeats`` timed chunks (median).  Per body alone: seconds per chunk,
+env steps/s and gradient updates/s; for the bodies one after another: the sum of their
+seconds; for the group: its seconds per chunk of every body's ``--steps``, so the speed-up is
+the sum over the group's time at equal env steps and equal updates per body.  The settings
+are each body's preset (the SAC settings are the same for all).  Rows go to
+``OUT/bench_group.json``; the table to ``docs/benchmarks.md`` (``--no-docs`` to skip).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from remap_jax.checkpoint import write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import BODIES, ConfigError, SACHParams, low_level_group_preset
+from remap_jax.lowlevel import make_low_level
+from remap_jax.lowlevel_group import make_low_level_group
+from remap_jax.runlog import device_name, markdown_table, update_markdown_section
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
+
+
+def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed: int) -> dict:
+    """Median wall seconds of ``chunk(state, hp, steps)`` after a compiling call."""
+    hp = SACHParams.default()
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(jax.jit(init)(jax.random.PRNGKey(seed), hp))
+    init_s = time.perf_counter() - t0
+    run = jax.jit(chunk, static_argnums=2, donate_argnums=0)
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(run(state, hp, steps)[0])
+    first_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(run(state, hp, steps)[0])
+        times.append(time.perf_counter() - t0)
+    return {"init_s": init_s, "first_chunk_s": first_s, "chunk_s": float(np.median(times)), "chunk_s_all": times}
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    def add(p):
+        p.add_argument("--agents", nargs="+", default=list(BODIES), choices=BODIES)
+        p.add_argument("--steps", type=int, default=20, help="vectorized env steps per timed chunk")
+        p.add_argument("--repeats", type=int, default=3)
+        p.add_argument("--no-docs", action="store_true")
+
+    run, _, ns = parse(argv, "bench_group.py", None, add)
+    if ns.steps < 1 or ns.repeats < 1:
+        raise ConfigError("--steps/--repeats", (ns.steps, ns.repeats), "integers >= 1")
+    out = Path(run.out)
+    out.mkdir(parents=True, exist_ok=True)
+    group = low_level_group_preset(run.preset, ns.agents)
+    sac = group.bodies[0].sac
+    env_steps, updates = ns.steps * sac.num_envs, ns.steps * sac.grad_updates_per_step  # per body per chunk
+    dev = device_name()
+    print(f"device: {dev}; {len(ns.agents)} bodies, {sac.num_envs} envs, {sac.grad_updates_per_step} updates of batch {sac.batch_size} "
+          f"per vectorized step, chunks of {ns.steps} steps", flush=True)  # fmt: skip
+    rows = []
+
+    def record(row: dict) -> None:
+        row.update(device=dev, preset=run.preset, env_steps_per_s=row["env_steps"] / row["chunk_s"], updates_per_s=row["updates"] / row["chunk_s"])
+        print(row, flush=True)
+        rows.append(row)
+        write_json(out / "bench_group.json", rows)
+
+    for cfg in group.bodies:
+        prog = make_low_level(cfg)
+        record({"run": cfg.env.name, "bodies": 1, "env_steps": env_steps, "updates": updates,
+                **time_chunks(prog.init, prog.run_chunk, ns.steps, ns.repeats, run.seed)})  # fmt: skip
+    n = len(group.bodies)
+    record({"run": "one after another", "bodies": n, "env_steps": n * env_steps, "updates": n * updates,
+            "chunk_s": sum(r["chunk_s"] for r in rows), "init_s": sum(r["init_s"] for r in rows),
+            "first_chunk_s": sum(r["first_chunk_s"] for r in rows)})  # fmt: skip
+    prog = make_low_level_group(group)
+    record({"run": "group", "bodies": n, "env_steps": n * env_steps, "updates": n * updates,
+            **time_chunks(prog.init, prog.run_chunk, ns.steps, ns.repeats, run.seed)})  # fmt: skip
+    seq, grp = rows[-2], rows[-1]
+    grp["speedup_vs_one_after_another"] = seq["chunk_s"] / grp["chunk_s"]
+    write_json(out / "bench_group.json", rows)
+    table = [{"run": r["run"], "bodies": r["bodies"], "s per chunk": f"{r['chunk_s']:.3g}", "env steps/s": f"{r['env_steps_per_s']:,.0f}",
+              "grad updates/s": f"{r['updates_per_s']:,.0f}", "compile + prefill s": f"{r['init_s'] + r['first_chunk_s'] - r['chunk_s']:.0f}",
+              "speed-up": f"{r['speedup_vs_one_after_another']:.2f}x" if "speedup_vs_one_after_another" in r else ""} for r in rows]  # fmt: skip
+    body = (f"`experiments/bench_group.py --preset {run.preset}` on {dev}: {sac.num_envs} envs and {sac.grad_updates_per_step} updates "
+            f"of batch {sac.batch_size} per vectorized step per body, chunks of {ns.steps} vectorized steps, median of {ns.repeats}. "
+            "'one after another' sums the bodies' own times; 'group' is one program for all (its env steps and updates are every "
+            "body's together).\n\n" + markdown_table(table, list(table[0])))  # fmt: skip
+    print(body)
+    if not ns.no_docs:
+        update_markdown_section(DOCS, f"bench_group_{run.preset} {dev}", body, title="Benchmarks")
+    return rows
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)

@@ -1,0 +1,231 @@
+"""Several bodies' SMAI controllers trained side by side as one jitted program.
+
+On a GPU one update of a controller (4x300 networks, batch 256) is bound by kernel latency, not
+arithmetic (``docs/benchmarks.md``), and four bodies trained as four processes share the GPU
+no better than one after another (``docs/results.md``).  Here the bodies' updates are one
+``jax.vmap``: each layer of every body's networks is one batched matmul, so ``B`` bodies take
+about the kernel launches of one.
+
+To be stacked, every body's learner is padded to the widest observation and action of the
+group: observations get zeros at the end (normalised, still zeros), and the policy acts in
+``act_max`` dimensions under its body's ``action_mask`` (:func:`remap_jax.sac.agent.make_agent`),
+so the padded dimensions are 0 in every action, absent from the log-probabilities and from the
+target entropy: the same SAC as the body's own.  Each body keeps its own env stack, reward,
+curriculum (:class:`remap_jax.lowlevel.SMAIWrapper`), replay rows (padded) and counters; a body
+whose curriculum has run its epochs stops stepping (``lax.cond``) and its learner is frozen while
+the others go on.  :func:`unpad` gives a body's controller at its own sizes, the same functions
+(``tests/test_lowlevel_group.py``), which :func:`remap_jax.lowlevel.save_controller` saves as
+any other.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.flatten_util
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from remap_jax import replay
+from remap_jax.config import LowLevelConfig, LowLevelGroupConfig, SACHParams, validate
+from remap_jax.lowlevel import make_low_level
+from remap_jax.sac import losses as L
+from remap_jax.sac.agent import AgentState, make_agent
+from remap_jax.sac.train import SACProgram, update_scan
+
+
+class GroupState(NamedTuple):
+    agent: AgentState  # every leaf with a leading body axis, padded sizes
+    env_state: tuple  # one batched env state per body
+    buffer: replay.ReplayState  # leading body axis, padded rows
+    key: jax.Array
+    env_steps: jax.Array  # (B,) int32, transitions simulated per body (prefill included)
+    episodes: jax.Array  # (B,) int32
+
+
+class GroupProgram(NamedTuple):
+    init: Callable[[jax.Array, SACHParams], GroupState]
+    run_chunk: Callable[[GroupState, SACHParams, int], tuple[GroupState, dict]]
+    epochs: Callable[[GroupState], jax.Array]  # (B,) each body's curriculum epoch
+    bodies: tuple[SACProgram, ...]  # each body's own program (its stacks, its unpadded agent)
+    obs_sizes: tuple[int, ...]
+    act_sizes: tuple[int, ...]
+    obs_size: int  # the padded sizes
+    act_size: int
+
+
+def action_masks(act_sizes: Sequence[int]) -> jax.Array:
+    """``(B, act_max)``: 1 on each body's own action dimensions, 0 on the padding."""
+    act_max = max(act_sizes)
+    return jnp.asarray([[1.0] * a + [0.0] * (act_max - a) for a in act_sizes], jnp.float32)
+
+
+def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
+    """The program for ``group.bodies`` (see the module docstring); every body's config as for
+    :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared."""
+    validate(group)
+    cfgs: tuple[LowLevelConfig, ...] = group.bodies
+    sac = cfgs[0].sac
+    progs = tuple(make_low_level(c) for c in cfgs)
+    obs_sizes = tuple(int(p.stack.observation_size) for p in progs)
+    act_sizes = tuple(int(p.stack.unwrapped.action_size) for p in progs)
+    obs_max, act_max, n = max(obs_sizes), max(act_sizes), len(cfgs)
+    masks = action_masks(act_sizes)
+    final_epochs = jnp.asarray([c.epochs for c in cfgs], jnp.int32)
+
+    def agent_for(mask: jax.Array | None):
+        return make_agent(obs_max, act_max, sac, mask)
+
+    def pad(x: jax.Array, b: int) -> jax.Array:
+        return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, obs_max - obs_sizes[b])])
+
+    def epochs(state: GroupState) -> jax.Array:
+        return jnp.stack([s.info["epoch"][0] for s in state.env_state])
+
+    def body(tree, b: int):
+        return jax.tree_util.tree_map(lambda x: x[b], tree)
+
+    def stacked(trees: Sequence):
+        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+    def freeze(active: jax.Array, new, old):
+        return jax.tree_util.tree_map(lambda a, o: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, o), new, old)
+
+    def env_step(state: GroupState, key: jax.Array, random: bool) -> tuple[GroupState, dict]:
+        active = epochs(state) < final_epochs
+        keys = jax.random.split(key, n)
+        env_states, rows, stats, metrics = [], [], [], []
+        for b, prog in enumerate(progs):
+            s, ag = state.env_state[b], body(state.agent, b)
+            obs = pad(s.obs, b)
+            if random:
+                a = jax.random.uniform(keys[b], (sac.num_envs, act_max), minval=-1.0, maxval=1.0) * masks[b]
+            else:
+                a = agent_for(masks[b]).act(ag, obs, keys[b])
+            ns = jax.lax.cond(active[b], lambda s=s, a=a, prog=prog, b=b: prog.stack.step(s, a[:, : act_sizes[b]]), lambda s=s: s)
+            env_states.append(ns)
+            rows.append(L.Transition(obs, a, ns.reward, pad(ns.info["last_obs"], b), ns.done, ns.info["truncation"]))
+            stats.append(agent_for(masks[b]).observe(ag, obs).obs_stats)
+            metrics.append({"reward": jnp.mean(ns.reward), "tracking_error": jnp.mean(ns.metrics["tracking_error"]),
+                            "episodes_done": jnp.sum(ns.done).astype(jnp.int32) * active[b]})  # fmt: skip
+        m = stacked(metrics)
+        agent = state.agent._replace(obs_stats=freeze(active, stacked(stats), state.agent.obs_stats))
+        buffer = jax.vmap(replay.add)(state.buffer, stacked(rows))
+        state = state._replace(agent=agent, env_state=tuple(env_states), buffer=buffer,
+                               env_steps=state.env_steps + sac.num_envs * active.astype(jnp.int32),
+                               episodes=state.episodes + m["episodes_done"])  # fmt: skip
+        return state, m
+
+    def init(key: jax.Array, hp: SACHParams) -> GroupState:
+        k_agent, k_env, k_pre, key = jax.random.split(key, 4)
+        agents = jax.vmap(lambda k: agent_for(None).init(k, hp))(jax.random.split(k_agent, n))
+        # brax keeps `std_eps` a Python float; stacked it is a weakly typed array, which a
+        # checkpoint gives back strongly typed (another program to compile on --resume)
+        agents = agents._replace(obs_stats=agents.obs_stats.replace(std_eps=jnp.asarray(agents.obs_stats.std_eps, jnp.float32)))
+        env_states = tuple(p.stack.reset(k) for p, k in zip(progs, jax.random.split(k_env, n), strict=True))
+        s0 = env_states[0]
+        example = L.Transition(
+            jnp.zeros(obs_max), jnp.zeros(act_max), s0.reward[0], jnp.zeros(obs_max), s0.done[0], s0.info["truncation"][0]
+        )
+        buffer = stacked([replay.init(example, sac.replay_size)] * n)
+        state = GroupState(agents, env_states, buffer, key, jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32))
+        state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(sac.prefill_steps, 1)))
+        return state
+
+    def update(state: GroupState, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
+        def one(ag, buf, mask, k):
+            return update_scan(agent_for(mask), sac, ag, buf, hp, k)
+
+        new, m = jax.vmap(one)(state.agent, state.buffer, masks, jax.random.split(key, n))
+        return freeze(epochs(state) < final_epochs, new, state.agent), m
+
+    def run_chunk(state: GroupState, hp: SACHParams, n_steps: int) -> tuple[GroupState, dict]:
+        """``n_steps`` vectorized steps of every body, each followed by the bodies' updates;
+        the metrics are per body (leading axis), means over the chunk."""
+
+        def one(state, _):
+            key, k_env, k_up = jax.random.split(state.key, 3)
+            state, m_env = env_step(state._replace(key=key), k_env, False)
+            agent, m_up = update(state, hp, k_up)
+            return state._replace(agent=agent), {**m_env, **m_up}
+
+        state, metrics = jax.lax.scan(one, state, None, length=n_steps)
+        return state, jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), metrics)
+
+    return GroupProgram(init, run_chunk, epochs, progs, obs_sizes, act_sizes, obs_max, act_max)
+
+
+# --------------------------------------------------------------------------- padding
+
+
+def _mlp_slices(mlp: dict, rows: np.ndarray | None, cols: np.ndarray | None) -> dict:
+    """An MLP's parameters with its first layer's input ``rows`` and its last layer's output
+    ``cols`` kept (kernels ``(..., in, out)``, biases ``(..., out)``; leading ensemble axes kept)."""
+    names = sorted(mlp, key=lambda name: int(name.rsplit("_", 1)[1]))
+    out = dict(mlp)
+    if rows is not None:
+        out[names[0]] = {**out[names[0]], "kernel": jnp.take(out[names[0]]["kernel"], rows, axis=-2)}
+    if cols is not None:
+        last = out[names[-1]]
+        out[names[-1]] = {"kernel": jnp.take(last["kernel"], cols, axis=-1), "bias": jnp.take(last["bias"], cols, axis=-1)}
+    return out
+
+
+def param_slicers(group: GroupProgram, b: int) -> tuple[Callable[[dict], dict], Callable[[dict], dict]]:
+    """Functions from padded actor / critic parameters (or trees shaped like them: gradients,
+    Adam moments) to body ``b``'s own: the actor's first layer keeps the body's observation
+    rows and its last layer the body's ``(mean, log_std)`` columns; the critics' first layer
+    keeps the body's ``(obs, action)`` rows."""
+    obs, act, obs_max, act_max = group.obs_sizes[b], group.act_sizes[b], group.obs_size, group.act_size
+    keep_obs = np.arange(obs)
+    keep_sa = np.r_[0:obs, obs_max : obs_max + act]
+    keep_out = np.r_[0:act, act_max : act_max + act]
+
+    def actor(p: dict) -> dict:
+        return {"params": {k: _mlp_slices(v, keep_obs, keep_out) for k, v in p["params"].items()}}
+
+    def critic(p: dict) -> dict:
+        return {"params": {k: _mlp_slices(v, keep_sa, None) for k, v in p["params"].items()}}
+
+    return actor, critic
+
+
+def _sliced_moments(opt, params, fn: Callable[[dict], dict]):
+    """An optimiser state with Adam's ``mu``/``nu`` sliced by ``fn`` like ``params`` (raveled
+    moments, under ``SACConfig.flat_optimizer``, are unraveled, sliced and raveled again)."""
+    _, unravel = jax.flatten_util.ravel_pytree(params)
+
+    def cut(m):
+        return jax.flatten_util.ravel_pytree(fn(unravel(m)))[0] if isinstance(m, jax.Array) else fn(m)
+
+    def fix(x):
+        return x._replace(mu=cut(x.mu), nu=cut(x.nu)) if isinstance(x, optax.ScaleByAdamState) else x
+
+    return jax.tree_util.tree_map(fix, opt, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
+
+
+def unpad(group: GroupProgram, state: GroupState, b: int) -> AgentState:
+    """Body ``b``'s learner at its own observation and action sizes: the same actor, critics,
+    targets, temperature, observation statistics and Adam moments without the padding, so it
+    acts, is evaluated, saved and continued as a controller trained alone."""
+    padded = jax.tree_util.tree_map(lambda x: x[b], state.agent)
+    actor, critic = param_slicers(group, b)
+    obs = group.obs_sizes[b]
+    stats = padded.obs_stats
+    stats = stats.replace(**{f: getattr(stats, f)[..., :obs] for f in ("mean", "std", "summed_variance")})
+    out = padded._replace(
+        actor_params=actor(padded.actor_params),
+        critic_params=critic(padded.critic_params),
+        target_params=critic(padded.target_params),
+        actor_opt=_sliced_moments(padded.actor_opt, padded.actor_params, actor),
+        critic_opt=_sliced_moments(padded.critic_opt, padded.critic_params, critic),
+        obs_stats=stats,
+    )
+    template = group.bodies[b].agent.init(jax.random.PRNGKey(0), SACHParams.default())
+    want, got = jax.tree_util.tree_map(jnp.shape, template), jax.tree_util.tree_map(jnp.shape, out)
+    if jax.tree_util.tree_structure(template) != jax.tree_util.tree_structure(out) or want != got:
+        raise ValueError(f"unpadding body {b} gave another layout than its own learner: {got} vs {want}")
+    return out

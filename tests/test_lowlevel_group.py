@@ -1,0 +1,126 @@
+"""Several bodies' controllers as one program (remap_jax.lowlevel_group, experiments/low_level_group.py)."""
+
+from __future__ import annotations
+
+import json
+
+import distrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from remap_jax.config import ConfigError, LowLevelConfig, SACConfig, SACHParams, from_dict, low_level_group_preset
+from remap_jax.sac import losses as L
+from remap_jax.sac.agent import make_agent
+from remap_jax.sac.networks import Actor, sample_action, squashed_gaussian
+
+AGENTS = ["hopper", "ant"]  # 3 and 8 actions, 12 and 29 observations (+4 command channels)
+
+
+def test_masked_policy_is_the_policy_over_the_unmasked_dimensions():
+    actor = Actor((8,), 5)
+    obs = 0.2 * jax.random.normal(jax.random.PRNGKey(0), (64, 7))  # actions well inside (-1, 1), where tanh inverts
+    params = actor.init(jax.random.PRNGKey(1), obs[0])
+    mask = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0])
+    a, logp = sample_action(actor, params, obs, jax.random.PRNGKey(2), mask)
+    assert np.all(np.asarray(a)[:, [2, 4]] == 0.0) and np.all(np.abs(np.asarray(a)[:, [0, 1, 3]]) > 0)
+    # the log-probability is the squashed Gaussian's over the kept dimensions, evaluated at their values
+    mean, log_std = actor.apply(params, obs)
+    keep = np.array([0, 1, 3])
+    ref = squashed_gaussian(mean[:, keep], log_std[:, keep]).log_prob(a[:, keep])
+    np.testing.assert_allclose(np.asarray(logp), np.asarray(ref), rtol=2e-3, atol=1e-3)  # the reference inverts tanh(u) in float32
+    # with every dimension kept it is the unmasked policy's log-probability of the same action
+    a1, logp1 = sample_action(actor, params, obs, jax.random.PRNGKey(2), jnp.ones(5))
+    np.testing.assert_allclose(np.asarray(logp1), np.asarray(squashed_gaussian(mean, log_std).log_prob(a1)), rtol=2e-3, atol=1e-3)
+    # and nothing of the actor's output for the masked dimensions gets a gradient
+    out_kernel = lambda p: p["params"]["MLP_0"]["Dense_1"]["kernel"]  # noqa: E731
+    g = jax.grad(lambda p: jnp.sum(sample_action(actor, p, obs, jax.random.PRNGKey(2), mask)[1]))(params)
+    cols = np.abs(np.asarray(out_kernel(g))).sum(0)  # (2 * 5,): mean columns then log_std columns
+    assert np.all(cols[[2, 4, 7, 9]] == 0.0) and np.all(cols[[0, 1, 3, 5, 6, 8]] > 0)
+    assert isinstance(squashed_gaussian(mean, log_std), distrax.Distribution)
+
+
+def test_masked_agent_counts_only_the_kept_dimensions_in_the_target_entropy():
+    # alpha_loss = alpha * (-logp - target_entropy): with logp from the same masked sample, the
+    # masked agent's loss must use the target -scale * (kept dimensions), not * act_size
+    cfg = SACConfig(hidden=(8,), batch_size=16)
+    mask = jnp.array([1.0, 0.0, 0.0, 1.0])
+    agent = make_agent(6, 4, cfg, mask)
+    hp = SACHParams.default(target_entropy_scale=0.5)
+    state = agent.init(jax.random.PRNGKey(0), hp)
+    k = jax.random.split(jax.random.PRNGKey(1), 4)
+    batch = L.Transition(jax.random.normal(k[0], (16, 6)), jax.random.uniform(k[1], (16, 4)) * mask, jnp.ones(16),
+                         jax.random.normal(k[2], (16, 6)), jnp.zeros(16), jnp.zeros(16))  # fmt: skip
+    upd, info = agent.update(state, batch, hp, k[3])
+    # update() evaluates the alpha loss with the updated actor, its third key and normalised observations
+    k_al = jax.random.split(k[3], 3)[2]
+    _, logp = sample_action(agent.actor, upd.actor_params, agent.normalize(state, batch.obs), k_al, mask)
+    want = float(jnp.mean(jnp.exp(state.log_alpha) * (-logp - (-0.5 * 2))))  # 2 kept dimensions, not 4
+    np.testing.assert_allclose(float(info["alpha_loss"]), want, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.xdist_group("ant")
+def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resumes(tmp_path):
+    import low_level_group
+
+    from remap_jax.lowlevel import controller_record, load_controller
+    from remap_jax.lowlevel_group import action_masks, param_slicers, unpad
+
+    out = tmp_path / "group"
+    argv = ["--agents", *AGENTS, "--preset", "smoke", "--out", str(out)]
+    first = low_level_group.main([*argv, "--max-wall-s", "1e-6"])  # stopped after one chunk
+    assert not first["finished"] and set(first["bodies"]) == set(AGENTS)
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) == 1 and all(f"{a}/critic_loss" in rows[0] and f"{a}/epoch" in rows[0] for a in AGENTS)
+    group = low_level_group_preset("smoke", AGENTS)
+    res, state, prog = low_level_group.run(group, out, resume=True)
+    assert res["finished"]
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [10 * (i + 1) for i in range(len(rows))]  # the resumed run goes on from step 10
+    assert prog.obs_sizes == (16, 33) and prog.act_sizes == (3, 8) and (prog.obs_size, prog.act_size) == (33, 8)
+
+    sac = group.bodies[0].sac  # 4 envs, 8 prefill steps, one update per vectorized step
+    for b, a in enumerate(AGENTS):
+        r, last = res["bodies"][a], rows[-1]
+        assert r["finished"] and r["epochs_done"] >= group.bodies[b].epochs and r["trained_in_group"] == AGENTS
+        # a body steps while its curriculum runs and learns after each of those steps but the one
+        # that finished it: its env steps are its own (then it waits, frozen, for the others)
+        grads, steps = last[f"{a}/grad_steps"], last[f"{a}/env_steps"]
+        assert steps == sac.num_envs * (sac.prefill_steps + grads + 1) == r["env_steps"]
+        own = [json.loads(line) for line in (out / a / "metrics.jsonl").read_text().splitlines()]
+        assert len(own) == len(rows) and own[-1]["env_steps"] == steps and own[-1]["grad_steps"] == grads
+        assert json.loads((out / a / "eval_commands.json").read_text())["env_steps"] == steps
+        assert (out / a / "reward_curve.png").stat().st_size > 0 and (out / a / "command_tracking.png").stat().st_size > 0
+
+        # the saved controller is the padded learner without its padding: same actions, values, Adam steps
+        directory, record = controller_record(out / a)
+        assert record["env_steps"] == steps and (record["obs_size"], record["act_size"]) == (prog.obs_sizes[b], prog.act_sizes[b])
+        small = load_controller(directory, from_dict(LowLevelConfig, record["config"]), record["obs_size"], record["act_size"])
+        for x, y in zip(jax.tree_util.tree_leaves(small), jax.tree_util.tree_leaves(unpad(prog, state, b)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        own_agent = prog.bodies[b].agent
+        padded = jax.tree_util.tree_map(lambda x, b=b: x[b], state.agent)
+        wide = make_agent(prog.obs_size, prog.act_size, sac, action_masks(prog.act_sizes)[b])
+        obs = 3.0 * jax.random.normal(jax.random.PRNGKey(b), (6, prog.obs_sizes[b]))
+        obs_p = jnp.pad(obs, ((0, 0), (0, prog.obs_size - prog.obs_sizes[b])))
+        a_small, a_wide = own_agent.act_deterministic(small, obs), wide.act_deterministic(padded, obs_p)
+        np.testing.assert_allclose(np.asarray(a_wide[:, : prog.act_sizes[b]]), np.asarray(a_small), atol=1e-6)
+        assert np.all(np.asarray(a_wide[:, prog.act_sizes[b] :]) == 0.0)
+        q_small = own_agent.critic.apply(small.critic_params, own_agent.normalize(small, obs), a_small)
+        q_wide = wide.critic.apply(padded.critic_params, wide.normalize(padded, obs_p), a_wide)
+        np.testing.assert_allclose(np.asarray(q_wide), np.asarray(q_small), rtol=1e-5, atol=1e-5)
+        actor_slice, _ = param_slicers(prog, b)
+        g = jax.tree_util.tree_map(lambda x: jnp.sin(jnp.arange(x.size, dtype=jnp.float32).reshape(x.shape)), padded.actor_params)
+        opt = optax.flatten(optax.adam(3e-4)) if sac.flat_optimizer else optax.adam(3e-4)
+        step_wide, _ = opt.update(g, padded.actor_opt)
+        step_small, _ = opt.update(actor_slice(g), small.actor_opt)
+        for x, y in zip(jax.tree_util.tree_leaves(actor_slice(step_wide)), jax.tree_util.tree_leaves(step_small), strict=True):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-9)
+        assert int(small.grad_steps) == grads > 0
+
+    # the group shares only the SAC settings and the chunking: any other override is refused by name
+    with pytest.raises(ConfigError, match="epochs"):
+        low_level_group.main([*argv[:-1], str(tmp_path / "bad"), "--epochs", "5"])
+    assert not (tmp_path / "bad").exists()
