@@ -71,7 +71,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     rows = []
 
     def record(row: dict) -> None:
-        row.update(device=dev, preset=run.preset, env_steps_per_s=row["env_steps"] / row["chunk_s"], updates_per_s=row["updates"] / row["chunk_s"])
+        row.update(
+            device=dev, preset=run.preset, env_steps_per_s=row["env_steps"] / row["chunk_s"], updates_per_s=row["updates"] / row["chunk_s"]
+        )
         print(row, flush=True)
         rows.append(row)
         write_json(out / "bench_group.json", rows)

@@ -520,7 +520,9 @@ def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") ->
         validate_low_level(b, f"{prefix}.bodies[{i}]")
         for name in ("sac", "chunk_steps", "checkpoint_every"):
             if getattr(b, name) != getattr(first, name):
-                raise ConfigError(f"{prefix}.bodies[{i}].{name}", getattr(b, name), f"the same as {names[0]}'s (the bodies share one update)")
+                raise ConfigError(
+                    f"{prefix}.bodies[{i}].{name}", getattr(b, name), f"the same as {names[0]}'s (the bodies share one update)"
+                )
     if first.sac.data_shards != 1:
         raise ConfigError(f"{prefix}.sac.data_shards", first.sac.data_shards, "1 (a group runs on one device)")
 
