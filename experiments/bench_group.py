@@ -14,6 +14,7 @@ are each body's preset (the SAC settings are the same for all).  Rows go to
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -50,14 +51,33 @@ def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed:
     return {"init_s": init_s, "first_chunk_s": first_s, "chunk_s": float(np.median(times)), "chunk_s_all": times}
 
 
+def table(rows: list[dict]) -> str:
+    """The markdown table (with its caption) of :func:`main`'s rows."""
+    r0 = rows[0]
+    t = [{"run": r["run"], "bodies": r["bodies"], "s per chunk": f"{r['chunk_s']:.3g}", "env steps/s": f"{r['env_steps_per_s']:,.0f}",
+          "grad updates/s": f"{r['updates_per_s']:,.0f}", "compile + prefill s": f"{r['init_s'] + r['first_chunk_s'] - r['chunk_s']:.0f}",
+          "speed-up": f"{r['speedup_vs_one_after_another']:.2f}x" if "speedup_vs_one_after_another" in r else ""} for r in rows]  # fmt: skip
+    return (f"`experiments/bench_group.py --preset {r0['preset']}` on {r0['device']}: {r0['num_envs']} envs and "
+            f"{r0['grad_updates_per_step']} updates of batch {r0['batch_size']} per vectorized step per body, chunks of {r0['steps']} "
+            f"vectorized steps, median of {r0['repeats']}. 'one after another' sums the bodies' own times; 'group' is one program "
+            "for all (its env steps and updates are every body's together).\n\n" + markdown_table(t, list(t[0])))  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     def add(p):
         p.add_argument("--agents", nargs="+", default=list(BODIES), choices=BODIES)
         p.add_argument("--steps", type=int, default=20, help="vectorized env steps per timed chunk")
         p.add_argument("--repeats", type=int, default=3)
         p.add_argument("--no-docs", action="store_true")
+        p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_group.json")
 
     run, _, ns = parse(argv, "bench_group.py", None, add)
+    if ns.docs_from:
+        rows = json.loads(Path(ns.docs_from).read_text())
+        body = table(rows)
+        update_markdown_section(DOCS, f"bench_group_{rows[0]['preset']} {rows[0]['device']}", body, title="Benchmarks")
+        print(body)
+        return rows
     if ns.steps < 1 or ns.repeats < 1:
         raise ConfigError("--steps/--repeats", (ns.steps, ns.repeats), "integers >= 1")
     out = Path(run.out)
@@ -71,9 +91,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     rows = []
 
     def record(row: dict) -> None:
-        row.update(
-            device=dev, preset=run.preset, env_steps_per_s=row["env_steps"] / row["chunk_s"], updates_per_s=row["updates"] / row["chunk_s"]
-        )
+        row.update(device=dev, preset=run.preset, steps=ns.steps, repeats=ns.repeats, num_envs=sac.num_envs,
+                   grad_updates_per_step=sac.grad_updates_per_step, batch_size=sac.batch_size,
+                   env_steps_per_s=row["env_steps"] / row["chunk_s"], updates_per_s=row["updates"] / row["chunk_s"])  # fmt: skip
         print(row, flush=True)
         rows.append(row)
         write_json(out / "bench_group.json", rows)
@@ -92,13 +112,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     seq, grp = rows[-2], rows[-1]
     grp["speedup_vs_one_after_another"] = seq["chunk_s"] / grp["chunk_s"]
     write_json(out / "bench_group.json", rows)
-    table = [{"run": r["run"], "bodies": r["bodies"], "s per chunk": f"{r['chunk_s']:.3g}", "env steps/s": f"{r['env_steps_per_s']:,.0f}",
-              "grad updates/s": f"{r['updates_per_s']:,.0f}", "compile + prefill s": f"{r['init_s'] + r['first_chunk_s'] - r['chunk_s']:.0f}",
-              "speed-up": f"{r['speedup_vs_one_after_another']:.2f}x" if "speedup_vs_one_after_another" in r else ""} for r in rows]  # fmt: skip
-    body = (f"`experiments/bench_group.py --preset {run.preset}` on {dev}: {sac.num_envs} envs and {sac.grad_updates_per_step} updates "
-            f"of batch {sac.batch_size} per vectorized step per body, chunks of {ns.steps} vectorized steps, median of {ns.repeats}. "
-            "'one after another' sums the bodies' own times; 'group' is one program for all (its env steps and updates are every "
-            "body's together).\n\n" + markdown_table(table, list(table[0])))  # fmt: skip
+    body = table(rows)
     print(body)
     if not ns.no_docs:
         update_markdown_section(DOCS, f"bench_group_{run.preset} {dev}", body, title="Benchmarks")
