@@ -39,7 +39,7 @@ def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed:
     t0 = time.perf_counter()
     state = jax.block_until_ready(jax.jit(init)(jax.random.PRNGKey(seed), hp))
     init_s = time.perf_counter() - t0
-    run = jax.jit(chunk, static_argnums=2, donate_argnums=0)
+    run = jax.jit(chunk, static_argnums=2)  # as the training programs jit it (the compile cache serves both)
     t0 = time.perf_counter()
     state = jax.block_until_ready(run(state, hp, steps)[0])
     first_s = time.perf_counter() - t0

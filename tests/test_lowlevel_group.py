@@ -124,3 +124,20 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
     with pytest.raises(ConfigError, match="epochs"):
         low_level_group.main([*argv[:-1], str(tmp_path / "bad"), "--epochs", "5"])
     assert not (tmp_path / "bad").exists()
+
+
+@pytest.mark.xdist_group("ant")
+def test_bench_group_smoke_times_each_body_alone_and_the_group(tmp_path):
+    import bench_group
+
+    rows = bench_group.main(
+        ["--preset", "smoke", "--agents", *AGENTS, "--steps", "10", "--repeats", "1", "--no-docs", "--out", str(tmp_path)]
+    )
+    assert [r["run"] for r in rows] == [*AGENTS, "one after another", "group"]
+    alone, seq, grp = rows[:2], rows[2], rows[3]
+    assert seq["chunk_s"] == pytest.approx(sum(r["chunk_s"] for r in alone)) and seq["env_steps"] == grp["env_steps"] == 2 * 10 * 4
+    assert grp["speedup_vs_one_after_another"] == pytest.approx(seq["chunk_s"] / grp["chunk_s"])
+    assert all(r["env_steps_per_s"] == pytest.approx(r["env_steps"] / r["chunk_s"]) for r in rows)
+    assert json.loads((tmp_path / "bench_group.json").read_text()) == rows
+    table = bench_group.table(rows)
+    assert table.count("\n| ") == 5 and "| group | 2 |" in table  # header and four rows
