@@ -34,7 +34,7 @@ from remap_jax.config import LowLevelConfig, LowLevelGroupConfig, SACHParams, va
 from remap_jax.lowlevel import make_low_level
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
-from remap_jax.sac.train import SACProgram, update_scan
+from remap_jax.sac.train import SACProgram, transition, update_scan
 
 
 class GroupState(NamedTuple):
@@ -82,6 +82,12 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     def pad(x: jax.Array, b: int) -> jax.Array:
         return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, obs_max - obs_sizes[b])])
 
+    def padded_row(b: int, s, a: jax.Array, ns) -> L.Transition:
+        """Body ``b``'s replay row (:func:`remap_jax.sac.train.transition`) at the padded sizes;
+        ``a`` is already padded."""
+        t = transition(s, a, ns)
+        return t._replace(obs=pad(t.obs, b), next_obs=pad(t.next_obs, b))
+
     def epochs(state: GroupState) -> jax.Array:
         return jnp.stack([s.info["epoch"][0] for s in state.env_state])
 
@@ -99,16 +105,16 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         keys = jax.random.split(key, n)
         env_states, rows, stats, metrics = [], [], [], []
         for b, prog in enumerate(progs):
-            s, ag = state.env_state[b], body(state.agent, b)
+            s, ag, agent_b = state.env_state[b], body(state.agent, b), agent_for(masks[b])
             obs = pad(s.obs, b)
             if random:
                 a = jax.random.uniform(keys[b], (sac.num_envs, act_max), minval=-1.0, maxval=1.0) * masks[b]
             else:
-                a = agent_for(masks[b]).act(ag, obs, keys[b])
+                a = agent_b.act(ag, obs, keys[b])
             ns = jax.lax.cond(active[b], lambda s=s, a=a, prog=prog, b=b: prog.stack.step(s, a[:, : act_sizes[b]]), lambda s=s: s)
             env_states.append(ns)
-            rows.append(L.Transition(obs, a, ns.reward, pad(ns.info["last_obs"], b), ns.done, ns.info["truncation"]))
-            stats.append(agent_for(masks[b]).observe(ag, obs).obs_stats)
+            rows.append(padded_row(b, s, a, ns))
+            stats.append(agent_b.observe(ag, obs).obs_stats)
             metrics.append({"reward": jnp.mean(ns.reward), "tracking_error": jnp.mean(ns.metrics["tracking_error"]),
                             "episodes_done": jnp.sum(ns.done).astype(jnp.int32) * active[b]})  # fmt: skip
         m = stacked(metrics)
@@ -126,10 +132,8 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         # checkpoint gives back strongly typed (another program to compile on --resume)
         agents = agents._replace(obs_stats=agents.obs_stats.replace(std_eps=jnp.asarray(agents.obs_stats.std_eps, jnp.float32)))
         env_states = tuple(p.stack.reset(k) for p, k in zip(progs, jax.random.split(k_env, n), strict=True))
-        s0 = env_states[0]
-        example = L.Transition(
-            jnp.zeros(obs_max), jnp.zeros(act_max), s0.reward[0], jnp.zeros(obs_max), s0.done[0], s0.info["truncation"][0]
-        )
+        rows = padded_row(0, env_states[0], jnp.zeros((sac.num_envs, act_max)), env_states[0])
+        example = jax.tree_util.tree_map(lambda x: x[0], rows)
         buffer = stacked([replay.init(example, sac.replay_size)] * n)
         state = GroupState(agents, env_states, buffer, key, jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32))
         state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(sac.prefill_steps, 1)))
