@@ -33,12 +33,10 @@ from low_level_train import finish, max_chunks  # experiments/ is on the path
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, ConfigError, LowLevelGroupConfig, SACHParams, low_level_preset, to_dict, validate
+from remap_jax.config import BODIES, LOW_LEVEL_SHARED, ConfigError, LowLevelGroupConfig, SACHParams, low_level_preset, to_dict, validate
 from remap_jax.driver import resume_state, run_chunks
 from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, unpad
 from remap_jax.runlog import RunDir
-
-SHARED = ("sac", "chunk_steps", "checkpoint_every")  # the fields an override may change (for every body)
 
 
 def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConfig:
@@ -46,9 +44,11 @@ def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConf
     shared fields; an override of any other field is refused by name."""
     base = low_level_preset(preset, agents[0])
     for f in dataclasses.fields(base):
-        if f.name not in SHARED and getattr(first, f.name) != getattr(base, f.name):
-            raise ConfigError(f.name, getattr(first, f.name), f"the preset's value: a group run overrides only {', '.join(SHARED)}")
-    shared = {n: getattr(first, n) for n in SHARED}
+        if f.name not in LOW_LEVEL_SHARED and getattr(first, f.name) != getattr(base, f.name):
+            raise ConfigError(
+                f.name, getattr(first, f.name), f"the preset's value: a group run overrides only {', '.join(LOW_LEVEL_SHARED)}"
+            )
+    shared = {n: getattr(first, n) for n in LOW_LEVEL_SHARED}
     return validate(LowLevelGroupConfig(tuple(dataclasses.replace(low_level_preset(preset, a), **shared) for a in agents)))
 
 

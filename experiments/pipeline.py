@@ -3,12 +3,16 @@
     python experiments/pipeline.py --preset cpu --out runs/pipeline [--agents halfcheetah ant]
 
 Stages, in order (each writes ``OUT/<stage>/...`` and a ``DONE.json`` when finished; a
-second run skips what is done, so rerunning the command resumes):
+second run skips what is done, so rerunning the command resumes; a training stage that was
+stopped, by ``--max-wall-s`` or a kill, continues from its own newest checkpoint):
 
 1. ``envs``: a batched random-action rollout of the simplified agent and of every agent's MJX
    body with the preset's batch and horizon (compiles, steps/s, untrained task reward).
 2. ``meta``: meta-knowledge acquisition (``meta_train.py``) into ``OUT/meta``.
-3. ``low_level/<agent>``: each body's SMAI controller (``low_level_train.py``).
+3. ``low_level/<agent>``: each body's SMAI controller (``low_level_train.py``); with
+   ``--low-level-group``, the bodies to train go first side by side as one program
+   (``low_level_group.py``) in the stage ``low_level/group``, and each body's stage records
+   its controller from there.
 4. ``deploy/<agent>``: stride adaptation + evaluation in both ``target_source`` modes
    (``deploy_eval.py``): ``OUT/deploy/<agent>/<mode>/eval.json``.
 
@@ -17,6 +21,10 @@ README) for any of stages 2-3 that has one and trains the rest; ``--train all`` 
 stage on the preset; ``--meta DIR`` / ``--low AGENT=DIR`` name modules to use instead.  The
 run ends with ``OUT/report.md``: per body the ``eval.json`` numbers beside the paper's
 HalfCheetah numbers, env steps and wall time per stage, and the figures.
+
+``--max-wall-s S`` bounds the whole run: each training stage gets what is left and stops (after
+a checkpoint) when it runs out, no later stage starts, and the report says it is partial; the
+same command continues (so a ``paper`` pipeline fits machines lent for minutes at a time).
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import numpy as np
@@ -36,7 +45,7 @@ import envs
 from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, TASK_NAMES, ConfigError, PipelineConfig, get_preset, low_level_preset
+from remap_jax.config import BODIES, TASK_NAMES, ConfigError, LowLevelGroupConfig, PipelineConfig, get_preset, pipeline_low_level
 from remap_jax.lowlevel import CONTROLLER_DIR, controller_record
 from remap_jax.meta import MODULE_DIR, module_record
 from remap_jax.runlog import RunDir, device_name, markdown_table
@@ -79,6 +88,8 @@ def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:
 
 def _stage(out: Path, name: str, fn, console, describe=None) -> dict:
     """Run ``fn() -> dict`` unless ``out/name/DONE.json`` exists; the record gets the wall time.
+    A record with ``finished: false`` (a training stage stopped by ``--max-wall-s``) writes no
+    ``DONE.json``, so the next run continues that stage from its checkpoints.
     ``describe(rec) -> str`` adds to the one line printed when it finishes."""
     done = out / name / "DONE.json"
     if done.exists():
@@ -86,9 +97,31 @@ def _stage(out: Path, name: str, fn, console, describe=None) -> dict:
         return json.loads(done.read_text())
     t0 = time.perf_counter()
     rec = {**fn(), "wall_s": time.perf_counter() - t0}
+    if not rec.get("finished", True):
+        console.print(f"{name}: stopped unfinished after {rec['wall_s']:.0f} s (--max-wall-s); rerun the command to continue it")
+        return rec
     write_json(done, rec)
     console.print(f"{name}: done in {rec['wall_s']:.0f} s" + (f"; {describe(rec)}" if describe else ""))
     return rec
+
+
+class Clock:
+    """The pipeline's ``--max-wall-s``: what is left of it for the next stage (``None``: no limit)."""
+
+    def __init__(self, max_wall_s: float | None):
+        self.deadline = None if max_wall_s is None else time.perf_counter() + max_wall_s
+
+    def left(self) -> float | None:
+        return None if self.deadline is None else max(self.deadline - time.perf_counter(), 0.0)
+
+    def out(self) -> bool:
+        return self.deadline is not None and time.perf_counter() >= self.deadline
+
+
+def _resuming(run_dir: Path) -> bool:
+    """A training stage's run folder that already holds a run (an earlier, stopped or killed
+    pipeline run) is continued from its newest checkpoint."""
+    return (run_dir / "config.json").exists()
 
 
 def stage_envs(cfg: PipelineConfig, out: Path, seed: int) -> list[dict]:
@@ -111,36 +144,81 @@ def stage_envs(cfg: PipelineConfig, out: Path, seed: int) -> list[dict]:
     return rows
 
 
-def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: str | None, low_dirs: dict[str, str], console) -> dict:
+class Stages(NamedTuple):
+    """The stage records so far, and the stage that ran out of ``--max-wall-s`` (``None``: all ran)."""
+
+    records: dict
+    stopped: str | None
+
+
+def run_stages(
+    cfg: PipelineConfig,
+    out: Path,
+    seed: int,
+    train: str,
+    meta_dir: str | None,
+    low_dirs: dict[str, str],
+    console,
+    clock: Clock | None = None,
+) -> Stages:
     import deploy_eval
+    import low_level_group
     import low_level_train
     import meta_train
 
+    clock = clock or Clock(None)
     stages: dict = {}
+
+    def run(name: str, fn) -> bool:
+        """Run stage ``name`` if time is left; whether the pipeline goes on after it."""
+        if clock.out() and not (out / name / "DONE.json").exists():
+            return False
+        stages[name] = _stage(out, name, fn, console)
+        return stages[name].get("finished", True)
+
     given = meta_dir or (str(CHECKPOINTS / "meta") if train == "auto" and (CHECKPOINTS / "meta" / MODULE_DIR).exists() else None)
 
     def meta():
         if given:
             info = module_record(given)[1]
             return {"source": given, "trained": False, "env_steps": int(info.get("env_steps", 0))}
-        res = meta_train.train(cfg.meta, out / "meta" / "run", seed)
-        return {"source": str(out / "meta" / "run"), "trained": True, **res}
+        run_dir = out / "meta" / "run"
+        res = meta_train.train(cfg.meta, run_dir, seed, resume=_resuming(run_dir), max_wall_s=clock.left())
+        return {"source": str(run_dir), "trained": True, **res}
 
-    stages["meta"] = _stage(out, "meta", meta, console)
+    if not run("meta", meta):
+        return Stages(stages, "meta")
+    sources = {
+        a: low_dirs.get(a) or (str(CHECKPOINTS / a) if train == "auto" and (CHECKPOINTS / a / CONTROLLER_DIR).exists() else None)
+        for a in cfg.agents
+    }
+    grouped = [a for a in cfg.agents if sources[a] is None] if cfg.low_level_group else []
+    group_dir = out / "low_level" / "group" / "run"
+    if grouped:
+
+        def group():
+            group_cfg = LowLevelGroupConfig(tuple(pipeline_low_level(cfg, a) for a in grouped))
+            res = low_level_group.train(group_cfg, group_dir, seed, resume=_resuming(group_dir), max_wall_s=clock.left())
+            return {"source": str(group_dir), "trained": True, "agents": grouped, **res}
+
+        if not run("low_level/group", group):
+            return Stages(stages, "low_level/group")
+
     for agent in cfg.agents:
-        low_cfg = cfg.low_level if agent == cfg.agents[0] else low_level_preset(cfg.preset, agent)
-        src = low_dirs.get(agent) or (
-            str(CHECKPOINTS / agent) if train == "auto" and (CHECKPOINTS / agent / CONTROLLER_DIR).exists() else None
-        )
 
-        def low(agent=agent, low_cfg=low_cfg, src=src):
-            if src:
-                info = controller_record(src)[1]
-                return {"source": src, "trained": False, "env_steps": int(info.get("env_steps", 0))}
-            res = low_level_train.train(low_cfg, out / "low_level" / agent / "run", seed)
-            return {"source": str(out / "low_level" / agent / "run"), "trained": True, **res}
+        def low(agent=agent):
+            if sources[agent]:
+                info = controller_record(sources[agent])[1]
+                return {"source": sources[agent], "trained": False, "env_steps": int(info.get("env_steps", 0))}
+            if agent in grouped:
+                body = stages["low_level/group"]["bodies"][agent]
+                return {"source": str(group_dir / agent), "trained": True, "in_group": True, **body}
+            run_dir = out / "low_level" / agent / "run"
+            res = low_level_train.train(pipeline_low_level(cfg, agent), run_dir, seed, resume=_resuming(run_dir), max_wall_s=clock.left())
+            return {"source": str(run_dir), "trained": True, **res}
 
-        stages[f"low_level/{agent}"] = _stage(out, f"low_level/{agent}", low, console)
+        if not run(f"low_level/{agent}", low):
+            return Stages(stages, f"low_level/{agent}")
 
         def dep(agent=agent):
             res = deploy_eval.deploy(cfg.deploy, agent, stages["meta"]["source"], stages[f"low_level/{agent}"]["source"],
@@ -150,12 +228,15 @@ def run_stages(cfg: PipelineConfig, out: Path, seed: int, train: str, meta_dir: 
                 "env_steps": max(r["env_steps"]["deploy_adaptation"] for r in res.values()),
             }
 
-        stages[f"deploy/{agent}"] = _stage(out, f"deploy/{agent}", dep, console)
-    return stages
+        if not run(f"deploy/{agent}", dep):
+            return Stages(stages, f"deploy/{agent}")
+    return Stages(stages, None)
 
 
-def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict], stages: dict) -> Path:
+def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict], stages: Stages) -> Path:
     lines = [f"# remap-jax pipeline report (preset `{cfg.preset}`)", "", f"Device: {device_name()}. Agents: {', '.join(cfg.agents)}.", ""]
+    if stages.stopped:
+        lines += [f"**Partial**: stopped by `--max-wall-s` in stage `{stages.stopped}`; rerunning the command continues it.", ""]
     cols = ["goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final", "task_accuracy", "fall_rate"]
     for agent in cfg.agents:
         lines += [f"## {agent}", "", "Squared tracking error per high-level step (mean over seeds, std in brackets).", ""]
@@ -172,13 +253,14 @@ def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict], stages: d
                 lines += [f"![{agent} {mode} MSE]({d / 'mse_per_step.png'}) ![{agent} {mode} tracking]({d / 'tracking.png'})", ""]
     lines += ["## Env steps and wall time per stage", ""]
     srows = []
-    for name, rec in stages.items():
+    for name, rec in stages.records.items():
         key = "meta" if name == "meta" else name.split("/")[1] if name.startswith("low_level") else "deploy_adaptation"
-        srows.append({"stage": name, "env_steps": rec.get("env_steps"), "paper env steps": PAPER_ENV_STEPS.get(key),
-                      "wall_s": rec.get("wall_s"), "source": rec.get("source", "")})  # fmt: skip
+        # the group stage's env steps are its bodies' (their own rows count them)
+        srows.append({"stage": name, "env_steps": rec.get("env_steps") if key != "group" else None, "paper env steps": PAPER_ENV_STEPS.get(key),
+                      "wall_s": rec.get("wall_s"), "finished": rec.get("finished", True), "source": rec.get("source", "")})  # fmt: skip
     total = sum(int(r["env_steps"] or 0) for r in srows)
     srows.append({"stage": "total", "env_steps": total, "paper env steps": 38.1e6})
-    lines += [markdown_table(srows, ["stage", "env_steps", "paper env steps", "wall_s", "source"]), ""]
+    lines += [markdown_table(srows, ["stage", "env_steps", "paper env steps", "wall_s", "finished", "source"]), ""]
     lines += ["## Stage `envs`: random-action rollouts", "",
               markdown_table(env_rows, ["env", "num_envs", "steps", "env_steps", "steps_per_s", "compile_s", "episodes_ended", "mean_reward"]), ""]  # fmt: skip
     path = out / "report.md"
@@ -201,14 +283,17 @@ def main(argv: Sequence[str] | None = None) -> Path:
     # a finished stage is skipped, so rerunning the same command into the same folder is a resume
     rd = RunDir(out, cfg, resume=run.resume or (out / "config.json").exists(), tensorboard=False)
     t0 = time.perf_counter()
+    clock = Clock(run.max_wall_s)
     rows = stage_envs(cfg, out, run.seed)
     rd.log(0, stage="envs", env_steps=sum(r["env_steps"] for r in rows), wall_s=time.perf_counter() - t0)
-    stages = run_stages(cfg, out, run.seed, ns.train, ns.meta, low_dirs, Console())
-    for i, (name, rec) in enumerate(stages.items()):
-        rd.log(i + 1, stage=name, env_steps=rec.get("env_steps"), wall_s=rec.get("wall_s"))
+    stages = run_stages(cfg, out, run.seed, ns.train, ns.meta, low_dirs, Console(), clock)
+    for i, (name, rec) in enumerate(stages.records.items()):
+        rd.log(i + 1, stage=name, env_steps=rec.get("env_steps"), wall_s=rec.get("wall_s"), finished=rec.get("finished", True))
     rd.close()
     report = write_report(out, cfg, rows, stages)
     print(f"report: {report}")
+    if stages.stopped:
+        print(f"stopped by --max-wall-s in stage {stages.stopped}; rerun the same command to continue from its checkpoints")
     return report
 
 

@@ -334,13 +334,18 @@ class DeployConfig:
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """All stages; ``agents`` are the bodies the pipeline runs on."""
+    """All stages; ``agents`` are the bodies the pipeline runs on.  ``low_level`` is the first
+    agent's controller config; its ``sac``, ``chunk_steps`` and ``checkpoint_every`` (with their
+    overrides) apply to every body (:func:`pipeline_low_level`).  ``low_level_group``: train the
+    bodies' controllers side by side as one program (:mod:`remap_jax.lowlevel_group`) instead of
+    one after another."""
 
     preset: str = "cpu"
     agents: tuple[str, ...] = BODIES
     meta: MetaConfig = field(default_factory=MetaConfig)
     low_level: LowLevelConfig = field(default_factory=LowLevelConfig)
     deploy: DeployConfig = field(default_factory=DeployConfig)
+    low_level_group: bool = False
 
 
 # --------------------------------------------------------------------------- validation
@@ -550,6 +555,8 @@ def validate_pipeline(cfg: PipelineConfig) -> None:
     validate_meta(cfg.meta)
     validate_low_level(cfg.low_level)
     validate_deploy(cfg.deploy)
+    if not isinstance(cfg.low_level_group, bool):
+        raise ConfigError("low_level_group", cfg.low_level_group, "true or false")
 
 
 _VALIDATORS = {
@@ -669,6 +676,19 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
         sac=SACConfig(hidden=(128, 128), num_envs=16, batch_size=256, replay_size=100_000, prefill_steps=50, grad_updates_per_step=1),
         curriculum=small,
     )
+
+
+# the low-level fields that one command sets for every body (a group run shares them by construction)
+LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
+
+
+def pipeline_low_level(cfg: PipelineConfig, agent: str) -> LowLevelConfig:
+    """The controller config the pipeline trains ``agent`` with: the agent's preset with
+    ``cfg.low_level``'s shared fields (:data:`LOW_LEVEL_SHARED`); the first agent's is
+    ``cfg.low_level`` itself."""
+    if agent == cfg.agents[0]:
+        return cfg.low_level
+    return validate(dataclasses.replace(low_level_preset(cfg.preset, agent), **{n: getattr(cfg.low_level, n) for n in LOW_LEVEL_SHARED}))
 
 
 def low_level_group_preset(preset: str, agents: Sequence[str]) -> LowLevelGroupConfig:

@@ -46,8 +46,20 @@ def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
     a second run skips them all and changes nothing."""
     out = tmp_path / "pipe"
     argv = ["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah", "--train", "all"]
+    # out of time before the first training stage: the report says so and nothing else ran
+    text = pipeline.main([*argv, "--max-wall-s", "0.001"]).read_text()
+    assert "**Partial**" in text and "`meta`" in text and not (out / "meta").exists()
+    # a meta stage stopped after 1 of its 2 epochs (as a kill or --max-wall-s leaves it) ...
+    import meta_train
+
+    from remap_jax.config import get_preset
+
+    assert not meta_train.train(get_preset("smoke", ("halfcheetah",)).meta, out / "meta" / "run", 0, max_wall_s=0.001)["finished"]
+    # ... is continued from its checkpoint by the same command without the limit, then the rest runs
     report = pipeline.main(argv)
+    assert [json.loads(line)["epoch"] for line in (out / "meta" / "run" / "metrics.jsonl").read_text().splitlines()] == [1, 2]
     text = report.read_text()
+    assert "**Partial**" not in text
     assert "halfcheetah" in text and "paper (HalfCheetah)" in text and "target_source=inferred" in text
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["config"]["preset"] == "smoke" and cfg["packages"]["mujoco-mjx"] == "3.17.0"
@@ -82,6 +94,68 @@ def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
     pipeline.main(argv)
     assert capsys.readouterr().out.count("done already, skipped") >= 4
     assert {p: p.stat().st_mtime_ns for p in out.rglob("DONE.json")} == stamps
+
+
+def test_pipeline_group_stage_wiring(tmp_path, monkeypatch):
+    """``--low-level-group``: the bodies without a given controller are trained as one group
+    (every body with the shared overrides), each body's stage records its controller from the
+    group's folder, and the report counts each body's env steps once."""
+    import deploy_eval
+    import low_level_group
+    from rich.console import Console
+
+    from remap_jax.cli import parse
+    from remap_jax.config import get_preset
+
+    calls = {}
+
+    def group_train(group, out, seed, resume=False, max_wall_s=None):
+        calls["group"] = (group, out, resume)
+        return {"finished": True, "bodies": {c.env.name: {"agent": c.env.name, "finished": True, "env_steps": 100 * (i + 1)}
+                                             for i, c in enumerate(group.bodies)}}  # fmt: skip
+
+    def deploy(cfg, agent, meta, low, out, seed=0):
+        calls.setdefault("deploy", []).append((agent, low))
+        return {m: {"env_steps": {"deploy_adaptation": 5}} for m in ("task", "inferred")}
+
+    monkeypatch.setattr(low_level_group, "train", group_train)
+    monkeypatch.setattr(deploy_eval, "deploy", deploy)
+    monkeypatch.setattr(pipeline, "module_record", lambda d: (d, {"env_steps": 7}))
+    monkeypatch.setattr(pipeline, "controller_record", lambda d: (d, {"env_steps": 1000}))
+    agents = ("hopper", "walker2d", "ant")
+    argv = ["--preset", "smoke", "--out", str(tmp_path), "--low-level-group", "--low-level.sac.batch-size", "8"]
+    _, cfg, _ = parse(argv, "pipeline.py", lambda ns: get_preset(ns.preset, agents))
+    stages = pipeline.run_stages(cfg, tmp_path, 0, "all", "given/meta", {"walker2d": "given/walker2d"}, Console())
+    group, group_out, resume = calls["group"]
+    assert [c.env.name for c in group.bodies] == ["hopper", "ant"] and not resume
+    assert [c.sac.batch_size for c in group.bodies] == [8, 8] and group.bodies[1].epochs == get_preset("smoke", ("ant",)).low_level.epochs
+    assert stages.stopped is None and group_out == tmp_path / "low_level" / "group" / "run"
+    assert stages.records["low_level/ant"]["source"] == str(group_out / "ant") and stages.records["low_level/ant"]["env_steps"] == 200
+    assert stages.records["low_level/walker2d"] == {**stages.records["low_level/walker2d"], "source": "given/walker2d", "trained": False}
+    assert calls["deploy"] == [("hopper", str(group_out / "hopper")), ("walker2d", "given/walker2d"), ("ant", str(group_out / "ant"))]
+    report = pipeline.write_report(tmp_path, cfg, [], stages).read_text()
+    total = next(line for line in report.splitlines() if line.startswith("| total"))
+    assert total.split("|")[2].strip() in ("1322", "1,322")  # meta 7 + 100 + 1000 + 200 + 3 deploys x 5
+    assert all((tmp_path / n / "DONE.json").exists() for n in ("meta", "low_level/group", "low_level/hopper", "deploy/ant"))
+
+
+def test_pipeline_stops_after_an_unfinished_stage(tmp_path, monkeypatch):
+    """A training stage that returns ``finished: false`` (its --max-wall-s share spent) gets no
+    DONE.json and no later stage runs; the stage is told the time left."""
+    import deploy_eval
+    import meta_train
+    from rich.console import Console
+
+    from remap_jax.config import get_preset
+
+    seen = []
+    monkeypatch.setattr(
+        meta_train, "train", lambda cfg, out, seed, resume=False, max_wall_s=None: seen.append(max_wall_s) or {"finished": False}
+    )
+    monkeypatch.setattr(deploy_eval, "deploy", lambda *a, **k: pytest.fail("deploy ran after an unfinished stage"))
+    stages = pipeline.run_stages(get_preset("smoke", ("hopper",)), tmp_path, 0, "all", None, {}, Console(), pipeline.Clock(100.0))
+    assert stages.stopped == "meta" and list(stages.records) == ["meta"] and not (tmp_path / "meta" / "DONE.json").exists()
+    assert 99.0 < seen[0] <= 100.0
 
 
 def test_pipeline_refuses_other_config_in_same_dir(tmp_path):
