@@ -17,6 +17,13 @@ also after a stop by ``--max-wall-s``, each body's folder ``OUT/<agent>/`` as
 ``low_level_train.py`` writes one (``controller/`` at the body's own sizes, its
 ``metrics.jsonl``, ``eval_commands.json``, ``reward_curve.png``, ``command_tracking.png``), so
 ``deploy_eval.py --low OUT/<agent>`` and ``low_level_train.py --continue-from OUT/<agent>`` take it.
+
+``--continue-from AGENT=DIR ...`` starts those bodies from saved controllers (``DIR`` as for
+``low_level_train.py --continue-from``: their actor, critics, Adam moments and statistics, the
+curriculum at their epoch; the replay starts afresh), the others from scratch, when the run's
+own checkpoints are gone (e.g. on the next lent machine):
+
+    python experiments/low_level_group.py --agents halfcheetah ant --preset paper --out runs/low_group2 --continue-from halfcheetah=runs/low_group/halfcheetah ant=runs/low_group/ant
 """
 
 from __future__ import annotations
@@ -29,13 +36,25 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from low_level_train import finish, max_chunks  # experiments/ is on the path
+from low_level_train import continued_env, finish, max_chunks  # experiments/ is on the path
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, LOW_LEVEL_SHARED, ConfigError, LowLevelGroupConfig, SACHParams, low_level_preset, to_dict, validate
-from remap_jax.driver import resume_state, run_chunks
-from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, unpad
+from remap_jax.config import (
+    BODIES,
+    CONTINUE_MAY_DIFFER,
+    LOW_LEVEL_SHARED,
+    ConfigError,
+    LowLevelConfig,
+    LowLevelGroupConfig,
+    SACHParams,
+    low_level_preset,
+    to_dict,
+    validate,
+)
+from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
+from remap_jax.lowlevel import controller_record, load_controller
+from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, pad, unpad
 from remap_jax.runlog import RunDir
 
 
@@ -55,10 +74,14 @@ def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConf
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--agents", nargs="+", required=True, choices=BODIES)
+        p.add_argument("--continue-from", nargs="*", default=[], metavar="AGENT=DIR", help="saved controllers to start bodies from")
 
     run, first, ns = parse(argv, "low_level_group.py", lambda ns: low_level_preset(ns.preset, ns.agents[0]), add)
     group = group_config(run.preset, ns.agents, first)
-    return train(group, Path(run.out), run.seed, run.resume, run.max_wall_s)
+    sources = dict(item.split("=", 1) for item in ns.continue_from if "=" in item)
+    if len(sources) != len(ns.continue_from) or set(sources) - set(ns.agents):
+        raise ConfigError("continue_from", ns.continue_from, f"AGENT=DIR items with AGENT one of --agents {ns.agents}")
+    return train(group, Path(run.out), run.seed, run.resume, run.max_wall_s, sources)
 
 
 def split_metrics(out: Path, agent: str) -> None:
@@ -73,18 +96,38 @@ def split_metrics(out: Path, agent: str) -> None:
     (out / agent / "metrics.jsonl").write_text("\n".join(lines) + "\n")
 
 
-def train(group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None) -> dict:
-    """The whole program for a group config (``main`` parses the command line into it)."""
-    return run(group, out, seed, resume, max_wall_s)[0]
+def train(
+    group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
+    continue_dirs: dict[str, str] | None = None,
+) -> dict:  # fmt: skip
+    """The whole program for a group config (``main`` parses the command line into it);
+    ``continue_dirs``: ``{agent: saved controller}`` to start those bodies from."""
+    return run(group, out, seed, resume, max_wall_s, continue_dirs)[0]
+
+
+def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, b: int, directory: Path, record: dict) -> GroupState:
+    """``state`` with body ``b`` going on from the saved controller in ``directory`` (its
+    ``record``), as :func:`low_level_train.continue_from` does for a body trained alone."""
+    agent = load_controller(directory, cfg, prog.obs_sizes[b], prog.act_sizes[b], CONTINUE_MAY_DIFFER)
+    env_state, episodes = continued_env(cfg, state.env_state[b], record)
+    env_states = tuple(env_state if i == b else s for i, s in enumerate(state.env_state))
+    return pad(prog, state, b, agent)._replace(env_state=env_states, env_steps=state.env_steps.at[b].add(int(record["env_steps"])),
+                                               episodes=state.episodes.at[b].add(episodes))  # fmt: skip
 
 
 def run(
-    group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None
-) -> tuple[dict, GroupState, GroupProgram]:
+    group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
+    continue_dirs: dict[str, str] | None = None,
+) -> tuple[dict, GroupState, GroupProgram]:  # fmt: skip
     """:func:`train`, also returning the final padded state and the program (for tests)."""
     cfgs = group.bodies
     names = [c.env.name for c in cfgs]
     first = cfgs[0]
+    sources = {}
+    for name, source in (continue_dirs or {}).items():
+        directory, record = controller_record(source)
+        check_continuation(directory, record, cfgs[names.index(name)])  # refused before anything is written
+        sources[name] = (directory, record)
     rd = RunDir(out, group, resume=resume)
     hp = SACHParams.default()
     prog = make_low_level_group(group)
@@ -92,6 +135,11 @@ def run(
     chunk = jax.jit(prog.run_chunk, static_argnums=2)
     ck = Checkpointer(out / "checkpoints")
     state, start, wall_s = resume_state(ck, state, to_dict(group), resume)
+    if start == 0:
+        for name, (directory, record) in sources.items():
+            b = names.index(name)
+            state = continue_body(prog, cfgs[b], state, b, directory, record)
+            record_continuation(out / name, directory, record, cfgs[b])
     final = np.asarray([c.epochs for c in cfgs])
 
     def epochs(st) -> np.ndarray:
@@ -121,6 +169,8 @@ def run(
         split_metrics(out, name)
         result = {"agent": name, "epochs_done": int(ep[b]), "finished": bool(ep[b] >= cfg.epochs), "env_steps": int(state.env_steps[b]),
                   "trained_in_group": names}  # fmt: skip
+        if (origin := continuation(out / name)) is not None:
+            result["continued_from"] = origin
         results[name] = finish(prog.bodies[b], cfg, unpad(prog, state, b), out / name, result)
     return {"finished": all(r["finished"] for r in results.values()), "bodies": results}, state, prog
 

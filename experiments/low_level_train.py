@@ -88,21 +88,27 @@ def main(argv: Sequence[str] | None = None) -> dict:
     return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, ns.continue_from)
 
 
-def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, directory: str | Path, record: dict) -> SACState:
-    """``state`` with the agent of the controller in ``directory`` (``record``: its
-    ``controller.json``), the curriculum at its epoch and the env-step count at its own plus
-    this prefill."""
-    agent = load_controller(directory, cfg, int(prog.stack.observation_size), int(prog.stack.unwrapped.action_size), CONTINUE_MAY_DIFFER)
+def continued_env(cfg: LowLevelConfig, env_state, record: dict):
+    """The batched env state with the curriculum at the saved controller's epoch (``record``:
+    its ``controller.json``), and the episodes those epochs counted."""
     episodes = int(record["epochs"]) * cfg.rollouts_per_epoch
-    info = state.env_state.info
+    info = env_state.info
     info = {
         **info,
         "episodes_total": jnp.full_like(info["episodes_total"], episodes),
         "epoch": jnp.full_like(info["epoch"], record["epochs"]),
     }
-    state = state._replace(agent=agent, env_state=state.env_state.replace(info=info), env_steps=state.env_steps + int(record["env_steps"]),
-                           episodes=state.episodes + episodes)  # fmt: skip
-    return state
+    return env_state.replace(info=info), episodes
+
+
+def continue_from(prog: SACProgram, cfg: LowLevelConfig, state: SACState, directory: str | Path, record: dict) -> SACState:
+    """``state`` with the agent of the controller in ``directory`` (``record``: its
+    ``controller.json``), the curriculum at its epoch and the env-step count at its own plus
+    this prefill."""
+    agent = load_controller(directory, cfg, int(prog.stack.observation_size), int(prog.stack.unwrapped.action_size), CONTINUE_MAY_DIFFER)
+    env_state, episodes = continued_env(cfg, state.env_state, record)
+    return state._replace(agent=agent, env_state=env_state, env_steps=state.env_steps + int(record["env_steps"]),
+                          episodes=state.episodes + episodes)  # fmt: skip
 
 
 def train(

@@ -211,16 +211,13 @@ def _sliced_moments(opt, params, fn: Callable[[dict], dict]):
     return jax.tree_util.tree_map(fix, opt, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
 
 
-def unpad(group: GroupProgram, state: GroupState, b: int) -> AgentState:
-    """Body ``b``'s learner at its own observation and action sizes: the same actor, critics,
-    targets, temperature, observation statistics and Adam moments without the padding, so it
-    acts, is evaluated, saved and continued as a controller trained alone."""
-    padded = jax.tree_util.tree_map(lambda x: x[b], state.agent)
+def _unpadded(group: GroupProgram, b: int, padded: AgentState) -> AgentState:
+    """Body ``b``'s padded learner (one body's slice of the group's) at the body's own sizes."""
     actor, critic = param_slicers(group, b)
     obs = group.obs_sizes[b]
     stats = padded.obs_stats
     stats = stats.replace(**{f: getattr(stats, f)[..., :obs] for f in ("mean", "std", "summed_variance")})
-    out = padded._replace(
+    return padded._replace(
         actor_params=actor(padded.actor_params),
         critic_params=critic(padded.critic_params),
         target_params=critic(padded.target_params),
@@ -228,8 +225,54 @@ def unpad(group: GroupProgram, state: GroupState, b: int) -> AgentState:
         critic_opt=_sliced_moments(padded.critic_opt, padded.critic_params, critic),
         obs_stats=stats,
     )
-    template = group.bodies[b].agent.init(jax.random.PRNGKey(0), SACHParams.default())
-    want, got = jax.tree_util.tree_map(jnp.shape, template), jax.tree_util.tree_map(jnp.shape, out)
-    if jax.tree_util.tree_structure(template) != jax.tree_util.tree_structure(out) or want != got:
-        raise ValueError(f"unpadding body {b} gave another layout than its own learner: {got} vs {want}")
+
+
+def _check_layout(group: GroupProgram, b: int, agent: AgentState) -> None:
+    template = jax.eval_shape(lambda: group.bodies[b].agent.init(jax.random.PRNGKey(0), SACHParams.default()))
+    want, got = jax.tree_util.tree_map(jnp.shape, template), jax.tree_util.tree_map(jnp.shape, agent)
+    if jax.tree_util.tree_structure(template) != jax.tree_util.tree_structure(agent) or want != got:
+        raise ValueError(
+            f"body {b} ({group.bodies[b].stack.unwrapped.__class__.__name__}): a learner of another layout than its own: {got} vs {want}"
+        )
+
+
+def unpad(group: GroupProgram, state: GroupState, b: int) -> AgentState:
+    """Body ``b``'s learner at its own observation and action sizes: the same actor, critics,
+    targets, temperature, observation statistics and Adam moments without the padding, so it
+    acts, is evaluated, saved and continued as a controller trained alone."""
+    out = _unpadded(group, b, jax.tree_util.tree_map(lambda x: x[b], state.agent))
+    _check_layout(group, b, out)
     return out
+
+
+def _is_float(x) -> bool:
+    return bool(jnp.issubdtype(jnp.result_type(x), jnp.floating))
+
+
+def pad(group: GroupProgram, state: GroupState, b: int, own: AgentState) -> GroupState:
+    """``state`` with body ``b``'s learner replaced by ``own`` (a learner at the body's own
+    sizes, e.g. a saved controller), the inverse of :func:`unpad`: ``own``'s values go where
+    :func:`unpad` reads them, and the padding keeps ``state``'s values (weights on inputs that
+    are always zero, outputs that are masked, statistics of zeros).  The placement is the
+    transpose of :func:`unpad`'s slicing (a gather), so the two cannot disagree."""
+    _check_layout(group, b, own)
+    padded = jax.tree_util.tree_map(lambda x: x[b], state.agent)
+    leaves, treedef = jax.tree_util.tree_flatten(padded)
+    real = [_is_float(x) for x in leaves]
+
+    def sliced(floats: list) -> list:
+        it = iter(floats)
+        full = treedef.unflatten([next(it) if r else x for x, r in zip(leaves, real, strict=True)])
+        return [x for x in jax.tree_util.tree_leaves(_unpadded(group, b, full)) if _is_float(x)]
+
+    floats = [x for x, r in zip(leaves, real, strict=True) if r]
+    own_leaves = jax.tree_util.tree_leaves(own)
+    own_floats = [x for x in own_leaves if _is_float(x)]
+    _, transpose = jax.vjp(sliced, floats)
+    (placed,) = transpose([jnp.asarray(x, y.dtype) for x, y in zip(own_floats, sliced(floats), strict=True)])
+    (kept,) = transpose([jnp.ones_like(x) for x in sliced(floats)])
+    placed_it = iter(jnp.where(k > 0, v, x) for v, k, x in zip(placed, kept, floats, strict=True))
+    own_ints = iter(x for x in own_leaves if not _is_float(x))
+    new = treedef.unflatten([next(placed_it) if r else jnp.asarray(next(own_ints), x.dtype) for x, r in zip(leaves, real, strict=True)])
+    agent = jax.tree_util.tree_map(lambda full, x: full.at[b].set(x), state.agent, new)
+    return state._replace(agent=agent)

@@ -66,7 +66,7 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
     import low_level_group
 
     from remap_jax.lowlevel import controller_record, load_controller
-    from remap_jax.lowlevel_group import action_masks, param_slicers, unpad
+    from remap_jax.lowlevel_group import action_masks, pad, param_slicers, unpad
 
     out = tmp_path / "group"
     argv = ["--agents", *AGENTS, "--preset", "smoke", "--out", str(out)]
@@ -119,6 +119,39 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
         for x, y in zip(jax.tree_util.tree_leaves(actor_slice(step_wide)), jax.tree_util.tree_leaves(step_small), strict=True):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-9)
         assert int(small.grad_steps) == grads > 0
+
+    # pad is unpad's inverse: a body's own learner placed into another group state comes back
+    # exactly, the other body and the padding keep that state's values
+    fresh = jax.jit(prog.init)(jax.random.PRNGKey(5), SACHParams.default())
+    for b in range(2):
+        placed = pad(prog, fresh, b, unpad(prog, state, b))
+        for x, y in zip(jax.tree_util.tree_leaves(unpad(prog, placed, b)), jax.tree_util.tree_leaves(unpad(prog, state, b)), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree_util.tree_leaves(placed.agent), jax.tree_util.tree_leaves(fresh.agent), strict=True):
+            np.testing.assert_array_equal(np.asarray(x)[1 - b], np.asarray(y)[1 - b])
+        first_layer = lambda st, b=b: np.asarray(st.agent.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"][b])  # noqa: E731
+        np.testing.assert_array_equal(first_layer(placed)[prog.obs_sizes[b] :], first_layer(fresh)[prog.obs_sizes[b] :])
+    assert prog.obs_sizes[0] < prog.obs_size  # hopper has padding rows to keep
+
+    # a new group goes on from a saved controller (hopper, finished: it stays frozen) and starts ant afresh
+    out2 = tmp_path / "group2"
+    hopper_dir, hopper_rec = controller_record(out / "hopper")
+    argv2 = ["--agents", *AGENTS, "--preset", "smoke", "--out", str(out2), "--max-wall-s", "1e-6"]
+    second = low_level_group.main([*argv2, "--continue-from", f"hopper={out / 'hopper'}"])
+    assert second["bodies"]["hopper"]["continued_from"]["env_steps"] == hopper_rec["env_steps"]
+    assert second["bodies"]["hopper"]["env_steps"] == hopper_rec["env_steps"] + sac.num_envs * sac.prefill_steps
+    assert (
+        second["bodies"]["ant"]["env_steps"] == sac.num_envs * (sac.prefill_steps + 10) and "continued_from" not in second["bodies"]["ant"]
+    )
+    row = json.loads((out2 / "metrics.jsonl").read_text().splitlines()[0])
+    assert row["hopper/epoch"] == hopper_rec["epochs"] and row["hopper/grad_steps"] == int(unpad(prog, state, 0).grad_steps)
+    again = load_controller(*controller_record(out2 / "hopper")[:1], group.bodies[0], prog.obs_sizes[0], prog.act_sizes[0])
+    for x, y in zip(jax.tree_util.tree_leaves(again), jax.tree_util.tree_leaves(unpad(prog, state, 0)), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    # an AGENT=DIR for a body not in the group is refused before anything is written
+    with pytest.raises(ConfigError, match="continue_from"):
+        low_level_group.main([*argv2[:5], "--out", str(tmp_path / "bad2"), "--continue-from", f"walker2d={hopper_dir}"])
+    assert not (tmp_path / "bad2").exists()
 
     # the group shares only the SAC settings and the chunking: any other override is refused by name
     with pytest.raises(ConfigError, match="epochs"):
