@@ -257,7 +257,7 @@ def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict], stages: S
         key = "meta" if name == "meta" else name.split("/")[1] if name.startswith("low_level") else "deploy_adaptation"
         # the group stage's env steps are its bodies' (their own rows count them)
         srows.append({"stage": name, "env_steps": rec.get("env_steps") if key != "group" else None, "paper env steps": PAPER_ENV_STEPS.get(key),
-                      "wall_s": rec.get("wall_s"), "finished": rec.get("finished", True), "source": rec.get("source", "")})  # fmt: skip
+                      "wall_s": "in low_level/group" if rec.get("in_group") else rec.get("wall_s"), "finished": rec.get("finished", True), "source": rec.get("source", "")})  # fmt: skip
     total = sum(int(r["env_steps"] or 0) for r in srows)
     srows.append({"stage": "total", "env_steps": total, "paper env steps": 38.1e6})
     lines += [markdown_table(srows, ["stage", "env_steps", "paper env steps", "wall_s", "finished", "source"]), ""]
