@@ -63,6 +63,11 @@ def action_masks(act_sizes: Sequence[int]) -> jax.Array:
     return jnp.asarray([[1.0] * a + [0.0] * (act_max - a) for a in act_sizes], jnp.float32)
 
 
+def _body(tree, b: int):
+    """Body ``b``'s slice of a tree stacked along a leading body axis."""
+    return jax.tree_util.tree_map(lambda x: x[b], tree)
+
+
 def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     """The program for ``group.bodies`` (see the module docstring); every body's config as for
     :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared."""
@@ -79,20 +84,17 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     def agent_for(mask: jax.Array | None):
         return make_agent(obs_max, act_max, sac, mask)
 
-    def pad(x: jax.Array, b: int) -> jax.Array:
+    def pad_obs(x: jax.Array, b: int) -> jax.Array:
         return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, obs_max - obs_sizes[b])])
 
     def padded_row(b: int, s, a: jax.Array, ns) -> L.Transition:
         """Body ``b``'s replay row (:func:`remap_jax.sac.train.transition`) at the padded sizes;
         ``a`` is already padded."""
         t = transition(s, a, ns)
-        return t._replace(obs=pad(t.obs, b), next_obs=pad(t.next_obs, b))
+        return t._replace(obs=pad_obs(t.obs, b), next_obs=pad_obs(t.next_obs, b))
 
     def epochs(state: GroupState) -> jax.Array:
         return jnp.stack([s.info["epoch"][0] for s in state.env_state])
-
-    def body(tree, b: int):
-        return jax.tree_util.tree_map(lambda x: x[b], tree)
 
     def stacked(trees: Sequence):
         return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
@@ -105,8 +107,8 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         keys = jax.random.split(key, n)
         env_states, rows, stats, metrics = [], [], [], []
         for b, prog in enumerate(progs):
-            s, ag, agent_b = state.env_state[b], body(state.agent, b), agent_for(masks[b])
-            obs = pad(s.obs, b)
+            s, ag, agent_b = state.env_state[b], _body(state.agent, b), agent_for(masks[b])
+            obs = pad_obs(s.obs, b)
             if random:
                 a = jax.random.uniform(keys[b], (sac.num_envs, act_max), minval=-1.0, maxval=1.0) * masks[b]
             else:
@@ -133,7 +135,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         agents = agents._replace(obs_stats=agents.obs_stats.replace(std_eps=jnp.asarray(agents.obs_stats.std_eps, jnp.float32)))
         env_states = tuple(p.stack.reset(k) for p, k in zip(progs, jax.random.split(k_env, n), strict=True))
         rows = padded_row(0, env_states[0], jnp.zeros((sac.num_envs, act_max)), env_states[0])
-        example = jax.tree_util.tree_map(lambda x: x[0], rows)
+        example = _body(rows, 0)
         buffer = stacked([replay.init(example, sac.replay_size)] * n)
         state = GroupState(agents, env_states, buffer, key, jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32))
         state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(sac.prefill_steps, 1)))
@@ -240,7 +242,7 @@ def unpad(group: GroupProgram, state: GroupState, b: int) -> AgentState:
     """Body ``b``'s learner at its own observation and action sizes: the same actor, critics,
     targets, temperature, observation statistics and Adam moments without the padding, so it
     acts, is evaluated, saved and continued as a controller trained alone."""
-    out = _unpadded(group, b, jax.tree_util.tree_map(lambda x: x[b], state.agent))
+    out = _unpadded(group, b, _body(state.agent, b))
     _check_layout(group, b, out)
     return out
 
@@ -256,7 +258,7 @@ def pad(group: GroupProgram, state: GroupState, b: int, own: AgentState) -> Grou
     are always zero, outputs that are masked, statistics of zeros).  The placement is the
     transpose of :func:`unpad`'s slicing (a gather), so the two cannot disagree."""
     _check_layout(group, b, own)
-    padded = jax.tree_util.tree_map(lambda x: x[b], state.agent)
+    padded = _body(state.agent, b)
     leaves, treedef = jax.tree_util.tree_flatten(padded)
     real = [_is_float(x) for x in leaves]
 
@@ -268,9 +270,9 @@ def pad(group: GroupProgram, state: GroupState, b: int, own: AgentState) -> Grou
     floats = [x for x, r in zip(leaves, real, strict=True) if r]
     own_leaves = jax.tree_util.tree_leaves(own)
     own_floats = [x for x in own_leaves if _is_float(x)]
-    _, transpose = jax.vjp(sliced, floats)
-    (placed,) = transpose([jnp.asarray(x, y.dtype) for x, y in zip(own_floats, sliced(floats), strict=True)])
-    (kept,) = transpose([jnp.ones_like(x) for x in sliced(floats)])
+    current, transpose = jax.vjp(sliced, floats)
+    (placed,) = transpose([jnp.asarray(x, y.dtype) for x, y in zip(own_floats, current, strict=True)])
+    (kept,) = transpose([jnp.ones_like(x) for x in current])
     placed_it = iter(jnp.where(k > 0, v, x) for v, k, x in zip(placed, kept, floats, strict=True))
     own_ints = iter(x for x in own_leaves if not _is_float(x))
     new = treedef.unflatten([next(placed_it) if r else jnp.asarray(next(own_ints), x.dtype) for x, r in zip(leaves, real, strict=True)])
