@@ -49,6 +49,7 @@ from remap_jax.config import (
     LowLevelGroupConfig,
     SACHParams,
     low_level_preset,
+    shared_low_level,
     to_dict,
     validate,
 )
@@ -67,8 +68,7 @@ def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConf
             raise ConfigError(
                 f.name, getattr(first, f.name), f"the preset's value: a group run overrides only {', '.join(LOW_LEVEL_SHARED)}"
             )
-    shared = {n: getattr(first, n) for n in LOW_LEVEL_SHARED}
-    return validate(LowLevelGroupConfig(tuple(dataclasses.replace(low_level_preset(preset, a), **shared) for a in agents)))
+    return validate(LowLevelGroupConfig(tuple(shared_low_level(preset, a, first) for a in agents)))
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

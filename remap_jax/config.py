@@ -514,6 +514,11 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     validate_curriculum(cfg.curriculum, f"{prefix}.curriculum")
 
 
+# the low-level fields every body of a group shares (their updates are one vmap), and that one
+# pipeline command sets for every body
+LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
+
+
 def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") -> None:
     if not cfg.bodies:
         raise ConfigError(f"{prefix}.bodies", cfg.bodies, "at least one body")
@@ -523,7 +528,7 @@ def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") ->
     first = cfg.bodies[0]
     for i, b in enumerate(cfg.bodies):
         validate_low_level(b, f"{prefix}.bodies[{i}]")
-        for name in ("sac", "chunk_steps", "checkpoint_every"):
+        for name in LOW_LEVEL_SHARED:
             if getattr(b, name) != getattr(first, name):
                 raise ConfigError(
                     f"{prefix}.bodies[{i}].{name}", getattr(b, name), f"the same as {names[0]}'s (the bodies share one update)"
@@ -678,17 +683,15 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
     )
 
 
-# the low-level fields that one command sets for every body (a group run shares them by construction)
-LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
+def shared_low_level(preset: str, agent: str, source: LowLevelConfig) -> LowLevelConfig:
+    """``agent``'s preset with ``source``'s shared fields (:data:`LOW_LEVEL_SHARED`)."""
+    return validate(dataclasses.replace(low_level_preset(preset, agent), **{n: getattr(source, n) for n in LOW_LEVEL_SHARED}))
 
 
 def pipeline_low_level(cfg: PipelineConfig, agent: str) -> LowLevelConfig:
-    """The controller config the pipeline trains ``agent`` with: the agent's preset with
-    ``cfg.low_level``'s shared fields (:data:`LOW_LEVEL_SHARED`); the first agent's is
-    ``cfg.low_level`` itself."""
-    if agent == cfg.agents[0]:
-        return cfg.low_level
-    return validate(dataclasses.replace(low_level_preset(cfg.preset, agent), **{n: getattr(cfg.low_level, n) for n in LOW_LEVEL_SHARED}))
+    """The controller config the pipeline trains ``agent`` with: :func:`shared_low_level` from
+    ``cfg.low_level``; the first agent's is ``cfg.low_level`` itself."""
+    return cfg.low_level if agent == cfg.agents[0] else shared_low_level(cfg.preset, agent, cfg.low_level)
 
 
 def low_level_group_preset(preset: str, agents: Sequence[str]) -> LowLevelGroupConfig:
