@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,7 +25,7 @@ from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import ALL_ENVS, ConfigError
-from remap_jax.runlog import device_name, markdown_table, update_markdown_section
+from remap_jax.runlog import device_name, markdown_table, time_calls, update_markdown_section
 
 SIZES = {"smoke": (("simplified", "halfcheetah"), 2, 5), "cpu": (ALL_ENVS, 64, 100), "paper": (ALL_ENVS, 4096, 1000)}
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
@@ -36,17 +35,8 @@ def _timed_scan(step_fn, state0, action_size: int, batch: int, steps: int, repea
     """(compile seconds, best seconds per scan of ``steps`` steps)."""
 
     run = jax.jit(lambda s, k: random_action_scan(step_fn, s, k, (batch, action_size), steps)[0])
-    t0 = time.perf_counter()
-    out = run(state0, jax.random.PRNGKey(1))
-    jax.block_until_ready(out)
-    compile_s = time.perf_counter() - t0
-    best = float("inf")
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        out = run(out, jax.random.PRNGKey(2 + r))
-        jax.block_until_ready(out)
-        best = min(best, time.perf_counter() - t0)
-    return compile_s, best
+    _, compile_s, times = time_calls(lambda s, i: run(s, jax.random.PRNGKey(1 + i)), state0, repeats)
+    return compile_s, min(times)
 
 
 def bench_env(name: str, batch: int, steps: int, repeats: int = 3) -> dict:

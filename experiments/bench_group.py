@@ -28,7 +28,7 @@ from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, ConfigError, SACHParams, low_level_group_preset
 from remap_jax.lowlevel import make_low_level
 from remap_jax.lowlevel_group import make_low_level_group
-from remap_jax.runlog import device_name, markdown_table, update_markdown_section
+from remap_jax.runlog import device_name, markdown_table, time_calls, update_markdown_section
 
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 
@@ -40,14 +40,7 @@ def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed:
     state = jax.block_until_ready(jax.jit(init)(jax.random.PRNGKey(seed), hp))
     init_s = time.perf_counter() - t0
     run = jax.jit(chunk, static_argnums=2)  # as the training programs jit it (the compile cache serves both)
-    t0 = time.perf_counter()
-    state = jax.block_until_ready(run(state, hp, steps)[0])
-    first_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(run(state, hp, steps)[0])
-        times.append(time.perf_counter() - t0)
+    _, first_s, times = time_calls(lambda st, _: run(st, hp, steps)[0], state, repeats)
     return {"init_s": init_s, "first_chunk_s": first_s, "chunk_s": float(np.median(times)), "chunk_s_all": times}
 
 

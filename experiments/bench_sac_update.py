@@ -29,7 +29,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -57,6 +56,7 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
 
     from remap_jax import replay
     from remap_jax.config import SACConfig, SACHParams
+    from remap_jax.runlog import time_calls
     from remap_jax.sac import losses as L
     from remap_jax.sac.agent import make_agent
     from remap_jax.sac.train import update_scan
@@ -81,14 +81,7 @@ def time_variant(size: dict, unroll: int, repeats: int, seed: int, flat: bool = 
     # matrix multiplications in one update (each a kernel launch on the GPU, where the update is latency-bound)
     batch = jax.tree_util.tree_map(lambda x: x[: cfg.batch_size], data)
     matmuls = str(jax.make_jaxpr(lambda st: agent.update(st, batch, hp, k[5]))(state)).count("dot_general")
-    t0 = time.perf_counter()
-    state = jax.block_until_ready(chunk(state, k[5]))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for r in range(repeats):
-        t0 = time.perf_counter()
-        state = jax.block_until_ready(chunk(state, jax.random.fold_in(k[5], r)))
-        times.append(time.perf_counter() - t0)
+    state, compile_s, times = time_calls(lambda st, i: chunk(st, jax.random.fold_in(k[5], i)), state, repeats)
     per_call = sorted(times)[len(times) // 2]
     n_up = size["steps"] * size["updates"]
     finite = bool(jnp.all(jnp.isfinite(jax.flatten_util.ravel_pytree(state.critic_params)[0])))

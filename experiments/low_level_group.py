@@ -7,9 +7,10 @@
 Each body keeps its own preset (env, reward, curriculum, epochs) from
 :func:`remap_jax.config.low_level_preset`; the SAC settings are shared, since the bodies'
 updates are one ``vmap`` (on a GPU, where an update is bound by kernel latency, ``B`` bodies
-cost about the launches of one).  Overrides may change only ``--sac.*``, ``--chunk-steps`` and
-``--checkpoint-every``, which apply to every body.  A body whose curriculum has run its epochs
-stops and waits, frozen, for the others.
+cost about the launches of one).  Overrides may change only ``--sac.*``, ``--chunk-steps``,
+``--checkpoint-every`` and ``--max-env-steps`` (each body's own budget, checked after every
+step), which apply to every body.  A body whose curriculum has run its epochs, or which has
+spent its budget, stops and waits, frozen, for the others.
 
 Writes ``config.json`` (every body's config), ``metrics.jsonl`` (per body ``<agent>/<metric>``),
 TensorBoard events and orbax checkpoints (``--resume`` continues from the newest); at the end,
@@ -36,14 +37,14 @@ from pathlib import Path
 
 import jax
 import numpy as np
-from low_level_train import continued_env, finish, max_chunks  # experiments/ is on the path
+from low_level_train import continued_env, finish, max_chunks, outcome  # experiments/ is on the path
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import (
     BODIES,
     CONTINUE_MAY_DIFFER,
-    LOW_LEVEL_SHARED,
+    LOW_LEVEL_BROADCAST,
     ConfigError,
     LowLevelConfig,
     LowLevelGroupConfig,
@@ -64,9 +65,9 @@ def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConf
     shared fields; an override of any other field is refused by name."""
     base = low_level_preset(preset, agents[0])
     for f in dataclasses.fields(base):
-        if f.name not in LOW_LEVEL_SHARED and getattr(first, f.name) != getattr(base, f.name):
+        if f.name not in LOW_LEVEL_BROADCAST and getattr(first, f.name) != getattr(base, f.name):
             raise ConfigError(
-                f.name, getattr(first, f.name), f"the preset's value: a group run overrides only {', '.join(LOW_LEVEL_SHARED)}"
+                f.name, getattr(first, f.name), f"the preset's value: a group run overrides only {', '.join(LOW_LEVEL_BROADCAST)}"
             )
     return validate(LowLevelGroupConfig(tuple(shared_low_level(preset, a, first) for a in agents)))
 
@@ -140,7 +141,6 @@ def run(
             b = names.index(name)
             state = continue_body(prog, cfgs[b], state, b, directory, record)
             record_continuation(out / name, directory, record, cfgs[b])
-    final = np.asarray([c.epochs for c in cfgs])
 
     def epochs(st) -> np.ndarray:
         return np.asarray(prog.epochs(st))
@@ -154,21 +154,23 @@ def run(
                         f"{name}/episodes": int(st.episodes[b]), **{f"{name}/{k}": float(v[b]) for k, v in m.items()}})  # fmt: skip
         return st, row
 
-    if np.any(epochs(state) < final):
+    def over(st) -> bool:
+        return bool(np.all(np.asarray(prog.done(st))))
+
+    if not over(state):
         state, _ = run_chunks(
             state, chunk_fn, n_chunks=max(max_chunks(c) for c in cfgs), start=start // first.chunk_steps, steps_per_chunk=first.chunk_steps,
             rd=rd, ck=ck, config=to_dict(group), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=first.checkpoint_every,
             desc=f"low-level {'+'.join(names)}", finite_keys=tuple(f"{n}/critic_loss" for n in names),
             extra=lambda st: {"env_steps": [int(x) for x in st.env_steps], "epochs": [int(x) for x in epochs(st)]},
-            stop=lambda st: bool(np.all(epochs(st) >= final)),
+            stop=over,
         )  # fmt: skip
     rd.close()
     ep = epochs(state)
     results = {}
     for b, (name, cfg) in enumerate(zip(names, cfgs, strict=True)):
         split_metrics(out, name)
-        result = {"agent": name, "epochs_done": int(ep[b]), "finished": bool(ep[b] >= cfg.epochs), "env_steps": int(state.env_steps[b]),
-                  "trained_in_group": names}  # fmt: skip
+        result = {"agent": name, **outcome(cfg, int(ep[b]), int(state.env_steps[b])), "trained_in_group": names}
         if (origin := continuation(out / name)) is not None:
             result["continued_from"] = origin
         results[name] = finish(prog.bodies[b], cfg, unpad(prog, state, b), out / name, result)

@@ -5,7 +5,8 @@
 
 The program is :func:`remap_jax.lowlevel.make_low_level` (SAC on the SMAI-wrapped, vmapped MJX
 body), run in jitted chunks of ``chunk_steps`` vectorized env steps until the curriculum has
-run ``epochs`` epochs.  Writes ``config.json``, ``metrics.jsonl`` (reward, tracking error,
+run ``epochs`` epochs, or until ``--max-env-steps`` (a budget, prefill included; checked
+between chunks) is spent, whichever comes first.  Writes ``config.json``, ``metrics.jsonl`` (reward, tracking error,
 epoch, horizon, losses, env steps, wall time), TensorBoard events, orbax checkpoints
 (``--resume`` continues from the newest), and at the end: ``controller/`` (what deployment
 loads), ``eval_commands.json`` (per-channel tracking error on fixed commands and on a schedule
@@ -46,6 +47,7 @@ from remap_jax.lowlevel import (
     load_controller,
     make_low_level,
     save_controller,
+    training_done,
 )
 from remap_jax.runlog import RunDir
 from remap_jax.sac.agent import AgentState
@@ -72,10 +74,18 @@ def switching_schedule(num_envs: int, steps: int) -> CommandSchedule:
 
 
 def max_chunks(cfg: LowLevelConfig) -> int:
-    """Chunks the curriculum needs at most (no episode ends early; one episode per env in
-    flight when the last epoch completes)."""
+    """Chunks the training needs at most: those of the curriculum (no episode ends early; one
+    episode per env in flight when the last epoch completes) or of the env-step budget."""
     steps = (cfg.epochs * cfg.rollouts_per_epoch + cfg.sac.num_envs) * max(cfg.curriculum.horizons)
+    if cfg.max_env_steps:
+        steps = min(steps, cfg.max_env_steps)
     return max(1, math.ceil(steps / (cfg.sac.num_envs * cfg.chunk_steps)) + 1)
+
+
+def outcome(cfg: LowLevelConfig, epoch: int, env_steps: int) -> dict:
+    """A body's training result fields: how far it got and whether (and why) it is over."""
+    return {"epochs_done": epoch, "finished": bool(training_done(cfg, epoch, env_steps)),
+            "budget_reached": bool(cfg.max_env_steps) and env_steps >= cfg.max_env_steps, "env_steps": env_steps}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -138,20 +148,18 @@ def train(
                     "episodes": int(st.episodes), "horizon_mean": float(jnp.mean(st.env_state.info["horizon"])),
                     **{k: float(v) for k, v in m.items()}}  # fmt: skip
 
-    if epoch_of(state) < cfg.epochs:
+    def over(st) -> bool:
+        return bool(training_done(cfg, epoch_of(st), int(st.env_steps)))
+
+    if not over(state):
         state, _ = run_chunks(
             state, chunk_fn, n_chunks=max_chunks(cfg), start=start // cfg.chunk_steps, steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
             config=to_dict(cfg), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
             finite_keys=("critic_loss",), extra=lambda st: {"env_steps": int(st.env_steps), "epoch": epoch_of(st)},
-            stop=lambda st: epoch_of(st) >= cfg.epochs,
+            stop=over,
         )  # fmt: skip
     rd.close()
-    result = {
-        "agent": cfg.env.name,
-        "epochs_done": epoch_of(state),
-        "finished": epoch_of(state) >= cfg.epochs,
-        "env_steps": int(state.env_steps),
-    }
+    result = {"agent": cfg.env.name, **outcome(cfg, epoch_of(state), int(state.env_steps))}
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
     return finish(prog, cfg, state.agent, out, result)

@@ -37,6 +37,7 @@ PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
 # reward, curriculum); the run records the changes in ``continued_from.json``
 CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "epochs",
+    "max_env_steps",
     "chunk_steps",
     "checkpoint_every",
     "eval_rounds",
@@ -294,6 +295,9 @@ class LowLevelConfig:
     stagger_starts: bool = False
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks
+    # env-step budget (prefill included; 0: none): training ends at ``epochs`` or here, whichever
+    # comes first (:func:`remap_jax.lowlevel.training_done`), e.g. the paper's per-body env steps
+    max_env_steps: int = 0
     sac: SACConfig = field(default_factory=lambda: SACConfig(hidden=(300, 300, 300, 300)))
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
@@ -335,8 +339,9 @@ class DeployConfig:
 @dataclass(frozen=True)
 class PipelineConfig:
     """All stages; ``agents`` are the bodies the pipeline runs on.  ``low_level`` is the first
-    agent's controller config; its ``sac``, ``chunk_steps`` and ``checkpoint_every`` (with their
-    overrides) apply to every body (:func:`pipeline_low_level`).  ``low_level_group``: train the
+    agent's controller config; its ``sac``, ``chunk_steps``, ``checkpoint_every`` and
+    ``max_env_steps`` (with their overrides, :data:`LOW_LEVEL_BROADCAST`) apply to every body
+    (:func:`pipeline_low_level`).  ``low_level_group``: train the
     bodies' controllers side by side as one program (:mod:`remap_jax.lowlevel_group`) instead of
     one after another."""
 
@@ -506,6 +511,8 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     _one_of(f"{prefix}.env.name", cfg.env.name, BODIES)
     _positive_ints(prefix, cfg, ("epochs", "rollouts_per_epoch", "chunk_steps", "checkpoint_every"))
     _one_of(f"{prefix}.reward", cfg.reward, ("squared", "absolute"))
+    if cfg.max_env_steps < 0 or cfg.max_env_steps >= 2**31:
+        raise ConfigError(f"{prefix}.max_env_steps", cfg.max_env_steps, "0 (no budget) or a positive env-step count below 2**31")
     for n in ("action_cost", "healthy_bonus"):
         _nonneg(f"{prefix}.{n}", getattr(cfg, n))
     if cfg.env.horizon < max(cfg.curriculum.horizons):
@@ -517,6 +524,8 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
 # the low-level fields every body of a group shares (their updates are one vmap), and that one
 # pipeline command sets for every body
 LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
+# ... and those one command sets for every body although each body has its own (a budget per body)
+LOW_LEVEL_BROADCAST = (*LOW_LEVEL_SHARED, "max_env_steps")
 
 
 def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") -> None:
@@ -684,8 +693,8 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
 
 
 def shared_low_level(preset: str, agent: str, source: LowLevelConfig) -> LowLevelConfig:
-    """``agent``'s preset with ``source``'s shared fields (:data:`LOW_LEVEL_SHARED`)."""
-    return validate(dataclasses.replace(low_level_preset(preset, agent), **{n: getattr(source, n) for n in LOW_LEVEL_SHARED}))
+    """``agent``'s preset with ``source``'s shared and broadcast fields (:data:`LOW_LEVEL_BROADCAST`)."""
+    return validate(dataclasses.replace(low_level_preset(preset, agent), **{n: getattr(source, n) for n in LOW_LEVEL_BROADCAST}))
 
 
 def pipeline_low_level(cfg: PipelineConfig, agent: str) -> LowLevelConfig:

@@ -19,7 +19,8 @@ observation carries the command of the next step.
 
 :func:`evaluate_commands` runs a trained controller on explicit commands with switches and
 reports per-channel tracking errors (used by ``low_level_train.py``);
-:func:`save_controller` / :func:`load_controller` store what deployment needs.
+:func:`save_controller` / :func:`load_controller` store what deployment needs;
+:func:`training_done` says when training ends (epochs or env-step budget).
 """
 
 from __future__ import annotations
@@ -46,6 +47,17 @@ NUM_CHANNELS = T.NUM_TASKS
 def smai(task_id: jax.Array, magnitude: jax.Array) -> jax.Array:
     """``g = m * e(u)`` over the ``K_g = 4`` channels (eq. `smai_signal`)."""
     return jax.nn.one_hot(task_id, NUM_CHANNELS, dtype=jnp.float32) * jnp.asarray(magnitude, jnp.float32)[..., None]
+
+
+def training_done(cfg: LowLevelConfig, epoch, env_steps):
+    """Whether a controller's training is over: its curriculum has run ``cfg.epochs`` epochs or
+    it has spent its env-step budget ``cfg.max_env_steps`` (when set).  Elementwise on Python
+    numbers, numpy or traced arrays (the group freezes a body inside its jitted step with it,
+    the drivers stop on it between chunks)."""
+    done = epoch >= cfg.epochs
+    if cfg.max_env_steps:
+        done = done | (env_steps >= cfg.max_env_steps)
+    return done
 
 
 def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool) -> jax.Array:

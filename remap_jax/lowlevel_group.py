@@ -12,8 +12,9 @@ group: observations get zeros at the end (normalised, still zeros), and the poli
 so the padded dimensions are 0 in every action, absent from the log-probabilities and from the
 target entropy: the same SAC as the body's own.  Each body keeps its own env stack, reward,
 curriculum (:class:`remap_jax.lowlevel.SMAIWrapper`), replay rows (padded) and counters; a body
-whose curriculum has run its epochs stops stepping (``lax.cond``) and its learner is frozen while
-the others go on.  :func:`unpad` gives a body's controller at its own sizes, the same functions
+whose training is done (its epochs or its env-step budget,
+:func:`remap_jax.lowlevel.training_done`, checked after every step) stops stepping
+(``lax.cond``) and its learner is frozen while the others go on.  :func:`unpad` gives a body's controller at its own sizes, the same functions
 (``tests/test_lowlevel_group.py``), which :func:`remap_jax.lowlevel.save_controller` saves as
 any other.
 """
@@ -31,7 +32,7 @@ import optax
 
 from remap_jax import replay
 from remap_jax.config import LowLevelConfig, LowLevelGroupConfig, SACHParams, validate
-from remap_jax.lowlevel import make_low_level
+from remap_jax.lowlevel import make_low_level, training_done
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
 from remap_jax.sac.train import SACProgram, transition, update_scan
@@ -50,6 +51,7 @@ class GroupProgram(NamedTuple):
     init: Callable[[jax.Array, SACHParams], GroupState]
     run_chunk: Callable[[GroupState, SACHParams, int], tuple[GroupState, dict]]
     epochs: Callable[[GroupState], jax.Array]  # (B,) each body's curriculum epoch
+    done: Callable[[GroupState], jax.Array]  # (B,) bool, each body's training is over
     bodies: tuple[SACProgram, ...]  # each body's own program (its stacks, its unpadded agent)
     obs_sizes: tuple[int, ...]
     act_sizes: tuple[int, ...]
@@ -79,7 +81,6 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     act_sizes = tuple(int(p.stack.unwrapped.action_size) for p in progs)
     obs_max, act_max, n = max(obs_sizes), max(act_sizes), len(cfgs)
     masks = action_masks(act_sizes)
-    final_epochs = jnp.asarray([c.epochs for c in cfgs], jnp.int32)
 
     def agent_for(mask: jax.Array | None):
         return make_agent(obs_max, act_max, sac, mask)
@@ -96,6 +97,10 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     def epochs(state: GroupState) -> jax.Array:
         return jnp.stack([s.info["epoch"][0] for s in state.env_state])
 
+    def done(state: GroupState) -> jax.Array:
+        ep = epochs(state)
+        return jnp.stack([jnp.asarray(training_done(c, ep[b], state.env_steps[b])) for b, c in enumerate(cfgs)])
+
     def stacked(trees: Sequence):
         return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
 
@@ -103,7 +108,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         return jax.tree_util.tree_map(lambda a, o: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, o), new, old)
 
     def env_step(state: GroupState, key: jax.Array, random: bool) -> tuple[GroupState, dict]:
-        active = epochs(state) < final_epochs
+        active = ~done(state)
         keys = jax.random.split(key, n)
         env_states, rows, stats, metrics = [], [], [], []
         for b, prog in enumerate(progs):
@@ -146,7 +151,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
             return update_scan(agent_for(mask), sac, ag, buf, hp, k)
 
         new, m = jax.vmap(one)(state.agent, state.buffer, masks, jax.random.split(key, n))
-        return freeze(epochs(state) < final_epochs, new, state.agent), m
+        return freeze(~done(state), new, state.agent), m
 
     def run_chunk(state: GroupState, hp: SACHParams, n_steps: int) -> tuple[GroupState, dict]:
         """``n_steps`` vectorized steps of every body, each followed by the bodies' updates;
@@ -161,7 +166,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         state, metrics = jax.lax.scan(one, state, None, length=n_steps)
         return state, jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), metrics)
 
-    return GroupProgram(init, run_chunk, epochs, progs, obs_sizes, act_sizes, obs_max, act_max)
+    return GroupProgram(init, run_chunk, epochs, done, progs, obs_sizes, act_sizes, obs_max, act_max)
 
 
 # --------------------------------------------------------------------------- padding

@@ -12,6 +12,7 @@ import os
 import platform
 import subprocess
 import time
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,22 @@ def device_name() -> str:
     if d.platform == "cpu":
         return f"cpu ({os.cpu_count()} cores)"
     return d.device_kind
+
+
+def time_calls(call: Callable[[Any, int], Any], state: Any, repeats: int) -> tuple[Any, float, list[float]]:
+    """Wall seconds of ``call(state, i)``, each call's result the next one's ``state``: call 0
+    compiles (its seconds returned apart), calls ``1..repeats`` are timed, each blocked until
+    its result is ready.  Returns ``(last state, first call's seconds, the repeats' seconds)``
+    (the benchmark scripts' one timing loop)."""
+    t0 = time.perf_counter()
+    state = jax.block_until_ready(call(state, 0))
+    first_s = time.perf_counter() - t0
+    times = []
+    for i in range(1, repeats + 1):
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(call(state, i))
+        times.append(time.perf_counter() - t0)
+    return state, first_s, times
 
 
 class RunDir:

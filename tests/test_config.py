@@ -113,3 +113,21 @@ def test_replay_smaller_than_batch():
 def test_unknown_preset_and_agent():
     _raises("preset", lambda: get_preset("huge"))
     _raises("agent", lambda: low_level_preset("cpu", "simplified"))
+
+
+@pytest.mark.parametrize("budget", [-1, 2**31])
+def test_low_level_env_step_budget_out_of_range(budget):
+    cfg = dataclasses.replace(low_level_preset("smoke", "hopper"), max_env_steps=budget)
+    _raises("low_level.max_env_steps", lambda: validate(cfg))
+
+
+def test_low_level_training_ends_at_epochs_or_budget():
+    import numpy as np
+
+    from remap_jax.lowlevel import training_done
+
+    cfg = low_level_preset("smoke", "hopper")  # epochs 2, no budget
+    assert [training_done(cfg, e, 10**9) for e in (1, 2)] == [False, True]
+    cfg = dataclasses.replace(cfg, max_env_steps=100)
+    done = training_done(cfg, np.array([0, 0, 1, 2]), np.array([99, 100, 5, 0]))
+    assert done.tolist() == [False, True, False, True]

@@ -98,8 +98,8 @@ def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
 
 def test_pipeline_group_stage_wiring(tmp_path, monkeypatch):
     """``--low-level-group``: the bodies without a given controller are trained as one group
-    (every body with the shared overrides), each body's stage records its controller from the
-    group's folder, and the report counts each body's env steps once."""
+    (every body with the shared overrides and the budget), each body's stage records its
+    controller from the group's folder, and the report counts each body's env steps once."""
     import deploy_eval
     import low_level_group
     from rich.console import Console
@@ -123,12 +123,14 @@ def test_pipeline_group_stage_wiring(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "module_record", lambda d: (d, {"env_steps": 7}))
     monkeypatch.setattr(pipeline, "controller_record", lambda d: (d, {"env_steps": 1000}))
     agents = ("hopper", "walker2d", "ant")
-    argv = ["--preset", "smoke", "--out", str(tmp_path), "--low-level-group", "--low-level.sac.batch-size", "8"]
+    argv = ["--preset", "smoke", "--out", str(tmp_path), "--low-level-group", "--low-level.sac.batch-size", "8",
+            "--low-level.max-env-steps", "5000"]  # fmt: skip
     _, cfg, _ = parse(argv, "pipeline.py", lambda ns: get_preset(ns.preset, agents))
     stages = pipeline.run_stages(cfg, tmp_path, 0, "all", "given/meta", {"walker2d": "given/walker2d"}, Console())
     group, group_out, resume = calls["group"]
     assert [c.env.name for c in group.bodies] == ["hopper", "ant"] and not resume
-    assert [c.sac.batch_size for c in group.bodies] == [8, 8] and group.bodies[1].epochs == get_preset("smoke", ("ant",)).low_level.epochs
+    assert [(c.sac.batch_size, c.max_env_steps) for c in group.bodies] == [(8, 5000)] * 2
+    assert group.bodies[1].epochs == get_preset("smoke", ("ant",)).low_level.epochs
     assert stages.stopped is None and group_out == tmp_path / "low_level" / "group" / "run"
     assert stages.records["low_level/ant"]["source"] == str(group_out / "ant") and stages.records["low_level/ant"]["env_steps"] == 200
     assert stages.records["low_level/walker2d"] == {**stages.records["low_level/walker2d"], "source": "given/walker2d", "trained": False}
@@ -265,13 +267,18 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     np.testing.assert_array_equal(
         again.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"], ctl.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
     )
-    # ... with one more epoch: a training-schedule field may change (and is recorded), the body may not
+    # ... with more epochs than one chunk can run and an env-step budget of its prefill and one
+    # chunk: training-schedule fields may change (and are recorded), the body may not; the
+    # budget ends the run (between chunks) before the epochs do
+    budget = nxt["env_steps"] + 4 * 10
     more = low_level_train.main(
-        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(out), "--epochs", str(meta["epochs"] + 1)]
+        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(out), "--epochs", "1000", "--max-env-steps", str(budget)]
     )  # a run dir is found to hold its controller/
-    assert more["continued_from"]["changed"] == {"epochs": [2, meta["epochs"] + 1]}
+    assert more["continued_from"]["changed"] == {"epochs": [2, 1000], "max_env_steps": [0, budget]}
     assert more["continued_from"]["from"] == str(out / "controller")
-    assert more["finished"] and more["epochs_done"] >= meta["epochs"] + 1 and more["env_steps"] > nxt["env_steps"]
+    assert more["finished"] and more["budget_reached"] and more["env_steps"] == budget and meta["epochs"] <= more["epochs_done"] < 1000
+    assert len((tmp_path / "more" / "metrics.jsonl").read_text().splitlines()) == 1
+    assert not res["budget_reached"]
     with pytest.raises(ConfigMismatchError, match=r"sac\.hidden"):
         low_level_train.main([*argv[:-1], str(tmp_path / "wider"), "--continue-from", str(first_ctl), "--sac.hidden", "64", "64"])
     assert not (tmp_path / "wider").exists()  # refused before the run dir is made

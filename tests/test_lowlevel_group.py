@@ -133,19 +133,26 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
         np.testing.assert_array_equal(first_layer(placed)[prog.obs_sizes[b] :], first_layer(fresh)[prog.obs_sizes[b] :])
     assert prog.obs_sizes[0] < prog.obs_size  # hopper has padding rows to keep
 
-    # a new group goes on from a saved controller (hopper, finished: it stays frozen) and starts ant afresh
+    # a new group goes on from a saved controller (hopper, finished: it stays frozen) and starts
+    # ant afresh, with an env-step budget of its prefill and 5 steps: ant stops inside the first
+    # chunk, exactly there, having learned after each of its steps but the last
     out2 = tmp_path / "group2"
     hopper_dir, hopper_rec = controller_record(out / "hopper")
+    budget = sac.num_envs * (sac.prefill_steps + 5)
     argv2 = ["--agents", *AGENTS, "--preset", "smoke", "--out", str(out2), "--max-wall-s", "1e-6"]
-    second = low_level_group.main([*argv2, "--continue-from", f"hopper={out / 'hopper'}"])
+    second = low_level_group.main([*argv2, "--max-env-steps", str(budget), "--continue-from", f"hopper={out / 'hopper'}"])
     assert second["bodies"]["hopper"]["continued_from"]["env_steps"] == hopper_rec["env_steps"]
     assert second["bodies"]["hopper"]["env_steps"] == hopper_rec["env_steps"] + sac.num_envs * sac.prefill_steps
-    assert (
-        second["bodies"]["ant"]["env_steps"] == sac.num_envs * (sac.prefill_steps + 10) and "continued_from" not in second["bodies"]["ant"]
-    )
-    row = json.loads((out2 / "metrics.jsonl").read_text().splitlines()[0])
+    ant = second["bodies"]["ant"]
+    assert ant["env_steps"] == budget and ant["finished"] and ant["budget_reached"] and "continued_from" not in ant
+    assert ant["epochs_done"] < group.bodies[1].epochs and second["finished"]
+    rows2 = [json.loads(line) for line in (out2 / "metrics.jsonl").read_text().splitlines()]
+    row = rows2[0]
+    assert len(rows2) == 1 and row["ant/env_steps"] == budget and row["ant/grad_steps"] == 4
     assert row["hopper/epoch"] == hopper_rec["epochs"] and row["hopper/grad_steps"] == int(unpad(prog, state, 0).grad_steps)
-    again = load_controller(*controller_record(out2 / "hopper")[:1], group.bodies[0], prog.obs_sizes[0], prog.act_sizes[0])
+    again_dir, again_rec = controller_record(out2 / "hopper")  # saved with the run's budget (every body's)
+    assert again_rec["config"]["max_env_steps"] == budget
+    again = load_controller(again_dir, from_dict(LowLevelConfig, again_rec["config"]), prog.obs_sizes[0], prog.act_sizes[0])
     for x, y in zip(jax.tree_util.tree_leaves(again), jax.tree_util.tree_leaves(unpad(prog, state, 0)), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # an AGENT=DIR for a body not in the group is refused before anything is written
