@@ -6,12 +6,12 @@
 The program is :func:`remap_jax.lowlevel.make_low_level` (SAC on the SMAI-wrapped, vmapped MJX
 body), run in jitted chunks of ``chunk_steps`` vectorized env steps until the curriculum has
 run ``epochs`` epochs, or until ``--max-env-steps`` (a budget, prefill included; checked
-between chunks) is spent, whichever comes first.  Writes ``config.json``, ``metrics.jsonl`` (reward, tracking error,
-epoch, horizon, losses, env steps, wall time), TensorBoard events, orbax checkpoints
-(``--resume`` continues from the newest), and at the end: ``controller/`` (what deployment
-loads), ``eval_commands.json`` (per-channel tracking error on fixed commands and on a schedule
-with switches), ``reward_curve.png`` and ``command_tracking.png`` (also after a stop by
-``--max-wall-s``, with ``finished: false``).
+between chunks) is spent, whichever comes first.  Writes ``config.json``, ``metrics.jsonl``
+(reward, tracking error, epoch, horizon, losses, env steps, wall time), TensorBoard events,
+orbax checkpoints (``--resume`` continues from the newest), and at the end: ``controller/``
+(what deployment loads), ``eval_commands.json`` (per-channel tracking error on fixed commands
+and on a schedule with switches), ``reward_curve.png`` and ``command_tracking.png`` (also after
+a stop by ``--max-wall-s``, with ``finished: false``).
 
 ``--continue-from DIR/controller`` goes on from a saved controller when the run's checkpoints
 (which hold the replay buffer, too large to carry between machines) are gone: the agent

@@ -341,9 +341,8 @@ class PipelineConfig:
     """All stages; ``agents`` are the bodies the pipeline runs on.  ``low_level`` is the first
     agent's controller config; its ``sac``, ``chunk_steps``, ``checkpoint_every`` and
     ``max_env_steps`` (with their overrides, :data:`LOW_LEVEL_BROADCAST`) apply to every body
-    (:func:`pipeline_low_level`).  ``low_level_group``: train the
-    bodies' controllers side by side as one program (:mod:`remap_jax.lowlevel_group`) instead of
-    one after another."""
+    (:func:`pipeline_low_level`).  ``low_level_group``: train the bodies' controllers side by
+    side as one program (:mod:`remap_jax.lowlevel_group`) instead of one after another."""
 
     preset: str = "cpu"
     agents: tuple[str, ...] = BODIES
