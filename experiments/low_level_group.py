@@ -9,8 +9,9 @@ Each body keeps its own preset (env, reward, curriculum, epochs) from
 updates are one ``vmap`` (on a GPU, where an update is bound by kernel latency, ``B`` bodies
 cost about the launches of one).  Overrides may change only ``--sac.*``, ``--chunk-steps``,
 ``--checkpoint-every`` and ``--max-env-steps`` (each body's own budget, checked after every
-step), which apply to every body.  A body whose curriculum has run its epochs, or which has
-spent its budget, stops and waits, frozen, for the others.
+step; ``--paper-budget`` gives each body the paper's env steps for it instead), which apply
+to every body.  A body whose curriculum has run its epochs, or which has spent its budget,
+stops and waits, frozen, for the others.
 
 Writes ``config.json`` (every body's config), ``metrics.jsonl`` (per body ``<agent>/<metric>``),
 TensorBoard events and orbax checkpoints (``--resume`` continues from the newest); at the end,
@@ -50,6 +51,7 @@ from remap_jax.config import (
     LowLevelGroupConfig,
     SACHParams,
     low_level_preset,
+    paper_budget,
     shared_low_level,
     to_dict,
     validate,
@@ -76,9 +78,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--agents", nargs="+", required=True, choices=BODIES)
         p.add_argument("--continue-from", nargs="*", default=[], metavar="AGENT=DIR", help="saved controllers to start bodies from")
+        p.add_argument("--paper-budget", action="store_true", help="each body's budget the paper's env steps for it")
 
     run, first, ns = parse(argv, "low_level_group.py", lambda ns: low_level_preset(ns.preset, ns.agents[0]), add)
     group = group_config(run.preset, ns.agents, first)
+    if ns.paper_budget:
+        group = LowLevelGroupConfig(tuple(paper_budget(c) for c in group.bodies))
     sources = dict(item.split("=", 1) for item in ns.continue_from if "=" in item)
     if len(sources) != len(ns.continue_from) or set(sources) - set(ns.agents):
         raise ConfigError("continue_from", ns.continue_from, f"AGENT=DIR items with AGENT one of --agents {ns.agents}")

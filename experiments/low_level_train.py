@@ -6,7 +6,8 @@
 The program is :func:`remap_jax.lowlevel.make_low_level` (SAC on the SMAI-wrapped, vmapped MJX
 body), run in jitted chunks of ``chunk_steps`` vectorized env steps until the curriculum has
 run ``epochs`` epochs, or until ``--max-env-steps`` (a budget, prefill included; checked
-between chunks) is spent, whichever comes first.  Writes ``config.json``, ``metrics.jsonl``
+between chunks; ``--paper-budget``: the paper's env steps for the body) is spent, whichever
+comes first.  Writes ``config.json``, ``metrics.jsonl``
 (reward, tracking error, epoch, horizon, losses, env steps, wall time), TensorBoard events,
 orbax checkpoints (``--resume`` continues from the newest), and at the end: ``controller/``
 (what deployment loads), ``eval_commands.json`` (per-channel tracking error on fixed commands
@@ -37,7 +38,7 @@ import numpy as np
 from remap_jax import plots
 from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, to_dict
+from remap_jax.config import BODIES, CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, SACHParams, low_level_preset, paper_budget, to_dict
 from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.lowlevel import (
     CONTROLLER_DIR,
@@ -93,8 +94,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--agent", required=True, choices=BODIES)
 
         p.add_argument("--continue-from", default=None, help="a saved controller/ or its run dir (see the module docstring)")
+        p.add_argument("--paper-budget", action="store_true", help="the paper's env steps for the body as --max-env-steps")
 
     run, cfg, ns = parse(argv, "low_level_train.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
+    if ns.paper_budget:
+        cfg = paper_budget(cfg)
     return train(cfg, Path(run.out), run.seed, run.resume, run.max_wall_s, ns.continue_from)
 
 

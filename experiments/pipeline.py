@@ -45,14 +45,22 @@ import envs
 from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, TASK_NAMES, ConfigError, LowLevelGroupConfig, PipelineConfig, get_preset, pipeline_low_level
+from remap_jax.config import (
+    BODIES,
+    PAPER_ENV_STEPS,
+    TASK_NAMES,
+    ConfigError,
+    LowLevelGroupConfig,
+    PipelineConfig,
+    get_preset,
+    pipeline_low_level,
+)
 from remap_jax.lowlevel import CONTROLLER_DIR, controller_record
 from remap_jax.meta import MODULE_DIR, module_record
 from remap_jax.runlog import RunDir, device_name, markdown_table
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
 PAPER_HALFCHEETAH = {"goal_mse_mean": 2.16, "goal_mse_final": 0.005, "vel_mse_mean": 0.34, "vel_mse_first10": 1.58, "vel_mse_final": 0.157}
-PAPER_ENV_STEPS = {"meta": 16.0e6, "halfcheetah": 5.99e6, "ant": 3.30e6, "walker2d": 6.87e6, "hopper": 5.52e6, "deploy_adaptation": 0.40e6}
 
 
 def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:

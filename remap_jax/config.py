@@ -24,6 +24,9 @@ from flax import struct
 
 ALL_ENVS: tuple[str, ...] = ("simplified", "hopper", "walker2d", "halfcheetah", "ant")
 BODIES: tuple[str, ...] = ALL_ENVS[1:]
+# env steps the paper spent per stage (its tables; the low-level ones are to convergence)
+PAPER_ENV_STEPS: dict[str, float] = {"meta": 16.0e6, "halfcheetah": 5.99e6, "ant": 3.30e6, "walker2d": 6.87e6, "hopper": 5.52e6,
+                                     "deploy_adaptation": 0.40e6}  # fmt: skip
 TASK_NAMES: tuple[str, ...] = (
     "goal_forward",
     "goal_backward",
@@ -350,6 +353,8 @@ class PipelineConfig:
     low_level: LowLevelConfig = field(default_factory=LowLevelConfig)
     deploy: DeployConfig = field(default_factory=DeployConfig)
     low_level_group: bool = False
+    # every body's env-step budget the paper's env steps for it (:func:`paper_budget`)
+    paper_budgets: bool = False
 
 
 # --------------------------------------------------------------------------- validation
@@ -568,8 +573,11 @@ def validate_pipeline(cfg: PipelineConfig) -> None:
     validate_meta(cfg.meta)
     validate_low_level(cfg.low_level)
     validate_deploy(cfg.deploy)
-    if not isinstance(cfg.low_level_group, bool):
-        raise ConfigError("low_level_group", cfg.low_level_group, "true or false")
+    for name in ("low_level_group", "paper_budgets"):
+        if not isinstance(getattr(cfg, name), bool):
+            raise ConfigError(name, getattr(cfg, name), "true or false")
+    if cfg.paper_budgets and cfg.low_level.max_env_steps:
+        raise ConfigError("low_level.max_env_steps", cfg.low_level.max_env_steps, "0 with paper_budgets (the paper's env steps set it)")
 
 
 _VALIDATORS = {
@@ -696,10 +704,20 @@ def shared_low_level(preset: str, agent: str, source: LowLevelConfig) -> LowLeve
     return validate(dataclasses.replace(low_level_preset(preset, agent), **{n: getattr(source, n) for n in LOW_LEVEL_BROADCAST}))
 
 
+def paper_budget(cfg: LowLevelConfig) -> LowLevelConfig:
+    """``cfg`` with the paper's env steps for its body as the env-step budget
+    (:data:`PAPER_ENV_STEPS`; a body then stops there or at its epochs, whichever comes first)."""
+    if cfg.max_env_steps:
+        raise ConfigError("max_env_steps", cfg.max_env_steps, "0 with the paper's budget (it sets the budget)")
+    return validate(dataclasses.replace(cfg, max_env_steps=int(PAPER_ENV_STEPS[cfg.env.name])))
+
+
 def pipeline_low_level(cfg: PipelineConfig, agent: str) -> LowLevelConfig:
     """The controller config the pipeline trains ``agent`` with: :func:`shared_low_level` from
-    ``cfg.low_level``; the first agent's is ``cfg.low_level`` itself."""
-    return cfg.low_level if agent == cfg.agents[0] else shared_low_level(cfg.preset, agent, cfg.low_level)
+    ``cfg.low_level``; the first agent's is ``cfg.low_level`` itself; with ``paper_budgets``
+    the paper's env steps for the body as its budget."""
+    low = cfg.low_level if agent == cfg.agents[0] else shared_low_level(cfg.preset, agent, cfg.low_level)
+    return paper_budget(low) if cfg.paper_budgets else low
 
 
 def low_level_group_preset(preset: str, agents: Sequence[str]) -> LowLevelGroupConfig:

@@ -131,3 +131,16 @@ def test_low_level_training_ends_at_epochs_or_budget():
     cfg = dataclasses.replace(cfg, max_env_steps=100)
     done = training_done(cfg, np.array([0, 0, 1, 2]), np.array([99, 100, 5, 0]))
     assert done.tolist() == [False, True, False, True]
+
+
+def test_paper_budgets_are_the_paper_env_steps_per_body():
+    from remap_jax.config import PAPER_ENV_STEPS, paper_budget, pipeline_low_level
+
+    assert paper_budget(low_level_preset("paper", "hopper")).max_env_steps == 5_520_000
+    assert paper_budget(low_level_preset("smoke", "ant")).max_env_steps == 3_300_000
+    _raises("max_env_steps", lambda: paper_budget(dataclasses.replace(low_level_preset("smoke", "ant"), max_env_steps=10)))
+    cfg = dataclasses.replace(get_preset("smoke", ("hopper", "walker2d", "ant")), paper_budgets=True)
+    validate(cfg)
+    assert {a: pipeline_low_level(cfg, a).max_env_steps for a in cfg.agents} == {a: int(PAPER_ENV_STEPS[a]) for a in cfg.agents}
+    both = dataclasses.replace(cfg, low_level=dataclasses.replace(cfg.low_level, max_env_steps=100))
+    _raises("low_level.max_env_steps", lambda: validate(both))

@@ -286,6 +286,23 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
         low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 
 
+def test_paper_budget_flags_give_each_body_the_paper_env_steps(tmp_path, monkeypatch):
+    import low_level_group
+    import low_level_train
+
+    seen = {}
+    monkeypatch.setattr(low_level_group, "train", lambda group, *a: seen.setdefault("group", group))
+    monkeypatch.setattr(low_level_train, "train", lambda cfg, *a: seen.setdefault("alone", cfg))
+    low_level_group.main(["--agents", "hopper", "ant", "--preset", "smoke", "--out", str(tmp_path / "g"), "--paper-budget"])
+    assert [c.max_env_steps for c in seen["group"].bodies] == [5_520_000, 3_300_000]
+    low_level_train.main(["--agent", "walker2d", "--preset", "smoke", "--out", str(tmp_path / "a"), "--paper-budget"])
+    assert seen["alone"].max_env_steps == 6_870_000
+    with pytest.raises(ConfigError, match="max_env_steps"):  # one budget or the other
+        low_level_train.main(
+            ["--agent", "walker2d", "--preset", "smoke", "--out", str(tmp_path / "b"), "--paper-budget", "--max-env-steps", "9"]
+        )
+
+
 def test_meta_hparams_parse_with_clear_errors():
     import meta_train
 
