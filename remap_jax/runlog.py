@@ -157,9 +157,16 @@ def update_markdown_section(path: str | Path, section: str, body: str, title: st
 
 
 def markdown_table(rows: list[dict[str, Any]], columns: list[str]) -> str:
+    """A markdown table of ``rows`` (missing and ``None`` values empty, counts with thousands
+    separators, floats to 3 significant digits below 100)."""
+
     def fmt(v: Any) -> str:
+        if v is None:
+            return ""
         if isinstance(v, float):
             return f"{v:,.0f}" if abs(v) >= 100 else f"{v:.3g}"
+        if isinstance(v, int) and not isinstance(v, bool):
+            return f"{v:,}"
         return str(v)
 
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]

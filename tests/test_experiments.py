@@ -10,7 +10,7 @@ import pytest
 
 from remap_jax.checkpoint import CheckpointNotFoundError, ConfigMismatchError
 from remap_jax.config import ConfigError
-from remap_jax.runlog import RunDirError, update_markdown_section
+from remap_jax.runlog import RunDirError, markdown_table, update_markdown_section
 
 
 def test_bench_envs_smoke(tmp_path):
@@ -178,6 +178,11 @@ def test_cli_override_and_validation(tmp_path):
     assert cfg.meta.context_len == 4
     with pytest.raises(ConfigError, match=r"meta\.context_len"):
         parse(["--preset", "smoke", "--out", str(tmp_path), "--meta.context-len", "400"], "t", lambda ns: get_preset(ns.preset))
+
+
+def test_markdown_table_formats_counts_floats_and_missing_values():
+    text = markdown_table([{"a": 2149154, "b": 0.12345, "c": None}, {"a": True, "b": 38.1e6}], ["a", "b", "c"])
+    assert text.splitlines() == ["| a | b | c |", "|---|---|---|", "| 2,149,154 | 0.123 |  |", "| True | 38,100,000 |  |"]
 
 
 def test_markdown_section_update(tmp_path):
