@@ -292,7 +292,10 @@ class LowLevelConfig:
     # alive in both forms (without it, ending the episode early would pay).
     reward: Literal["squared", "absolute"] = "squared"
     action_cost: float = 0.05
-    healthy_bonus: float = 1.0
+    # 10, not 1: at 1 a Hopper learned to fall faster than random actions do (episodes of 12-16
+    # steps against about 25), since ending the episode ended the penalty (docs/results.md,
+    # "Healthy bonus"); with squared errors 10 keeps a step alive worth it within 3.2 of the command
+    healthy_bonus: float = 10.0
     # first episode of each training env cut at a random length in [1, H]: episodes then end
     # spread over time rather than in waves of num_envs, so the epoch advances smoothly
     stagger_starts: bool = False
