@@ -14,9 +14,9 @@ target entropy: the same SAC as the body's own.  Each body keeps its own env sta
 curriculum (:class:`remap_jax.lowlevel.SMAIWrapper`), replay rows (padded) and counters; a body
 whose training is done (its epochs or its env-step budget,
 :func:`remap_jax.lowlevel.training_done`, checked after every step) stops stepping
-(``lax.cond``) and its learner is frozen while the others go on.  :func:`unpad` gives a body's controller at its own sizes, the same functions
-(``tests/test_lowlevel_group.py``), which :func:`remap_jax.lowlevel.save_controller` saves as
-any other.
+(``lax.cond``) and its learner is frozen while the others go on.  :func:`unpad` gives a body's
+controller at its own sizes, the same functions (``tests/test_lowlevel_group.py``), which
+:func:`remap_jax.lowlevel.save_controller` saves as any other.
 """
 
 from __future__ import annotations
