@@ -49,15 +49,19 @@ def smai(task_id: jax.Array, magnitude: jax.Array) -> jax.Array:
     return jax.nn.one_hot(task_id, NUM_CHANNELS, dtype=jnp.float32) * jnp.asarray(magnitude, jnp.float32)[..., None]
 
 
+def budget_spent(cfg: LowLevelConfig, env_steps):
+    """Whether ``env_steps`` has reached the env-step budget ``cfg.max_env_steps`` (never, when
+    there is none: ``env_steps < 0``, all false in the input's shape and type).  Elementwise on
+    Python numbers, numpy or traced arrays."""
+    return env_steps >= cfg.max_env_steps if cfg.max_env_steps else env_steps < 0
+
+
 def training_done(cfg: LowLevelConfig, epoch, env_steps):
     """Whether a controller's training is over: its curriculum has run ``cfg.epochs`` epochs or
-    it has spent its env-step budget ``cfg.max_env_steps`` (when set).  Elementwise on Python
-    numbers, numpy or traced arrays (the group freezes a body inside its jitted step with it,
-    the drivers stop on it between chunks)."""
-    done = epoch >= cfg.epochs
-    if cfg.max_env_steps:
-        done = done | (env_steps >= cfg.max_env_steps)
-    return done
+    it has spent its env-step budget (:func:`budget_spent`).  Elementwise on Python numbers,
+    numpy or traced arrays (the group freezes a body inside its jitted step with it, the
+    drivers stop on it between chunks)."""
+    return (epoch >= cfg.epochs) | budget_spent(cfg, env_steps)
 
 
 def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool) -> jax.Array:
