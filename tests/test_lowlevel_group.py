@@ -53,10 +53,11 @@ def test_masked_agent_counts_only_the_kept_dimensions_in_the_target_entropy():
     k = jax.random.split(jax.random.PRNGKey(1), 4)
     batch = L.Transition(jax.random.normal(k[0], (16, 6)), jax.random.uniform(k[1], (16, 4)) * mask, jnp.ones(16),
                          jax.random.normal(k[2], (16, 6)), jnp.zeros(16), jnp.zeros(16))  # fmt: skip
-    upd, info = agent.update(state, batch, hp, k[3])
-    # update() evaluates the alpha loss with the updated actor, its third key and normalised observations
-    k_al = jax.random.split(k[3], 3)[2]
-    _, logp = sample_action(agent.actor, upd.actor_params, agent.normalize(state, batch.obs), k_al, mask)
+    _, info = agent.update(state, batch, hp, k[3])
+    # update() fits the temperature on the actor loss's sample: the actor before its step, the
+    # second key, normalised observations
+    k_a = jax.random.split(k[3], 2)[1]
+    _, logp = sample_action(agent.actor, state.actor_params, agent.normalize(state, batch.obs), k_a, mask)
     want = float(jnp.mean(jnp.exp(state.log_alpha) * (-logp - (-0.5 * 2))))  # 2 kept dimensions, not 4
     np.testing.assert_allclose(float(info["alpha_loss"]), want, rtol=1e-5, atol=1e-6)
 

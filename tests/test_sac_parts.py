@@ -78,15 +78,16 @@ def test_critic_actor_alpha_losses_by_hand():
     assert float(loss) == pytest.approx(hand, rel=1e-5)
     assert float(info["target_mean"]) == pytest.approx(y.mean(), rel=1e-5)
 
-    a_loss, _ = L.actor_loss(actor_params, cp, log_alpha, t, key, actor, critic)
+    a_loss, (_, a_logp) = L.actor_loss(actor_params, cp, log_alpha, t, key, actor, critic)
     a, logp = (np.asarray(v, np.float64) for v in sample_action(actor, actor_params, t.obs, key))
     qa = np.min(np.concatenate([np.asarray(t.obs), a], axis=1) @ wc.T + bc, axis=1)
     assert float(a_loss) == pytest.approx(np.mean(0.2 * logp - qa), rel=1e-5)
+    np.testing.assert_allclose(np.asarray(a_logp), logp, rtol=1e-5)  # the sample the temperature is fitted on
 
     # temperature: entropy below a high target -> the gradient raises log alpha
-    al, _ = L.alpha_loss(log_alpha, actor_params, t, key, jnp.float32(5.0), actor)
+    al, _ = L.alpha_loss(log_alpha, jnp.asarray(logp, jnp.float32), jnp.float32(5.0))
     assert float(al) == pytest.approx(np.mean(0.2 * (-logp - 5.0)), rel=1e-5)
-    g = jax.grad(lambda la: L.alpha_loss(la, actor_params, t, key, jnp.float32(5.0), actor)[0])(log_alpha)
+    g = jax.grad(lambda la: L.alpha_loss(la, jnp.asarray(logp, jnp.float32), jnp.float32(5.0))[0])(log_alpha)
     assert float(g) < 0
 
 
@@ -179,3 +180,37 @@ def test_flat_optimizer_unroll_and_stacked_critics_change_speed_not_numbers():
     np.testing.assert_allclose(params["flat"], params["default"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(params["unrolled"], params["default"], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(params["stacked"], params["default"], rtol=1e-5, atol=1e-6)
+
+
+def test_update_scan_is_its_updates_one_at_a_time():
+    """``update_scan`` draws all its batches in one sample and normalises them once; replaying
+    that sample's batches through ``update`` one by one (same keys, same statistics) must give
+    the same parameters and the mean of the per-update metrics."""
+    from jax.flatten_util import ravel_pytree
+
+    from remap_jax.config import SACConfig, SACHParams
+    from remap_jax.sac.agent import make_agent
+    from remap_jax.sac.train import update_scan
+
+    k = jax.random.split(jax.random.PRNGKey(2), 6)
+    n, hp = 128, SACHParams.default()
+    data = L.Transition(3.0 + 2.0 * jax.random.normal(k[0], (n, 3)), jax.random.uniform(k[1], (n, 2), minval=-1, maxval=1),
+                        jax.random.normal(k[2], (n,)), jax.random.normal(k[3], (n, 3)), jnp.zeros(n), jnp.zeros(n))  # fmt: skip
+    buf = replay.add(replay.init(jax.tree_util.tree_map(lambda x: x[0], data), n), data)
+    cfg = SACConfig(hidden=(8,), batch_size=16, grad_updates_per_step=3, normalize_observations=True)
+    agent = make_agent(3, 2, cfg)
+    start = agent.observe(agent.init(k[4], hp), data.obs)  # statistics far from (0, 1): normalising matters
+    scanned, m = jax.jit(lambda s: update_scan(agent, cfg, s, buf, hp, k[5]))(start)
+
+    k_s, k_up = jax.random.split(k[5])
+    rows = replay.sample(buf, k_s, 3 * 16)
+    state, infos = start, []
+    for i, key in enumerate(jax.random.split(k_up, 3)):
+        state, info = agent.update(state, jax.tree_util.tree_map(lambda x, i=i: x[16 * i : 16 * (i + 1)], rows), hp, key)
+        infos.append(info)
+    flat = ravel_pytree((state.actor_params, state.critic_params, state.target_params, state.log_alpha))[0]
+    np.testing.assert_allclose(ravel_pytree((scanned.actor_params, scanned.critic_params, scanned.target_params, scanned.log_alpha))[0],
+                               flat, rtol=1e-5, atol=1e-6)  # fmt: skip
+    assert int(scanned.grad_steps) == 3
+    for name in ("critic_loss", "actor_loss", "alpha_loss", "entropy"):
+        assert float(m[name]) == pytest.approx(np.mean([float(i[name]) for i in infos]), rel=1e-4, abs=1e-6)

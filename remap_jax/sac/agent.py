@@ -6,7 +6,8 @@ controllers and ``sac_train.py``), the high-level policy of :mod:`remap_jax.meta
 
 ``Agent`` is a set of pure functions over an :class:`AgentState` pytree:
 ``init(key, hp)``, ``update(state, batch, hp, key) -> (state, info)`` (one gradient step of the
-critic, actor and temperature, then the Polyak target update), ``observe(state, obs)`` (the
+critic, actor and temperature, then the Polyak target update), ``update_many(state, batches,
+hp, key)`` (a scan of such steps over stacked batches), ``observe(state, obs)`` (the
 running observation statistics, a no-op unless ``cfg.normalize_observations``), ``act`` and
 ``act_deterministic``.  Replay holds raw observations; they are normalised with the current
 statistics when sampled, as brax's SAC does.
@@ -43,6 +44,7 @@ class AgentState(NamedTuple):
 class Agent(NamedTuple):
     init: Callable[[jax.Array, SACHParams], AgentState]
     update: Callable[[AgentState, L.Transition, SACHParams, jax.Array], tuple[AgentState, dict]]
+    update_many: Callable[..., tuple[AgentState, dict]]
     observe: Callable[[AgentState, jax.Array], AgentState]
     act: Callable[[AgentState, jax.Array, jax.Array], jax.Array]
     act_deterministic: Callable[[AgentState, jax.Array], jax.Array]
@@ -94,26 +96,24 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
             stats, jnp.int32(0),
         )  # fmt: skip
 
-    def update(state: AgentState, batch: L.Transition, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
-        # data-parallel shards (cfg.data_shards > 1) average each gradient across shards, so
-        # every shard applies the same update to its copy of the parameters
-        k_c, k_a, k_al = jax.random.split(key, 3)
+    def step(state: AgentState, batch: L.Transition, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
+        # one gradient step on a batch whose observations are already normalised; data-parallel
+        # shards (cfg.data_shards > 1) average each gradient across shards, so every shard
+        # applies the same update to its copy of the parameters
+        k_c, k_a = jax.random.split(key)
         o_a, o_c, o_al = optimizers(hp, cfg.flat_optimizer)
-        batch = batch._replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
         (_, c_info), g = jax.value_and_grad(L.critic_loss, has_aux=True)(
             state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic, action_mask
         )
         upd, critic_opt = o_c.update(parallel.mean(g, cfg), state.critic_opt)
         critic_params = optax.apply_updates(state.critic_params, upd)
-        (_, a_info), g = jax.value_and_grad(L.actor_loss, has_aux=True)(
+        (_, (a_info, logp)), g = jax.value_and_grad(L.actor_loss, has_aux=True)(
             state.actor_params, critic_params, state.log_alpha, batch, k_a, actor, critic, action_mask
         )
         upd, actor_opt = o_a.update(parallel.mean(g, cfg), state.actor_opt)
         actor_params = optax.apply_updates(state.actor_params, upd)
         target_entropy = -hp.target_entropy_scale * act_dims
-        (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(
-            state.log_alpha, actor_params, batch, k_al, target_entropy, actor, action_mask
-        )
+        (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(state.log_alpha, logp, target_entropy)
         upd, alpha_opt = o_al.update(parallel.mean(g, cfg), state.alpha_opt)
         log_alpha = optax.apply_updates(state.log_alpha, upd)
         state = state._replace(
@@ -122,10 +122,24 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
         )  # fmt: skip
         return state, {**c_info, **a_info, **al_info}
 
+    def normalize_batch(state: AgentState, batch: L.Transition) -> L.Transition:
+        return batch._replace(obs=normalize(state, batch.obs), next_obs=normalize(state, batch.next_obs))
+
+    def update(state: AgentState, batch: L.Transition, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
+        return step(state, normalize_batch(state, batch), hp, key)
+
+    def update_many(state: AgentState, batches: L.Transition, hp: SACHParams, key: jax.Array, unroll: int = 1) -> tuple[AgentState, dict]:
+        """One update per batch of ``batches`` (leaves ``(n, batch, ...)``) as a scan; the
+        observations are normalised once, up front, since no update changes the statistics.
+        The metrics are stacked per update."""
+        n = jax.tree_util.tree_leaves(batches)[0].shape[0]
+        xs = (normalize_batch(state, batches), jax.random.split(key, n))
+        return jax.lax.scan(lambda st, x: step(st, x[0], hp, x[1]), state, xs, unroll=min(unroll, n))
+
     def act(state: AgentState, obs: jax.Array, key: jax.Array) -> jax.Array:
         return sample_action(actor, state.actor_params, normalize(state, obs), key, action_mask)[0]
 
     def act_deterministic(state: AgentState, obs: jax.Array) -> jax.Array:
         return mean_action(actor, state.actor_params, normalize(state, obs), action_mask)
 
-    return Agent(init, update, observe, act, act_deterministic, normalize, actor, critic)
+    return Agent(init, update, update_many, observe, act, act_deterministic, normalize, actor, critic)

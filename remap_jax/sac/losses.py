@@ -60,27 +60,21 @@ def actor_loss(
     actor: Actor,
     critic: TwinCritic,
     action_mask: jax.Array | None = None,
-) -> tuple[jax.Array, dict]:
-    """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``, ``a ~ pi`` reparameterized."""
+) -> tuple[jax.Array, tuple[dict, jax.Array]]:
+    """``E[alpha log pi(a|s) - min_i Q_i(s, a)]``, ``a ~ pi`` reparameterized; the aux is
+    ``(info, log pi(a|s))``, the log-probabilities for :func:`alpha_loss`."""
     a, logp = sample_action(actor, actor_params, t.obs, key, action_mask)
     q = jnp.min(critic.apply(critic_params, t.obs, a), axis=-1)
     alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))
     loss = jnp.mean(alpha * logp - q)
-    return loss, {"actor_loss": loss, "entropy": -jnp.mean(logp)}
+    return loss, ({"actor_loss": loss, "entropy": -jnp.mean(logp)}, logp)
 
 
-def alpha_loss(
-    log_alpha: jax.Array,
-    actor_params,
-    t: Transition,
-    key: jax.Array,
-    target_entropy: jax.Array,
-    actor: Actor,
-    action_mask: jax.Array | None = None,
-) -> tuple[jax.Array, dict]:
-    """``E[alpha (-log pi(a|s) - target_entropy)]`` with the policy held fixed: alpha grows
-    when the entropy is below its target and shrinks above it."""
-    _, logp = sample_action(actor, actor_params, t.obs, key, action_mask)
+def alpha_loss(log_alpha: jax.Array, logp: jax.Array, target_entropy: jax.Array) -> tuple[jax.Array, dict]:
+    """``E[alpha (-log pi(a|s) - target_entropy)]`` over log-probabilities ``logp`` of actions
+    drawn from the policy (held fixed): alpha grows when the entropy is below its target and
+    shrinks above it.  The update passes the actor loss's own sample, so the temperature needs
+    no policy evaluation of its own."""
     alpha = jnp.exp(log_alpha)
     loss = jnp.mean(alpha * jax.lax.stop_gradient(-logp - target_entropy))
     return loss, {"alpha_loss": loss, "alpha": alpha}

@@ -65,14 +65,14 @@ def update_scan(
     agent: Agent, cfg: SACConfig, agent_state: AgentState, buffer: replay.ReplayState, hp: SACHParams, key: jax.Array
 ) -> tuple[AgentState, dict]:
     """``cfg.grad_updates_per_step`` updates on fresh uniform batches of ``buffer`` (one scan,
-    unrolled ``cfg.update_unroll`` times); the metrics are their means."""
-
-    def one(a: AgentState, k: jax.Array) -> tuple[AgentState, dict]:
-        k_s, k_up = jax.random.split(k)
-        return agent.update(a, replay.sample(buffer, k_s, cfg.batch_size), hp, k_up)
-
-    keys = jax.random.split(key, cfg.grad_updates_per_step)
-    agent_state, m = jax.lax.scan(one, agent_state, keys, unroll=min(cfg.update_unroll, cfg.grad_updates_per_step))
+    unrolled ``cfg.update_unroll`` times); the metrics are their means.  All the batches are
+    drawn in one sample, before the scan: one gather per replay field per env step instead of
+    one per update."""
+    n, b = cfg.grad_updates_per_step, cfg.batch_size
+    k_s, k_up = jax.random.split(key)
+    rows = replay.sample(buffer, k_s, n * b)
+    batches = jax.tree_util.tree_map(lambda x: x.reshape(n, b, *x.shape[1:]), rows)
+    agent_state, m = agent.update_many(agent_state, batches, hp, k_up, cfg.update_unroll)
     return agent_state, jax.tree_util.tree_map(jnp.mean, m)
 
 
