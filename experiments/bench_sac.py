@@ -129,7 +129,7 @@ def write_docs(rows: list[dict], preset: str) -> str:
     def options(r: dict) -> str:
         o = [f"unroll {r['unroll']}" if r.get("unroll", 1) > 1 else "", "flat Adam" if r.get("flat_optimizer") else "",
              "stacked critics" if r.get("stacked_critics") else "",
-             "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else ""]  # fmt: skip
+             "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else "", r.get("ours_code", "")]  # fmt: skip
         return ", ".join(x for x in o if x) or "default"
 
     table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"], "options": options(r),

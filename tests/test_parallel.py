@@ -59,8 +59,11 @@ CHILD = textwrap.dedent(
         out[f"on_{place}"] = {"env_steps": int(st.env_steps), "episodes": int(st.episodes), "buffer": int(st.buffer.size),
                               "eval_return": np.asarray(m["eval_return"]).tolist(), "critic_loss": np.asarray(m["critic_loss"]).tolist()}
     (a, ma), (b, mb) = runs["devices"], runs["vmap"]
-    out["agent_max_diff"] = float(jnp.max(jnp.abs(ravel_pytree(a.agent)[0] - ravel_pytree(b.agent)[0])))
-    out["agent_max_abs"] = float(jnp.max(jnp.abs(ravel_pytree(a.agent.actor_params)[0])))
+    # per leaf, the largest difference relative to the leaf's scale (at least 1): the running
+    # statistics' sums reach the hundreds, where one float32 rounding is already 1e-4
+    rel = jax.tree_util.tree_map(lambda x, y: float(jnp.max(jnp.abs(x - y)) / jnp.maximum(1.0, jnp.max(jnp.abs(x)))), a.agent, b.agent)
+    worst = max(((v, jax.tree_util.keystr(p)) for p, v in jax.tree_util.tree_leaves_with_path(rel)), key=lambda t: t[0])
+    out["agent_max_rel_diff"], out["agent_worst_leaf"] = worst
     out["buffer_max_diff"] = float(jnp.max(jnp.abs(a.buffer.data.obs - b.buffer.data.obs)))
     c = a.agent.obs_stats.count
     out["obs_count"] = int(c.hi) * 2**32 + int(c.lo)
@@ -119,7 +122,7 @@ def test_four_devices_equal_one_device():
     assert r["obs_count"] == 8 * 28  # the running statistics saw every shard's observations
     np.testing.assert_allclose(d["eval_return"], v["eval_return"], rtol=1e-5)
     np.testing.assert_allclose(d["critic_loss"], v["critic_loss"], rtol=1e-5)
-    assert r["agent_max_diff"] < 1e-5 * max(1.0, r["agent_max_abs"])
+    assert r["agent_max_rel_diff"] < 1e-5, r["agent_worst_leaf"]
     assert r["buffer_max_diff"] < 1e-5
     assert r["params_moved"] > 1e-4  # it did train
     assert "data" in r["sharding"]  # the env batch stayed split over the mesh
