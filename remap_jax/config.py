@@ -580,7 +580,10 @@ def validate_pipeline(cfg: PipelineConfig) -> None:
         if not isinstance(getattr(cfg, name), bool):
             raise ConfigError(name, getattr(cfg, name), "true or false")
     if cfg.paper_budgets and cfg.low_level.max_env_steps:
-        raise ConfigError("low_level.max_env_steps", cfg.low_level.max_env_steps, "0 with paper_budgets (the paper's env steps set it)")
+        raise ConfigError(
+            "low_level.max_env_steps", cfg.low_level.max_env_steps,
+            "0 with paper_budgets (the paper's env steps set it; --low-level.max-env-steps 0 clears a preset's)",
+        )  # fmt: skip
 
 
 _VALIDATORS = {
@@ -638,6 +641,7 @@ _BODY_CURRICULA = {
     ),
 }
 _BODY_EPOCHS = {"halfcheetah": 300, "ant": 1500, "walker2d": 3000, "hopper": 3000}
+CPU_LOW_LEVEL_ENV_STEPS = 300_000  # the `cpu` preset's env steps per body controller
 
 
 def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
@@ -695,7 +699,12 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
         )
     return LowLevelConfig(
         env=env_config(agent, horizon=max(horizons)),
-        epochs=max(20, int(_BODY_EPOCHS[agent] * scale)),
+        # an env-step budget ends every body's training (the epochs are a bound it reaches
+        # first): counted in epochs of 4 finished episodes, bodies that fall in 13-36 steps were
+        # done after about 20k env steps and 1,000 updates, and did not learn (docs/results.md,
+        # "The pipeline on Hopper, Walker2d and Ant"); 300k is where a Hopper learned to stay up
+        epochs=100_000,
+        max_env_steps=CPU_LOW_LEVEL_ENV_STEPS,
         rollouts_per_epoch=4,
         sac=SACConfig(hidden=(128, 128), num_envs=16, batch_size=256, replay_size=100_000, prefill_steps=50, grad_updates_per_step=1),
         curriculum=small,
@@ -711,7 +720,9 @@ def paper_budget(cfg: LowLevelConfig) -> LowLevelConfig:
     """``cfg`` with the paper's env steps for its body as the env-step budget
     (:data:`PAPER_ENV_STEPS`; a body then stops there or at its epochs, whichever comes first)."""
     if cfg.max_env_steps:
-        raise ConfigError("max_env_steps", cfg.max_env_steps, "0 with the paper's budget (it sets the budget)")
+        raise ConfigError(
+            "max_env_steps", cfg.max_env_steps, "0 with the paper's budget (it sets the budget; --max-env-steps 0 clears a preset's)"
+        )
     return validate(dataclasses.replace(cfg, max_env_steps=int(PAPER_ENV_STEPS[cfg.env.name])))
 
 
