@@ -37,6 +37,7 @@ from remap_jax.checkpoint import find_record, restore_frozen, save_frozen
 from remap_jax.config import ConfigError, DPMMHParams, MetaConfig, MetaHParams, SACHParams, validate
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
+from remap_jax.sac.train import update_scan
 
 
 class MetaSweep(NamedTuple):
@@ -172,15 +173,9 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         # 1. collect with SAC updates after every env step
         def on_step(ag, buf, row, k):
             buf = replay.add(buf, row)
-
-            def upd(ag, kk):
-                k_s, k_u = jax.random.split(kk)
-                rows = replay.sample(buf, k_s, local.batch_size)
-                return agent.update(ag, sac_batch(state.vae_params, rows), hp.sac, k_u)
-
-            n_up = cfg.sac.grad_updates_per_step
-            ag, info = jax.lax.scan(upd, ag, jax.random.split(k, n_up), unroll=min(cfg.sac.update_unroll, n_up))
-            return ag, buf, jax.tree_util.tree_map(jnp.mean, info)
+            # the encoder is frozen during collection: one pass gives every batch its latents
+            ag, info = update_scan(agent, local, ag, buf, hp.sac, k, prepare=lambda rows: sac_batch(state.vae_params, rows))
+            return ag, buf, info
 
         def collect(carry, k):
             ag, buf = carry

@@ -24,7 +24,7 @@ the curriculum that way); it must keep
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -62,15 +62,24 @@ def transition(s, a, ns) -> L.Transition:
 
 
 def update_scan(
-    agent: Agent, cfg: SACConfig, agent_state: AgentState, buffer: replay.ReplayState, hp: SACHParams, key: jax.Array
+    agent: Agent,
+    cfg: SACConfig,
+    agent_state: AgentState,
+    buffer: replay.ReplayState,
+    hp: SACHParams,
+    key: jax.Array,
+    prepare: Callable[[Any], L.Transition] | None = None,
 ) -> tuple[AgentState, dict]:
     """``cfg.grad_updates_per_step`` updates on fresh uniform batches of ``buffer`` (one scan,
     unrolled ``cfg.update_unroll`` times); the metrics are their means.  All the batches are
     drawn in one sample, before the scan: one gather per replay field per env step instead of
-    one per update."""
+    one per update.  ``prepare`` turns the sampled rows into transitions (e.g. the high-level
+    policy's observations with latents from the encoder, :mod:`remap_jax.meta`), once for all
+    the batches; the rows must be transitions already without it."""
     n, b = cfg.grad_updates_per_step, cfg.batch_size
     k_s, k_up = jax.random.split(key)
     rows = replay.sample(buffer, k_s, n * b)
+    rows = prepare(rows) if prepare is not None else rows
     batches = jax.tree_util.tree_map(lambda x: x.reshape(n, b, *x.shape[1:]), rows)
     agent_state, m = agent.update_many(agent_state, batches, hp, k_up, cfg.update_unroll)
     return agent_state, jax.tree_util.tree_map(jnp.mean, m)
