@@ -35,7 +35,7 @@ import numpy as np
 
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, SACConfig, SACHParams, env_config
+from remap_jax.config import BODIES, STD_HEADS, SACConfig, SACHParams, env_config
 from remap_jax.runlog import device_name, markdown_table, update_markdown_section
 from remap_jax.sac.train import make_train
 
@@ -91,7 +91,7 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
 
 def run_ours(
     name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1, flat: bool = False,
-    placement: str = "devices", stacked: bool = False,
+    placement: str = "devices", stacked: bool = False, std_head: str = "tanh_log_std",
 ) -> dict:  # fmt: skip
     """Our trainer; ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the
     batch (weak scaling: each shard keeps the preset's share), one shard per device or, with
@@ -103,7 +103,7 @@ def run_ours(
     cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
                     replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
                     normalize_observations=True, data_shards=shards, shard_placement=placement, update_unroll=unroll,
-                    flat_optimizer=flat, stacked_critics=stacked)  # fmt: skip
+                    flat_optimizer=flat, stacked_critics=stacked, std_head=std_head)  # fmt: skip
     prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
@@ -125,14 +125,25 @@ def run_ours(
             "first_epoch_s": stamps[0], "total_s": time.perf_counter() - t0, "finite": bool(np.isfinite(float(m["critic_loss"])))}  # fmt: skip
 
 
+def saved_rows(path: Path) -> list[dict]:
+    """The rows of a saved table with both trainers: a ``bench_sac.json`` list, or a dict that
+    keeps them under ``rows`` (the files in ``docs/data``)."""
+    data = json.loads(path.read_text())
+    rows = data if isinstance(data, list) else data.get("rows")
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and "ours" in r and "brax" in r for r in rows):
+        raise ValueError(f"{path}: no rows with both 'ours' and 'brax' (a bench_sac.json list, or a dict with 'rows')")
+    return rows
+
+
 def write_docs(rows: list[dict], preset: str) -> str:
     def options(r: dict) -> str:
         o = [f"unroll {r['unroll']}" if r.get("unroll", 1) > 1 else "", "flat Adam" if r.get("flat_optimizer") else "",
              "stacked critics" if r.get("stacked_critics") else "",
+             f"{r['std_head']} std" if r.get("std_head", "tanh_log_std") != "tanh_log_std" else "",
              "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else "", r.get("ours_code", "")]  # fmt: skip
         return ", ".join(x for x in o if x) or "default"
 
-    table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"], "options": options(r),
+    table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"], "options": options(r), "seed": r.get("seed", 0),
               "brax env steps/s": r["brax"]["env_steps_per_s"], "ours env steps/s": r["ours"]["env_steps_per_s"],
               "speed-up": r["ours"]["env_steps_per_s"] / r["brax"]["env_steps_per_s"],
               "brax grad updates/s": r["brax"]["grad_updates_per_s"], "ours grad updates/s": r["ours"]["grad_updates_per_s"],
@@ -192,10 +203,20 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--evals", type=int, default=None, help="evaluations per run (default: the preset's)")
         p.add_argument("--no-brax", action="store_true", help="our trainer only")
         p.add_argument("--no-docs", action="store_true")
-        p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_sac.json")
+        p.add_argument(
+            "--docs-from",
+            nargs="+",
+            default=None,
+            metavar="JSON",
+            help="only write the docs table from saved rows: bench_sac.json files (lists) or docs/data "
+            "files that keep them under 'rows', in this order",
+        )
         p.add_argument("--unroll", type=int, default=1, help="SACConfig.update_unroll for our trainer")
         p.add_argument("--flat-optimizer", action="store_true", help="SACConfig.flat_optimizer for our trainer")
         p.add_argument("--stacked-critics", action="store_true", help="SACConfig.stacked_critics for our trainer")
+        p.add_argument(
+            "--std-head", default="tanh_log_std", choices=STD_HEADS, help="SACConfig.std_head for our trainer (softplus: brax's)"
+        )
         p.add_argument("--placement", default="devices", choices=("devices", "vmap"), help="--scaling shards on devices or vmapped on one")
         p.add_argument(
             "--scaling",
@@ -210,7 +231,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
     if ns.docs_from:
-        rows = json.loads(Path(ns.docs_from).read_text())
+        rows = [r for f in ns.docs_from for r in saved_rows(Path(f))]
         print(write_docs(rows, run.preset))
         return rows
     patched = install_device_put_replicated()
@@ -222,9 +243,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     for name in ns.envs:
         for u in ns.updates or s["updates"]:
             steps = ns.env_steps or (s["env_steps"] if u <= 8 else s["env_steps"] // 10)
-            row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "drop_in_device_put_replicated": patched,
-                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                   "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll, flat=ns.flat_optimizer, stacked=ns.stacked_critics)}  # fmt: skip
+            row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "seed": run.seed, "drop_in_device_put_replicated": patched,
+                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics, "std_head": ns.std_head, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                   "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll, flat=ns.flat_optimizer, stacked=ns.stacked_critics,
+                                    std_head=ns.std_head)}  # fmt: skip
             print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
             if not ns.no_brax:
                 row["brax"] = run_brax(name, s, u, steps, run.seed)

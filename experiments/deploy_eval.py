@@ -164,7 +164,8 @@ def deploy(
         results[mode] = ev
         print(f"{agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "
               f"{ev['vel_mse_mean']:.3g} first10 {ev['vel_mse_first10']:.3g} final {ev['vel_mse_final']:.3g}; "
-              f"task accuracy {ev['task_accuracy']:.3f}; fall rate {ev['fall_rate']:.3f}")  # fmt: skip
+              f"task accuracy {ev['task_accuracy']:.3f}; fall rate {ev['fall_rate']:.3f}"
+              + (f" (median fall at low-level step {ev['fall_step_quartiles'][1]:.0f})" if ev["fall_step_quartiles"] else ""))  # fmt: skip
     return results
 
 

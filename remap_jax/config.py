@@ -35,6 +35,7 @@ TASK_NAMES: tuple[str, ...] = (
 )
 PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
 PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
+STD_HEADS: tuple[str, ...] = ("tanh_log_std", "softplus")  # SACConfig.std_head (sac.networks.Actor)
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
 # reward, curriculum); the run records the changes in ``continued_from.json``
@@ -166,6 +167,8 @@ class SACConfig:
     update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
     flat_optimizer: bool = False  # Adam over raveled parameters (optax.flatten; speed only, other opt-state layout)
     stacked_critics: bool = False  # the twin critics as one vmapped ensemble (batched matmuls; speed only, other parameter layout)
+    # the actor's std from its raw output (sac.networks.Actor): "tanh_log_std" or brax's "softplus"
+    std_head: Literal["tanh_log_std", "softplus"] = "tanh_log_std"
 
 
 @struct.dataclass
@@ -433,6 +436,7 @@ def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
     if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
         raise ConfigError(f"{prefix}.hidden", cfg.hidden, "a non-empty tuple of positive widths")
     _one_of(f"{prefix}.shard_placement", cfg.shard_placement, ("devices", "vmap"))
+    _one_of(f"{prefix}.std_head", cfg.std_head, STD_HEADS)
     for n in ("num_envs", "batch_size"):
         if getattr(cfg, n) % cfg.data_shards:
             raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), f"a multiple of {prefix}.data_shards={cfg.data_shards}")

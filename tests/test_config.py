@@ -82,6 +82,10 @@ def test_batch_not_divisible_by_shards():
     _raises("sac.batch_size", lambda: validate(SACConfig(num_envs=8, batch_size=6, data_shards=4, replay_size=1024)))
 
 
+def test_unknown_std_head():
+    _raises("sac.std_head", lambda: validate(SACConfig(std_head="exp")))
+
+
 def test_buffer_not_divisible_by_memovb_batches():
     cfg = dataclasses.replace(meta_preset("smoke"), latent_buffer_size=63)
     _raises("meta.latent_buffer_size", lambda: validate(cfg))

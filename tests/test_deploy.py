@@ -45,6 +45,7 @@ def test_summary_matches_direct_numpy():
     task = np.repeat(np.arange(4), 2)
     rec = {"sq_error": rng.random((S, E, HL)), "decoded": rng.integers(0, 4, (S, E, HL)), "fell": rng.random((S, E)) > 0.8,
            "task_id": np.broadcast_to(task, (S, E)), "target": rng.random((S, E))}  # fmt: skip
+    rec["fall_step"] = np.where(rec["fell"], rng.integers(1, 500, (S, E)), -1)
     out = summarize(rec)
     correct = rec["decoded"] == task[None, :, None]
     sq = rec["sq_error"]
@@ -56,6 +57,8 @@ def test_summary_matches_direct_numpy():
     np.testing.assert_allclose(out["vel_mse_final_std"], vel[:, -1].std())
     np.testing.assert_allclose(out["task_accuracy"], correct.mean())
     np.testing.assert_allclose(out["fall_rate"], rec["fell"].mean())
+    np.testing.assert_allclose(out["fall_step_quartiles"], np.percentile(rec["fall_step"][rec["fell"]], [25, 50, 75]))
+    assert summarize({**rec, "fall_step": np.full((S, E), -1)})["fall_step_quartiles"] is None
     np.testing.assert_allclose(out["per_task"]["velocity_forward"]["mse_per_step"], sq[:, task == 2].reshape(-1, HL).mean(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["mse_std_per_step"], sq[:, task == 1].reshape(-1, HL).std(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["accuracy"], correct[:, task == 1].mean())
@@ -100,6 +103,8 @@ def test_only_the_stride_predictor_changes_during_adaptation():
     strides = np.asarray(rec["stride"])
     assert strides.shape == (8, 6) and strides.min() >= 1 and strides.max() <= 3
     assert int(steps) == strides.sum()
+    # the simplified agent cannot fall: no episode has a fall step
+    np.testing.assert_array_equal(rec["fall_step"], -1)
     # evaluation: the predictor is frozen
     st_eval, _, _, _ = jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(5), task, False))(mods, st, buf)
     for a, b in zip(jax.tree_util.tree_leaves(st), jax.tree_util.tree_leaves(st_eval), strict=True):

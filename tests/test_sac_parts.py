@@ -40,6 +40,22 @@ def test_squashed_gaussian_log_prob_by_hand():
     np.testing.assert_allclose(mean_action(actor, params, obs), np.tanh(mean), rtol=1e-6)
 
 
+@pytest.mark.parametrize("head", ["tanh_log_std", "softplus"])
+def test_actor_std_heads_by_hand(head):
+    """Each std head maps the raw output ``x`` as its docstring says (std 0.22 / 0.69 at x = 0)."""
+    actor = Actor(hidden=(), action_size=2, std_head=head)
+    params = actor.init(jax.random.PRNGKey(0), jnp.zeros(1))
+    kernel = jnp.array([[0.4, -0.2, 0.0, 1.5]])  # mean outputs, then the two raw scale outputs
+    params = {"params": {"MLP_0": {"Dense_0": {"kernel": kernel, "bias": jnp.zeros(4)}}}}
+    mean, log_std = actor.apply(params, jnp.ones(1))
+    raw = np.array([0.0, 1.5])
+    std = np.log1p(np.exp(raw)) + 1e-3 if head == "softplus" else np.exp(-5.0 + 3.5 * (np.tanh(raw) + 1.0))
+    np.testing.assert_allclose(mean, [0.4, -0.2], rtol=1e-6)
+    np.testing.assert_allclose(np.exp(log_std), std, rtol=1e-5)
+    with pytest.raises(ValueError, match="unknown std_head 'exp'"):
+        Actor(hidden=(), action_size=2, std_head="exp").init(jax.random.PRNGKey(0), jnp.zeros(1))
+
+
 def _linear_critic(w0, w1, b):
     """Twin critic params with no hidden layer: Q_i(s, a) = w_i . [s, a] + b_i."""
     return {

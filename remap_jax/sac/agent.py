@@ -70,7 +70,7 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
     action and absent from the log-probabilities, and the target entropy counts only the
     unmasked ones (:func:`~remap_jax.sac.networks.sample_action`).  Several bodies'
     controllers share one vmapped update that way (:mod:`remap_jax.lowlevel_group`)."""
-    actor, critic = Actor(cfg.hidden, act_size), TwinCritic(cfg.hidden, cfg.stacked_critics)
+    actor, critic = Actor(cfg.hidden, act_size, cfg.std_head), TwinCritic(cfg.hidden, cfg.stacked_critics)
     act_dims = act_size if action_mask is None else jnp.sum(action_mask)
 
     def normalize(state: AgentState, obs: jax.Array) -> jax.Array:

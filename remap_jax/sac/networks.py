@@ -9,7 +9,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from remap_jax.config import STD_HEADS
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+MIN_STD = 1e-3  # the floor of the "softplus" head (brax's NormalTanhDistribution min_std)
 
 
 class MLP(nn.Module):
@@ -24,16 +27,30 @@ class MLP(nn.Module):
 
 
 class Actor(nn.Module):
-    """``obs -> (mean, log_std)`` of the pre-tanh Gaussian; ``log_std`` squashed into
-    ``[LOG_STD_MIN, LOG_STD_MAX]`` with a tanh so its gradient never vanishes at a clip."""
+    """``obs -> (mean, log_std)`` of the pre-tanh Gaussian.
+
+    ``std_head`` (``SACConfig.std_head``) maps the network's raw scale output ``x`` to the
+    standard deviation:
+
+    - ``"tanh_log_std"``: ``log_std = LOG_STD_MIN + (LOG_STD_MAX - LOG_STD_MIN) (tanh(x) + 1) / 2``,
+      a bounded log-std whose gradient never vanishes at a clip; ``x = 0`` gives std
+      ``exp(-1.5) = 0.22``.
+    - ``"softplus"``: ``std = softplus(x) + MIN_STD`` (brax's SAC); ``x = 0`` gives std 0.69, a
+      wider first policy.
+    """
 
     hidden: Sequence[int]
     action_size: int
+    std_head: str = "tanh_log_std"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        if self.std_head not in STD_HEADS:
+            raise ValueError(f"unknown std_head {self.std_head!r}; one of {STD_HEADS}")
         out = MLP(self.hidden, 2 * self.action_size)(obs)
         mean, raw = jnp.split(out, 2, axis=-1)
+        if self.std_head == "softplus":
+            return mean, jnp.log(jax.nn.softplus(raw) + MIN_STD)
         log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw) + 1.0)
         return mean, log_std
 
