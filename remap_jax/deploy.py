@@ -145,7 +145,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         s0 = stack.reset_with_task(k_reset, task)
         rec = {"sq_error": jnp.zeros((n, HL)), "z": jnp.zeros((n, HL, meta_cfg.latent_dim)),
                "stride": jnp.zeros((n, HL), jnp.int32), "x": jnp.zeros((n, HL)), "vx": jnp.zeros((n, HL)), "command": jnp.zeros((n, HL)),
-               "channel": jnp.zeros((n, HL), jnp.int32), "decoded": jnp.zeros((n, HL), jnp.int32), "fell": jnp.zeros((n,)),
+               "channel": jnp.zeros((n, HL), jnp.int32), "decoded": jnp.zeros((n, HL), jnp.int32),
                "fall_step": jnp.full((n,), -1, jnp.int32)}  # fmt: skip
         zf, zi = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32)
         c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, jnp.zeros((n, 4)), zi, zi, jnp.zeros((n, 2)),
@@ -213,7 +213,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
 
             rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2),
                    "stride": put("stride", k_used), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
-                   "command": put("command", c.m), "channel": put("channel", c.u), "fell": jnp.maximum(c.records["fell"], fell * 1.0),
+                   "command": put("command", c.m), "channel": put("channel", c.u),
                    "fall_step": jnp.where(fell, c.t + 1, c.records["fall_step"])}  # fmt: skip
             q_u = stack.task_quantity(s, c.u)
             p_rew = -jnp.abs(c.m - q_u) - cfg.stride_cost * k_used
@@ -239,12 +239,13 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
 def summarize(records: dict) -> dict:
     """The ``eval.json`` numbers (SPEC section 3) from records with a leading seed axis:
     ``sq_error (S, E, HL)``, ``decoded (S, E, HL)`` (the decoder's task at each high-level step),
-    ``fell (S, E)``, ``task_id (S, E)``, ``target (S, E)`` and optionally ``fall_step (S, E)`` (the
-    low-level step at which an episode fell, -1 if it did not).  Scalars: means over episodes per
+    ``fall_step (S, E)`` (the low-level step at which an episode fell, -1 if it did not),
+    ``task_id (S, E)``, ``target (S, E)``.  Scalars: means over episodes per
     seed, then mean (and ``*_std``) over seeds; per-task curves (MSE mean and std, the decoder's
     accuracy): over all episodes of all seeds."""
     sq = np.asarray(records["sq_error"], np.float64)
     tid = np.asarray(records["task_id"])
+    fall = np.asarray(records["fall_step"])
     cor = (np.asarray(records["decoded"]) == tid[..., None]).astype(np.float64)  # the decoder read the true task
     out: dict = {}
 
@@ -256,11 +257,10 @@ def summarize(records: dict) -> dict:
     per_seed = {
         "goal_mse_mean": goal.mean(axis=1), "goal_mse_final": goal[:, -1],
         "vel_mse_mean": vel.mean(axis=1), "vel_mse_first10": vel[:, :10].mean(axis=1), "vel_mse_final": vel[:, -1],
-        "task_accuracy": cor.mean(axis=(1, 2)), "fall_rate": np.asarray(records["fell"], np.float64).mean(axis=1),
+        "task_accuracy": cor.mean(axis=(1, 2)), "fall_rate": (fall > 0).mean(axis=1),
     }  # fmt: skip
     for k, v in per_seed.items():
         out[k], out[f"{k}_std"] = float(v.mean()), float(v.std())
-    fall = np.asarray(records["fall_step"]) if "fall_step" in records else np.full(tid.shape, -1)
     fallen = fall[fall > 0]
     # low-level steps of the episodes' falls (the controller's training horizon is the scale)
     out["fall_step_quartiles"] = np.percentile(fallen, [25, 50, 75]).tolist() if fallen.size else None

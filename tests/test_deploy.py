@@ -43,9 +43,10 @@ def test_summary_matches_direct_numpy():
     rng = np.random.default_rng(0)
     S, E, HL = 3, 8, 12
     task = np.repeat(np.arange(4), 2)
-    rec = {"sq_error": rng.random((S, E, HL)), "decoded": rng.integers(0, 4, (S, E, HL)), "fell": rng.random((S, E)) > 0.8,
-           "task_id": np.broadcast_to(task, (S, E)), "target": rng.random((S, E))}  # fmt: skip
-    rec["fall_step"] = np.where(rec["fell"], rng.integers(1, 500, (S, E)), -1)
+    fell = rng.random((S, E)) > 0.8
+    rec = {"sq_error": rng.random((S, E, HL)), "decoded": rng.integers(0, 4, (S, E, HL)),
+           "fall_step": np.where(fell, rng.integers(1, 500, (S, E)), -1), "task_id": np.broadcast_to(task, (S, E)),
+           "target": rng.random((S, E))}  # fmt: skip
     out = summarize(rec)
     correct = rec["decoded"] == task[None, :, None]
     sq = rec["sq_error"]
@@ -56,8 +57,8 @@ def test_summary_matches_direct_numpy():
     np.testing.assert_allclose(out["vel_mse_first10"], vel[:, :10].mean())
     np.testing.assert_allclose(out["vel_mse_final_std"], vel[:, -1].std())
     np.testing.assert_allclose(out["task_accuracy"], correct.mean())
-    np.testing.assert_allclose(out["fall_rate"], rec["fell"].mean())
-    np.testing.assert_allclose(out["fall_step_quartiles"], np.percentile(rec["fall_step"][rec["fell"]], [25, 50, 75]))
+    np.testing.assert_allclose(out["fall_rate"], fell.mean())
+    np.testing.assert_allclose(out["fall_step_quartiles"], np.percentile(rec["fall_step"][fell], [25, 50, 75]))
     assert summarize({**rec, "fall_step": np.full((S, E), -1)})["fall_step_quartiles"] is None
     np.testing.assert_allclose(out["per_task"]["velocity_forward"]["mse_per_step"], sq[:, task == 2].reshape(-1, HL).mean(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["mse_std_per_step"], sq[:, task == 1].reshape(-1, HL).std(0))

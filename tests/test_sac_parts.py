@@ -44,7 +44,6 @@ def test_squashed_gaussian_log_prob_by_hand():
 def test_actor_std_heads_by_hand(head):
     """Each std head maps the raw output ``x`` as its docstring says (std 0.22 / 0.69 at x = 0)."""
     actor = Actor(hidden=(), action_size=2, std_head=head)
-    params = actor.init(jax.random.PRNGKey(0), jnp.zeros(1))
     kernel = jnp.array([[0.4, -0.2, 0.0, 1.5]])  # mean outputs, then the two raw scale outputs
     params = {"params": {"MLP_0": {"Dense_0": {"kernel": kernel, "bias": jnp.zeros(4)}}}}
     mean, log_std = actor.apply(params, jnp.ones(1))
