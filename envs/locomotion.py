@@ -3,7 +3,8 @@
 Each body is brax's gym-style env on the ``mjx`` backend, keeping its termination rule (Hopper,
 Walker2d and Ant end an episode when they fall; HalfCheetah never does) and its x position in
 the observation (``exclude_current_positions_from_observation=False``), which goal tracking
-needs.  The body's reward is replaced by the task reward.
+needs (``EnvConfig.observe_x=False`` leaves it out, as brax does, for the forward reward).
+The body's reward is replaced by the task reward.
 
 The abstract state ``R(s) = (x, vx)`` has two definitions, chosen by ``EnvConfig.abstract_state``:
 
@@ -35,7 +36,7 @@ def make_brax_env(name: str, cfg: EnvConfig | None = None) -> brax_envs.Env:
     """brax's env for body ``name`` on the mjx backend with the options our tasks need."""
     if name not in BODIES:
         raise ConfigError("env.name", name, f"one of {BODIES}")
-    kwargs: dict = {"backend": "mjx", "exclude_current_positions_from_observation": False}
+    kwargs: dict = {"backend": "mjx", "exclude_current_positions_from_observation": cfg is not None and not cfg.observe_x}
     if cfg is not None:
         if cfg.reset_noise_scale is not None:
             kwargs["reset_noise_scale"] = cfg.reset_noise_scale

@@ -35,7 +35,7 @@ import numpy as np
 
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, STD_HEADS, SACConfig, SACHParams, env_config
+from remap_jax.config import BODIES, PLACEMENTS, PREFILL_POLICIES, STD_HEADS, SACConfig, SACHParams, env_config
 from remap_jax.runlog import device_name, markdown_table, update_markdown_section
 from remap_jax.sac.train import make_train
 
@@ -89,22 +89,26 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
             "first_epoch_s": stamps[0] if stamps else None, "total_s": time.perf_counter() - t0}  # fmt: skip
 
 
-def run_ours(
-    name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, unroll: int = 1, flat: bool = False,
-    placement: str = "devices", stacked: bool = False, std_head: str = "tanh_log_std",
-) -> dict:  # fmt: skip
-    """Our trainer; ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the
-    batch (weak scaling: each shard keeps the preset's share), one shard per device or, with
-    ``placement="vmap"``, all shards on one device."""
+def sac_options(ns) -> dict:
+    """The SACConfig fields the command line sets for our trainer (speed and std/prefill options)."""
+    return {"update_unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics,
+            "std_head": ns.std_head, "prefill_policy": ns.prefill_policy}  # fmt: skip
+
+
+def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, observe_x: bool = False, **options) -> dict:
+    """Our trainer on brax's observation (no x position) unless ``observe_x`` (the task envs'
+    observation); ``options`` are SACConfig fields (:func:`sac_options`, ``shard_placement``);
+    ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the batch (weak
+    scaling: each shard keeps the preset's share), one shard per device or, with
+    ``shard_placement="vmap"``, all shards on one device."""
     s = {**s, "num_envs": s["num_envs"] * shards, "batch": s["batch"] * shards}
     prefill_steps = s["prefill"]
     n_rounds = s["evals"] - 1
     per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
     cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
                     replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
-                    normalize_observations=True, data_shards=shards, shard_placement=placement, update_unroll=unroll,
-                    flat_optimizer=flat, stacked_critics=stacked, std_head=std_head)  # fmt: skip
-    prog = make_train(env_config(name, reward="forward", horizon=s["horizon"]), cfg)
+                    normalize_observations=True, data_shards=shards, **options)  # fmt: skip
+    prog = make_train(env_config(name, reward="forward", horizon=s["horizon"], observe_x=observe_x), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
     init, chunk, evaluate = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2, donate_argnums=0), jax.jit(prog.evaluate)
@@ -140,6 +144,8 @@ def write_docs(rows: list[dict], preset: str) -> str:
         o = [f"unroll {r['unroll']}" if r.get("unroll", 1) > 1 else "", "flat Adam" if r.get("flat_optimizer") else "",
              "stacked critics" if r.get("stacked_critics") else "",
              f"{r['std_head']} std" if r.get("std_head", "tanh_log_std") != "tanh_log_std" else "",
+             "initial-policy prefill" if r.get("prefill_policy") == "initial" else "",
+             "x in obs" if r.get("observe_x", True) else "",  # rows before observe_x existed had it
              "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else "", r.get("ours_code", "")]  # fmt: skip
         return ", ".join(x for x in o if x) or "default"
 
@@ -174,9 +180,8 @@ def scaling(ns, s: dict, run, out: Path) -> list[dict]:
                     row["note"] = f"not run: {jax.device_count()} device(s) visible"
                 else:
                     row["ours"] = run_ours(
-                        name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, unroll=ns.unroll, flat=ns.flat_optimizer,
-                        stacked=ns.stacked_critics,
-                        placement=ns.placement,
+                        name, s, u, (ns.env_steps or s["env_steps"]) * n, run.seed, shards=n, shard_placement=ns.placement,
+                        observe_x=ns.observe_x, **sac_options(ns),
                     )  # fmt: skip
                 print(json.dumps(row), flush=True)
                 rows.append(row)
@@ -217,7 +222,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument(
             "--std-head", default="tanh_log_std", choices=STD_HEADS, help="SACConfig.std_head for our trainer (softplus: brax's)"
         )
-        p.add_argument("--placement", default="devices", choices=("devices", "vmap"), help="--scaling shards on devices or vmapped on one")
+        p.add_argument(
+            "--prefill-policy",
+            default="uniform",
+            choices=PREFILL_POLICIES,
+            help="SACConfig.prefill_policy for our trainer (initial: brax's)",
+        )
+        p.add_argument("--observe-x", action="store_true", help="ours with the x position in the observation (brax's envs: without)")
+        p.add_argument("--placement", default="devices", choices=PLACEMENTS, help="--scaling shards on devices or vmapped on one")
         p.add_argument(
             "--scaling",
             nargs="+",
@@ -244,9 +256,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         for u in ns.updates or s["updates"]:
             steps = ns.env_steps or (s["env_steps"] if u <= 8 else s["env_steps"] // 10)
             row = {"env": name, "updates": u, "device": device_name(), "preset": run.preset, "seed": run.seed, "drop_in_device_put_replicated": patched,
-                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics, "std_head": ns.std_head, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                   "ours": run_ours(name, s, u, steps, run.seed, unroll=ns.unroll, flat=ns.flat_optimizer, stacked=ns.stacked_critics,
-                                    std_head=ns.std_head)}  # fmt: skip
+                   "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics, "std_head": ns.std_head,
+                   "prefill_policy": ns.prefill_policy, "observe_x": ns.observe_x, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                   "ours": run_ours(name, s, u, steps, run.seed, observe_x=ns.observe_x, **sac_options(ns))}  # fmt: skip
             print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
             if not ns.no_brax:
                 row["brax"] = run_brax(name, s, u, steps, run.seed)

@@ -36,6 +36,8 @@ TASK_NAMES: tuple[str, ...] = (
 PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
 PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
 STD_HEADS: tuple[str, ...] = ("tanh_log_std", "softplus")  # SACConfig.std_head (sac.networks.Actor)
+PREFILL_POLICIES: tuple[str, ...] = ("uniform", "initial")  # SACConfig.prefill_policy
+PLACEMENTS: tuple[str, ...] = ("devices", "vmap")  # SACConfig.shard_placement
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
 # reward, curriculum); the run records the changes in ``continued_from.json``
@@ -49,6 +51,7 @@ CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "sac.batch_size",
     "sac.replay_size",
     "sac.prefill_steps",
+    "sac.prefill_policy",
     "sac.grad_updates_per_step",
     "sac.update_unroll",
     "sac.data_shards",
@@ -126,6 +129,9 @@ class EnvConfig:
     # "task": -|target - Phi_u(s)|; "forward": the body's own brax reward (forward velocity +
     # healthy bonus - control cost), to check SAC on the standard locomotion benchmark
     reward: Literal["task", "forward"] = "task"
+    # MJX bodies: the root's x position in the observation (goal tracking needs it); brax's
+    # locomotion envs leave it out, so the forward-reward benchmark against brax does too
+    observe_x: bool = True
     simplified: SimplifiedConfig = field(default_factory=SimplifiedConfig)
 
 
@@ -155,7 +161,9 @@ class SACConfig:
     num_envs: int = 16
     batch_size: int = 256
     replay_size: int = 100_000
-    prefill_steps: int = 1_000  # env steps per env before learning starts (random actions)
+    prefill_steps: int = 1_000  # env steps per env before learning starts
+    # the prefill's actions: "uniform" on [-1, 1], or "initial", the untrained policy's samples (brax's SAC)
+    prefill_policy: Literal["uniform", "initial"] = "uniform"
     grad_updates_per_step: int = 1
     normalize_observations: bool = False
     # data parallelism (remap_jax.parallel): envs, replay and each batch split `data_shards`
@@ -245,7 +253,8 @@ class MetaConfig:
     latent_buffer_size: int = 4096
     epochs_per_chunk: int = 10  # epochs per jitted chunk (one log line; the checkpoint unit)
     eval_rounds: int = 4  # deterministic evaluation episodes per env on held-out task instances
-    sac: SACConfig = field(default_factory=SACConfig)
+    # the prefill acts with the initial policy on (s, z) (meta_preset keeps it so in every preset)
+    sac: SACConfig = field(default_factory=lambda: SACConfig(prefill_policy="initial"))
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
 
 
@@ -417,6 +426,8 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
     _one_of(f"{prefix}.reward", cfg.reward, ("task", "forward"))
     if cfg.reward == "forward" and cfg.name == "simplified":
         raise ConfigError(f"{prefix}.reward", cfg.reward, "'task' for the simplified agent (it has no body reward)")
+    if not cfg.observe_x and (cfg.reward != "forward" or cfg.name == "simplified"):
+        raise ConfigError(f"{prefix}.observe_x", cfg.observe_x, "True unless an MJX body runs the 'forward' reward (task policies need x)")
     if cfg.reset_noise_scale is not None:
         _nonneg(f"{prefix}.reset_noise_scale", cfg.reset_noise_scale)
     s = cfg.simplified
@@ -435,7 +446,8 @@ def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
     _nonneg(f"{prefix}.prefill_steps", cfg.prefill_steps)
     if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
         raise ConfigError(f"{prefix}.hidden", cfg.hidden, "a non-empty tuple of positive widths")
-    _one_of(f"{prefix}.shard_placement", cfg.shard_placement, ("devices", "vmap"))
+    _one_of(f"{prefix}.shard_placement", cfg.shard_placement, PLACEMENTS)
+    _one_of(f"{prefix}.prefill_policy", cfg.prefill_policy, PREFILL_POLICIES)
     _one_of(f"{prefix}.std_head", cfg.std_head, STD_HEADS)
     for n in ("num_envs", "batch_size"):
         if getattr(cfg, n) % cfg.data_shards:
@@ -754,7 +766,13 @@ def meta_preset(preset: str) -> MetaConfig:
     if preset == "paper":
         return MetaConfig(
             sac=SACConfig(
-                hidden=(256, 256), num_envs=80, batch_size=512, replay_size=1_000_000, prefill_steps=200, grad_updates_per_step=1
+                hidden=(256, 256),
+                num_envs=80,
+                batch_size=512,
+                replay_size=1_000_000,
+                prefill_steps=200,
+                grad_updates_per_step=1,
+                prefill_policy="initial",
             ),
             dpmm=DPMMConfig(k_max=16, num_batches=4, passes=2, birth_components=4, **META_DPMM_PRIOR),
         )
@@ -771,7 +789,7 @@ def meta_preset(preset: str) -> MetaConfig:
             latent_buffer_size=64,
             epochs_per_chunk=1,
             eval_rounds=1,
-            sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=512, prefill_steps=8),
+            sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=512, prefill_steps=8, prefill_policy="initial"),
             dpmm=DPMMConfig(k_max=8, num_batches=2, passes=1, birth_components=2, **META_DPMM_PRIOR),
         )
     return MetaConfig(
@@ -780,7 +798,7 @@ def meta_preset(preset: str) -> MetaConfig:
         rec_steps_per_epoch=32,
         rec_batch_size=512,
         latent_buffer_size=2048,
-        sac=SACConfig(hidden=(128, 128), num_envs=32, batch_size=256, replay_size=200_000, prefill_steps=50),
+        sac=SACConfig(hidden=(128, 128), num_envs=32, batch_size=256, replay_size=200_000, prefill_steps=50, prefill_policy="initial"),
         dpmm=DPMMConfig(k_max=12, num_batches=4, passes=2, birth_components=4, **META_DPMM_PRIOR),
     )
 
@@ -824,11 +842,13 @@ def to_dict(cfg: Any) -> Any:
 RENAMED_FIELDS = {("SACConfig", "num_devices"): "data_shards"}
 
 
-def from_dict(cls: type, data: dict) -> Any:
+def from_dict(cls: type, data: dict, base: Any = None) -> Any:
     """The config of type ``cls`` that :func:`to_dict` turned into ``data`` (a saved
-    ``config.json``); unknown keys are an error, missing keys keep the defaults, renamed keys
-    (:data:`RENAMED_FIELDS`) are read under their new names."""
-    base = cls()
+    ``config.json``); unknown keys are an error, missing keys keep the defaults (of ``base``,
+    ``cls()`` unless given: a nested config's are its parent field's default, e.g. the meta
+    stage's ``SACConfig(prefill_policy="initial")``), renamed keys (:data:`RENAMED_FIELDS`) are
+    read under their new names."""
+    base = cls() if base is None else base
     data = {RENAMED_FIELDS.get((cls.__name__, k), k): v for k, v in data.items()}
     known = {f.name for f in fields(cls)}
     unknown = set(data) - known
@@ -840,7 +860,7 @@ def from_dict(cls: type, data: dict) -> Any:
             continue
         default, v = getattr(base, f.name), data[f.name]
         if is_dataclass(default):
-            values[f.name] = from_dict(type(default), v)
+            values[f.name] = from_dict(type(default), v, default)
         elif isinstance(default, tuple):
             values[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         else:

@@ -107,17 +107,14 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     def freeze(active: jax.Array, new, old):
         return jax.tree_util.tree_map(lambda a, o: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, o), new, old)
 
-    def env_step(state: GroupState, key: jax.Array, random: bool) -> tuple[GroupState, dict]:
+    def env_step(state: GroupState, key: jax.Array, prefill: bool) -> tuple[GroupState, dict]:
         active = ~done(state)
         keys = jax.random.split(key, n)
         env_states, rows, stats, metrics = [], [], [], []
         for b, prog in enumerate(progs):
             s, ag, agent_b = state.env_state[b], _body(state.agent, b), agent_for(masks[b])
             obs = pad_obs(s.obs, b)
-            if random:
-                a = jax.random.uniform(keys[b], (sac.num_envs, act_max), minval=-1.0, maxval=1.0) * masks[b]
-            else:
-                a = agent_b.act(ag, obs, keys[b])
+            a = (agent_b.act_prefill if prefill else agent_b.act)(ag, obs, keys[b])
             ns = jax.lax.cond(active[b], lambda s=s, a=a, prog=prog, b=b: prog.stack.step(s, a[:, : act_sizes[b]]), lambda s=s: s)
             env_states.append(ns)
             rows.append(padded_row(b, s, a, ns))

@@ -114,11 +114,12 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         nobs = jnp.concatenate([rows["next_obs"], latent(params, nctx, nmask)], -1)
         return L.Transition(obs, rows["action"], rows["reward"], nobs, rows["done"], rows["truncation"])
 
-    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None, stack=stack):
-        """One episode of ``n_env`` envs (of ``stack``'s).  ``on_step(agent_state, extra, row,
-        key) -> (agent_state, extra, metrics)`` runs after every env step (the replay write and
-        the SAC updates of collection); the next step acts with the agent it returns.  Returns
-        ``((agent_state, extra), (row, z, info, metrics))`` with per-step leaves."""
+    def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None, stack=stack, prefill=False):
+        """One episode of ``n_env`` envs (of ``stack``'s), with the prefill's actions if
+        ``prefill``.  ``on_step(agent_state, extra, row, key) -> (agent_state, extra, metrics)``
+        runs after every env step (the replay write and the SAC updates of collection); the next
+        step acts with the agent it returns.  Returns ``((agent_state, extra), (row, z, info,
+        metrics))`` with per-step leaves."""
         k_reset, k_scan = jax.random.split(key)
         s0 = stack.reset(k_reset) if task is None else stack.reset_with_task(k_reset, task)
         ctx0, mask0 = jnp.zeros((stack.num_envs, H, 5)), jnp.zeros((stack.num_envs, H))
@@ -128,7 +129,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             k_act, k_upd = jax.random.split(k)
             z = latent(params, ctx, mask)
             o = jnp.concatenate([s.obs, z], -1)
-            a = agent.act_deterministic(ag, o) if deterministic else agent.act(ag, o, k_act)
+            a = agent.act_deterministic(ag, o) if deterministic else (agent.act_prefill if prefill else agent.act)(ag, o, k_act)
             ns = stack.step(s, a)
             row = {"ctx": ctx, "mask": mask, "obs": s.obs, "action": a, "reward": ns.reward, "next_obs": ns.obs, "done": ns.done,
                    "truncation": ns.info["truncation"], "task_id": s.info["task_id"]}  # fmt: skip
@@ -152,7 +153,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         ag = agent.init(k_agent, hp.sac)
         buf = replay.init(ex, local.replay_size)
 
-        n_pre = max(1, -(-cfg.sac.prefill_steps // horizon))  # whole episodes with the initial policy
+        n_pre = max(1, -(-cfg.sac.prefill_steps // horizon))  # whole episodes
         buf = _prefill(params, ag, buf, k_pre, n_pre)
         return MetaState(params, vae_opt(hp.meta).init(params), ag, prior, jnp.array(False), buf, key,
                          jnp.int32(n_pre * horizon * n_env), jnp.int32(0))  # fmt: skip
@@ -160,7 +161,14 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     def _prefill(params, ag, buf, key, n_rounds):
         def one(buf, k):
             (_, buf), _ = rollout(
-                params, ag, k, False, on_step=lambda ag, buf, row, _k: (ag, replay.add(buf, row), {}), extra=buf, stack=shard_stack
+                params,
+                ag,
+                k,
+                False,
+                on_step=lambda ag, buf, row, _k: (ag, replay.add(buf, row), {}),
+                extra=buf,
+                stack=shard_stack,
+                prefill=True,
             )
             return buf, None
 

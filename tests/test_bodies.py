@@ -105,3 +105,22 @@ def test_horizon_truncates_halfcheetah(body):
     np.testing.assert_array_equal(s.done, [1.0] * BATCH)
     np.testing.assert_array_equal(s.info["truncation"], [1.0] * BATCH)
     np.testing.assert_array_equal(s.info["steps"], [0] * BATCH)
+
+
+def test_observe_x_false_gives_braxs_own_observation():
+    """``observe_x=False`` (forward reward only) is brax's HalfCheetah observation: no x, the same
+    values from the same key; the task envs' observation has x besides."""
+    from brax import envs as brax_envs
+
+    from remap_jax.config import ConfigError, env_config
+
+    with_x = envs.make_from_config(env_config("halfcheetah", reward="forward"))
+    without = envs.make_from_config(env_config("halfcheetah", reward="forward", observe_x=False))
+    ref = brax_envs.get_environment("halfcheetah", backend="mjx")
+    key = jax.random.PRNGKey(3)
+    k_body = jax.random.split(key)[0]  # TaskEnv.reset: the body's key, then the task's
+    b, r = jax.jit(lambda k: (without.reset(k).obs, ref.reset(k_body).obs))(key)
+    assert (with_x.observation_size, without.observation_size, r.shape[-1]) == (18, 17, 17)
+    np.testing.assert_allclose(b, r, rtol=1e-6)
+    with pytest.raises(ConfigError, match=r"env\.observe_x"):
+        envs.make_from_config(env_config("halfcheetah", observe_x=False))  # the task reward needs x observed

@@ -213,3 +213,14 @@ def test_run_chunks_counts_wall_time_over_a_resumed_run(tmp_path):
     with RunDir(tmp_path / "next", {"a": 1}, tensorboard=False) as rd:
         run_chunks(_state(), chunk, n_chunks=2, start=1, rd=rd, ck=Checkpointer(tmp_path / "ck2"), config={"a": 1})
     assert json.loads((tmp_path / "next" / "metrics.jsonl").read_text())["wall_s"] < 60.0
+
+
+def test_a_field_missing_from_a_nested_saved_config_takes_its_parent_fields_default():
+    """A meta config saved before ``sac.prefill_policy`` existed reads back with the meta
+    stage's own default for it ("initial", what those runs did), not SACConfig's ("uniform")."""
+    from remap_jax.config import MetaConfig, from_dict, meta_preset, to_dict
+
+    old = to_dict(meta_preset("smoke"))
+    del old["sac"]["prefill_policy"]
+    assert from_dict(MetaConfig, old) == meta_preset("smoke")
+    assert from_dict(MetaConfig, old).sac.prefill_policy == "initial"

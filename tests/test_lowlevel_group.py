@@ -20,7 +20,7 @@ AGENTS = ["hopper", "ant"]  # 3 and 8 actions, 12 and 29 observations (+4 comman
 
 
 def test_masked_policy_is_the_policy_over_the_unmasked_dimensions():
-    actor = Actor((8,), 5)
+    actor = Actor((8,), 5, "tanh_log_std")
     obs = 0.2 * jax.random.normal(jax.random.PRNGKey(0), (64, 7))  # actions well inside (-1, 1), where tanh inverts
     params = actor.init(jax.random.PRNGKey(1), obs[0])
     mask = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0])

@@ -28,7 +28,7 @@ def test_replay_wraps_around_and_samples_filled_rows():
 
 
 def test_squashed_gaussian_log_prob_by_hand():
-    actor = Actor(hidden=(), action_size=2)
+    actor = Actor(hidden=(), action_size=2, std_head="tanh_log_std")
     params = actor.init(jax.random.PRNGKey(0), jnp.zeros(3))
     obs = jnp.array([0.3, -0.7, 1.1])
     a, logp = sample_action(actor, params, obs, jax.random.PRNGKey(5))
@@ -63,7 +63,7 @@ def _linear_critic(w0, w1, b):
 
 
 def test_critic_actor_alpha_losses_by_hand():
-    actor, critic = Actor(hidden=(), action_size=1), TwinCritic(hidden=())
+    actor, critic = Actor(hidden=(), action_size=1, std_head="tanh_log_std"), TwinCritic(hidden=())
     actor_params = actor.init(jax.random.PRNGKey(1), jnp.zeros(2))
     cp = _linear_critic([1.0, -1.0, 0.5], [0.5, 2.0, -1.0], [0.1, -0.2])
     tp = _linear_critic([0.8, -0.5, 0.2], [1.0, 1.0, 1.0], [0.0, 0.3])
@@ -114,7 +114,7 @@ def test_polyak():
 def test_critic_probe_converges_to_discounted_constant_reward():
     """Constant reward r = 1, never terminating, gamma = 0.9: Q -> r / (1 - gamma) = 10 (within 5%);
     the same data marked as terminating every step must give Q -> r = 1."""
-    actor, critic = Actor(hidden=(16,), action_size=1), TwinCritic(hidden=(32, 32))
+    actor, critic = Actor(hidden=(16,), action_size=1, std_head="tanh_log_std"), TwinCritic(hidden=(32, 32))
     k = jax.random.PRNGKey(0)
     actor_params = actor.init(k, jnp.zeros(2))
     obs = jax.random.normal(k, (256, 2))
@@ -229,3 +229,23 @@ def test_update_scan_is_its_updates_one_at_a_time():
     assert int(scanned.grad_steps) == 3
     for name in ("critic_loss", "actor_loss", "alpha_loss", "entropy"):
         assert float(m[name]) == pytest.approx(np.mean([float(i[name]) for i in infos]), rel=1e-4, abs=1e-6)
+
+
+@pytest.mark.parametrize("mask", [None, (1.0, 0.0, 1.0)])
+def test_prefill_actions_are_uniform_or_the_initial_policy(mask):
+    """``act_prefill``: uniform on [-1, 1] with masked dimensions 0 (``prefill_policy="uniform"``),
+    or exactly ``act`` of the state's policy (``"initial"``, brax's prefill)."""
+    from remap_jax.config import SACConfig, SACHParams
+    from remap_jax.sac.agent import make_agent
+
+    mask = None if mask is None else jnp.asarray(mask)
+    obs, key = jax.random.normal(jax.random.PRNGKey(0), (4096, 5)), jax.random.PRNGKey(1)
+    uniform = make_agent(5, 3, SACConfig(hidden=(8,)), mask)
+    state = uniform.init(jax.random.PRNGKey(2), SACHParams.default())
+    a = np.asarray(uniform.act_prefill(state, obs, key))
+    expect = np.asarray(jax.random.uniform(key, (4096, 3), minval=-1.0, maxval=1.0)) * (1.0 if mask is None else np.asarray(mask))
+    np.testing.assert_array_equal(a, expect)
+    kept = [0, 1, 2] if mask is None else [0, 2]
+    np.testing.assert_allclose(a[:, kept].std(0), 1 / np.sqrt(3), atol=0.02)
+    initial = make_agent(5, 3, SACConfig(hidden=(8,), prefill_policy="initial"), mask)
+    np.testing.assert_array_equal(initial.act_prefill(state, obs, key), initial.act(state, obs, key))

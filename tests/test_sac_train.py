@@ -78,3 +78,21 @@ def test_observation_normalisation_tracks_running_moments():
     z = np.asarray(prog.agent.normalize(st2.agent, jnp.asarray(obs)))
     np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
     assert int(st2.env_steps) == 4 * 11
+
+
+def test_prefill_policy_fills_the_buffer_with_the_initial_policy():
+    """``prefill_policy="initial"``: each prefill row's action is the untrained policy's sample at
+    the row's observation, so its pre-tanh residual from the policy mean is N(0, std) with the
+    initial std (0.22); uniform actions are not.  Both prefill the same number of rows."""
+    resid = {}
+    for policy in ("uniform", "initial"):
+        cfg = SACConfig(hidden=(16,), num_envs=8, batch_size=32, replay_size=800, prefill_steps=50, prefill_policy=policy)
+        prog = make_train(ENV, cfg)
+        st = jax.jit(prog.init)(jax.random.PRNGKey(0), HP)
+        assert int(st.buffer.size) == int(st.env_steps) == 400
+        rows = jax.tree_util.tree_map(lambda x: np.asarray(x)[:400], st.buffer.data)
+        mean, log_std = (np.asarray(v, np.float64) for v in prog.agent.actor.apply(st.agent.actor_params, rows.obs))
+        a = np.clip(rows.action.astype(np.float64), -1 + 1e-6, 1 - 1e-6)
+        keep = (np.abs(mean) < 0.5) & (log_std < np.log(0.5))  # rows whose samples stay clear of tanh's saturation
+        resid[policy] = float(np.std(((np.arctanh(a) - mean) / np.exp(log_std))[keep]))
+    assert abs(resid["initial"] - 1.0) < 0.1 and resid["uniform"] > 2.0, resid

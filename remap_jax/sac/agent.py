@@ -8,9 +8,10 @@ controllers and ``sac_train.py``), the high-level policy of :mod:`remap_jax.meta
 ``init(key, hp)``, ``update(state, batch, hp, key) -> (state, info)`` (one gradient step of the
 critic, actor and temperature, then the Polyak target update), ``update_many(state, batches,
 hp, key)`` (a scan of such steps over stacked batches), ``observe(state, obs)`` (the
-running observation statistics, a no-op unless ``cfg.normalize_observations``), ``act`` and
-``act_deterministic``.  Replay holds raw observations; they are normalised with the current
-statistics when sampled, as brax's SAC does.
+running observation statistics, a no-op unless ``cfg.normalize_observations``), ``act``,
+``act_deterministic`` and ``act_prefill`` (the replay prefill's actions, ``cfg.prefill_policy``).
+Replay holds raw observations; they are normalised with the current statistics when sampled,
+as brax's SAC does.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ class Agent(NamedTuple):
     observe: Callable[[AgentState, jax.Array], AgentState]
     act: Callable[[AgentState, jax.Array, jax.Array], jax.Array]
     act_deterministic: Callable[[AgentState, jax.Array], jax.Array]
+    act_prefill: Callable[[AgentState, jax.Array, jax.Array], jax.Array]
     normalize: Callable[[AgentState, jax.Array], jax.Array]
     actor: Actor
     critic: TwinCritic
@@ -142,4 +144,13 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
     def act_deterministic(state: AgentState, obs: jax.Array) -> jax.Array:
         return mean_action(actor, state.actor_params, normalize(state, obs), action_mask)
 
-    return Agent(init, update, update_many, observe, act, act_deterministic, normalize, actor, critic)
+    def act_prefill(state: AgentState, obs: jax.Array, key: jax.Array) -> jax.Array:
+        """An action of the replay prefill: uniform on ``[-1, 1]`` (masked dimensions 0) or, with
+        ``prefill_policy="initial"``, a sample of the policy in ``state`` (brax's SAC fills its
+        buffer with the untrained policy)."""
+        if cfg.prefill_policy == "initial":
+            return act(state, obs, key)
+        a = jax.random.uniform(key, (*obs.shape[:-1], act_size), minval=-1.0, maxval=1.0)
+        return a if action_mask is None else a * action_mask
+
+    return Agent(init, update, update_many, observe, act, act_deterministic, act_prefill, normalize, actor, critic)

@@ -41,7 +41,7 @@ class Actor(nn.Module):
 
     hidden: Sequence[int]
     action_size: int
-    std_head: str = "tanh_log_std"
+    std_head: str  # one of STD_HEADS; the default is SACConfig's
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:

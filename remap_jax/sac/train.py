@@ -1,9 +1,10 @@
 """SAC on a vmapped env: ``make_train(env_cfg, cfg) -> SACProgram(init, run_chunk, train, evaluate)``.
 
 ``init(key, hp) -> SACState`` builds the learner (:func:`remap_jax.sac.agent.make_agent`), the
-vmapped envs and the replay buffer, and fills the buffer with ``prefill_steps`` random-action
-steps per env.  ``run_chunk(state, hp, n) -> (state, metrics)`` runs ``n`` vectorized env steps,
-each followed by ``grad_updates_per_step`` gradient updates, as one ``lax.scan``; the Python
+vmapped envs and the replay buffer, and fills the buffer with ``prefill_steps`` steps per env
+(uniform random actions or the initial policy's, ``cfg.prefill_policy``).
+``run_chunk(state, hp, n) -> (state, metrics)`` runs ``n`` vectorized env steps, each followed
+by ``grad_updates_per_step`` gradient updates, as one ``lax.scan``; the Python
 driver calls it chunk by chunk to checkpoint and log; ``run_round`` is a chunk followed by an
 evaluation.  ``train(key, hp, n_evals, eval_every)``
 is the whole run in one pure function: ``n_evals`` rounds of ``eval_every`` steps, each ended
@@ -101,9 +102,9 @@ def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None =
     layout = SACState(agent=False, env_state=True, buffer=replay.ReplayState(True, False, False), key=False, env_steps=False,
                       episodes=False)  # fmt: skip
 
-    def env_step(state: SACState, key: jax.Array, random: bool) -> tuple[SACState, dict]:
+    def env_step(state: SACState, key: jax.Array, prefill: bool) -> tuple[SACState, dict]:
         s = state.env_state
-        a = jax.random.uniform(key, (local.num_envs, act_size), minval=-1.0, maxval=1.0) if random else agent.act(state.agent, s.obs, key)
+        a = (agent.act_prefill if prefill else agent.act)(state.agent, s.obs, key)
         ns = stack.step(s, a)
         buf = replay.add(state.buffer, transition(s, a, ns))
         n_done = parallel.total(jnp.sum(ns.done).astype(jnp.int32), cfg)
