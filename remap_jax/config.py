@@ -38,6 +38,7 @@ PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
 STD_HEADS: tuple[str, ...] = ("tanh_log_std", "softplus")  # SACConfig.std_head (sac.networks.Actor)
 PREFILL_POLICIES: tuple[str, ...] = ("uniform", "initial")  # SACConfig.prefill_policy
 PLACEMENTS: tuple[str, ...] = ("devices", "vmap")  # SACConfig.shard_placement
+X_OBSERVATIONS: tuple[str, ...] = ("absolute", "hidden_on_velocity", "relative")  # LowLevelConfig.x_observation
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
 # reward, curriculum); the run records the changes in ``continued_from.json``
@@ -311,6 +312,11 @@ class LowLevelConfig:
     # first episode of each training env cut at a random length in [1, H]: episodes then end
     # spread over time rather than in waves of num_envs, so the epoch advances smoothly
     stagger_starts: bool = False
+    # what the controller sees of the root's x position (lowlevel.controller_obs): "absolute" as
+    # the body reports it; "hidden_on_velocity" 0 on velocity channels; "relative" 0 on velocity
+    # channels and x - m on goal channels.  An absolute x leaves the range seen in training once
+    # a body runs far, and the controller then stops (docs/results.md, "x out of range")
+    x_observation: Literal["absolute", "hidden_on_velocity", "relative"] = "absolute"
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks
     # env-step budget (prefill included; 0: none): training ends at ``epochs`` or here, whichever
@@ -352,6 +358,9 @@ class DeployConfig:
     stride_batch: int = 64
     stride_replay: int = 20_000
     velocity_limit: float = 3.0  # |m_t| on velocity channels is clipped to this
+    # the controller's view of x (LowLevelConfig.x_observation): None as it was trained, or
+    # "hidden_on_velocity", which an "absolute" controller also takes (its goal channels see x as trained)
+    controller_x: Literal["hidden_on_velocity"] | None = None
 
 
 @dataclass(frozen=True)
@@ -534,6 +543,7 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     _one_of(f"{prefix}.env.name", cfg.env.name, BODIES)
     _positive_ints(prefix, cfg, ("epochs", "rollouts_per_epoch", "chunk_steps", "checkpoint_every"))
     _one_of(f"{prefix}.reward", cfg.reward, ("squared", "absolute"))
+    _one_of(f"{prefix}.x_observation", cfg.x_observation, X_OBSERVATIONS)
     if cfg.max_env_steps < 0 or cfg.max_env_steps >= 2**31:
         raise ConfigError(f"{prefix}.max_env_steps", cfg.max_env_steps, "0 (no budget) or a positive env-step count below 2**31")
     for n in ("action_cost", "healthy_bonus"):
@@ -577,6 +587,8 @@ def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
     )
     _one_of(f"{prefix}.target_source", cfg.target_source, ("task", "inferred"))
     _one_of(f"{prefix}.channel_source", cfg.channel_source, ("model", "oracle"))
+    if cfg.controller_x is not None:
+        _one_of(f"{prefix}.controller_x", cfg.controller_x, ("hidden_on_velocity",))
     _nonneg(f"{prefix}.stride_cost", cfg.stride_cost)
     _positive(f"{prefix}.velocity_limit", cfg.velocity_limit)
     if cfg.stride_replay < cfg.stride_batch:
@@ -660,6 +672,11 @@ _BODY_EPOCHS = {"halfcheetah": 300, "ant": 1500, "walker2d": 3000, "hopper": 300
 CPU_LOW_LEVEL_ENV_STEPS = 300_000  # the `cpu` preset's env steps per body controller
 
 
+# the presets' view of x: hidden on velocity channels, where a running body's x leaves the range
+# seen in training and an "absolute" controller stops (docs/results.md, "x out of range")
+PRESET_X_OBSERVATION = "hidden_on_velocity"
+
+
 def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
     """Per-body low-level config for a preset."""
     _one_of("preset", preset, PRESETS)
@@ -690,6 +707,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             ),
             curriculum=cur,
             stagger_starts=True,
+            x_observation=PRESET_X_OBSERVATION,
         )
     # small runs: short horizons, scaled schedules
     scale = 0.01 if preset == "smoke" else 0.1
@@ -712,6 +730,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             checkpoint_every=1,
             sac=SACConfig(hidden=(32, 32), num_envs=4, batch_size=32, replay_size=1024, prefill_steps=8, grad_updates_per_step=1),
             curriculum=small,
+            x_observation=PRESET_X_OBSERVATION,
         )
     return LowLevelConfig(
         env=env_config(agent, horizon=max(horizons)),
@@ -724,6 +743,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
         rollouts_per_epoch=4,
         sac=SACConfig(hidden=(128, 128), num_envs=16, batch_size=256, replay_size=100_000, prefill_steps=50, grad_updates_per_step=1),
         curriculum=small,
+        x_observation=PRESET_X_OBSERVATION,
     )
 
 

@@ -38,8 +38,8 @@ from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import replay
 from remap_jax import vae as V
-from remap_jax.config import TASK_NAMES, DeployConfig, LowLevelConfig, MetaConfig, SACConfig, SACHParams, TaskConfig, validate
-from remap_jax.lowlevel import smai
+from remap_jax.config import TASK_NAMES, ConfigError, DeployConfig, LowLevelConfig, MetaConfig, SACConfig, SACHParams, TaskConfig, validate
+from remap_jax.lowlevel import controller_obs, smai
 from remap_jax.meta import MetaModule
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
@@ -120,8 +120,21 @@ def episode_tasks(key: jax.Array, tasks: TaskConfig, per_task: int, targets: jax
     return T.Task(ids, jnp.asarray(targets, jnp.float32).reshape(-1))
 
 
+def controller_x(low_cfg: LowLevelConfig, cfg: DeployConfig) -> str:
+    """How the controller sees x in deployment: as trained (``LowLevelConfig.x_observation``),
+    or ``DeployConfig.controller_x``; hiding x on velocity channels fits a controller trained
+    with "absolute" or "hidden_on_velocity" (their goal channels see x alike), not "relative"."""
+    trained = low_cfg.x_observation
+    if cfg.controller_x is None or cfg.controller_x == trained:
+        return trained
+    if trained != "absolute":
+        raise ConfigError("deploy.controller_x", cfg.controller_x, f"None for a controller trained with x_observation={trained!r}")
+    return cfg.controller_x
+
+
 def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig) -> DeployProgram:
     validate(cfg)
+    x_mode = controller_x(low_cfg, cfg)
     HL, K = cfg.high_level_steps, cfg.max_stride
     max_low = HL * K
     body = envs.make_from_config(dataclasses.replace(low_cfg.env, horizon=max_low + 1))
@@ -192,7 +205,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             key, k_act, k_upd = jax.random.split(c.key, 3)
             c = decide(c._replace(key=key), k_act)
             running = c.hl < HL
-            obs = jnp.concatenate([c.s.obs, c.g], -1)
+            obs = controller_obs(x_mode, c.s.obs, c.u, c.m)  # c.g = smai(c.u, c.m)
             ns = stack.step(c.s, controller.act_deterministic(mods.controller, obs))
             move = running & (c.alive > 0)
             s = select(move, ns, c.s)

@@ -49,6 +49,18 @@ def smai(task_id: jax.Array, magnitude: jax.Array) -> jax.Array:
     return jax.nn.one_hot(task_id, NUM_CHANNELS, dtype=jnp.float32) * jnp.asarray(magnitude, jnp.float32)[..., None]
 
 
+def controller_obs(mode: str, body_obs: jax.Array, task_id: jax.Array, magnitude: jax.Array) -> jax.Array:
+    """The controller's observation: the body's, with its root x (entry 0) shown as ``mode``
+    says (``LowLevelConfig.x_observation``), then the SMAI command ``g``.  ``"absolute"``: x as
+    is; ``"hidden_on_velocity"``: 0 on velocity channels; ``"relative"``: 0 on velocity
+    channels, ``x - m`` on goal channels (translation-invariant: no x the training never saw)."""
+    if mode != "absolute":
+        x = body_obs[..., 0]
+        goal_x = x - magnitude if mode == "relative" else x
+        body_obs = body_obs.at[..., 0].set(jnp.where(T.IS_VELOCITY[task_id], 0.0, goal_x))
+    return jnp.concatenate([body_obs, smai(task_id, magnitude)], axis=-1)
+
+
 def budget_spent(cfg: LowLevelConfig, env_steps):
     """Whether ``env_steps`` has reached the env-step budget ``cfg.max_env_steps`` (never, when
     there is none: ``env_steps < 0``, all false in the input's shape and type).  Elementwise on
@@ -107,7 +119,7 @@ class SMAIWrapper(Wrapper):
         return T.Task(task.task_id, task.target * scale)
 
     def _with_obs(self, s: State) -> State:
-        return s.replace(obs=jnp.concatenate([s.info["body_obs"], smai(s.info["task_id"], s.info["target"])], axis=-1))
+        return s.replace(obs=controller_obs(self.cfg.x_observation, s.info["body_obs"], s.info["task_id"], s.info["target"]))
 
     def set_command(self, state: State, task: T.Task) -> State:
         """Switch every env's command (``task`` fields of shape ``(num_envs,)``)."""
@@ -131,8 +143,7 @@ class SMAIWrapper(Wrapper):
         return s.replace(info={**s.info, "last_obs": s.obs}) if "last_obs" in s.info else s
 
     def step(self, state: State, action: jax.Array) -> State:
-        cmd_old = smai(state.info["task_id"], state.info["target"])
-        m_old = state.info["target"]
+        id_old, m_old = state.info["task_id"], state.info["target"]
         ns = self.env.step(state.replace(obs=state.info["body_obs"]), action)
         q = ns.metrics["task_quantity"]  # of the finished step, under the old command
         terminated = ns.done * (1.0 - ns.info["truncation"])
@@ -163,7 +174,7 @@ class SMAIWrapper(Wrapper):
             ns = jax.lax.cond(jnp.any(widen), lambda s: self._widen(s, widen, keys[:, 3]), lambda s: s, ns)
         info = {**ns.info, "body_obs": ns.obs}
         if "last_obs" in info:  # the training stack's (auto-reset) record for the replay
-            info["last_obs"] = jnp.concatenate([info["last_obs"], cmd_old], axis=-1)
+            info["last_obs"] = controller_obs(self.cfg.x_observation, info["last_obs"], id_old, m_old)
         ns = ns.replace(reward=reward, info=info)
         return self._with_obs(ns)
 

@@ -148,3 +148,8 @@ def test_paper_budgets_are_the_paper_env_steps_per_body():
     assert {a: pipeline_low_level(cfg, a).max_env_steps for a in cfg.agents} == {a: int(PAPER_ENV_STEPS[a]) for a in cfg.agents}
     both = dataclasses.replace(cfg, low_level=dataclasses.replace(cfg.low_level, max_env_steps=100))
     _raises("low_level.max_env_steps", lambda: validate(both))
+
+
+def test_unknown_x_observation_and_controller_x():
+    _raises("low_level.x_observation", lambda: validate(dataclasses.replace(low_level_preset("smoke", "hopper"), x_observation="none")))
+    _raises("deploy.controller_x", lambda: validate(DeployConfig(controller_x="relative")))

@@ -132,3 +132,35 @@ def test_staggered_starts_spread_the_first_episodes():
     np.testing.assert_array_equal(np.asarray(horizon)[-1], 40)  # later episodes: the curriculum's H
     plain = _smai_stack(cur, num_envs=16).reset(jax.random.PRNGKey(0))
     np.testing.assert_array_equal(plain.info["horizon"], 40)
+
+
+def test_controller_obs_x_modes_by_hand():
+    """x (entry 0) as is, hidden on velocity channels, or relative to the goal; then ``g``."""
+    from remap_jax.lowlevel import controller_obs
+
+    body, ids, m = jnp.array([[5.0, 1.0], [5.0, 1.0]]), jnp.array([0, 2]), jnp.array([7.0, 2.0])
+    g = [[7.0, 0, 0, 0], [0, 0, 2.0, 0]]
+    expect = {"absolute": [[5.0, 1.0], [5.0, 1.0]], "hidden_on_velocity": [[5.0, 1.0], [0.0, 1.0]], "relative": [[-2.0, 1.0], [0.0, 1.0]]}
+    for mode, head in expect.items():
+        np.testing.assert_array_equal(controller_obs(mode, body, ids, m), np.concatenate([head, g], -1), err_msg=mode)
+
+
+def test_relative_x_reaches_the_policy_and_the_replay_alike():
+    """With ``x_observation="relative"`` the training stack's observation shows ``x - m`` on goal
+    channels and 0 on velocity channels; the replay's next observation (``last_obs``, under the
+    old command) equals the next observation wherever the command and the episode go on."""
+    cur = CurriculumConfig(horizons=(40,), horizon_epochs=(), vel_half_until=0, switches=(4,), switch_epochs=(), perf_switch_prob=0.0)
+    stack = _smai_stack(cur, num_envs=8, rollouts_per_epoch=1000, x_observation="relative")
+
+    def body(s, k):
+        ns = stack.step(s, jax.random.uniform(k, (stack.num_envs, 1), minval=-1, maxval=1))
+        return ns, (ns.obs, ns.info["last_obs"], ns.info["body_obs"], ns.info["task_id"], ns.info["target"], ns.info["steps"])
+
+    s0 = stack.reset(jax.random.PRNGKey(0))
+    obs, last, body_obs, ids, m, steps = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(1), 60)))(s0)[1]
+    vel = np.asarray(T.IS_VELOCITY[ids])
+    np.testing.assert_allclose(np.asarray(obs[..., 0]), np.where(vel, 0.0, np.asarray(body_obs[..., 0] - m)), atol=1e-6)
+    assert vel.any() and (~vel).any()
+    goes_on = np.asarray(steps) % 10 != 0  # the step neither switched the command nor restarted
+    assert goes_on.any() and (~goes_on).any()
+    np.testing.assert_array_equal(np.asarray(last)[goes_on], np.asarray(obs)[goes_on])

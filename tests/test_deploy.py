@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from envs import tasks as T
 from remap_jax import dpmm
@@ -154,3 +155,14 @@ def test_missing_modules_give_clear_errors(tmp_path):
     (tmp_path / "meta_module" / "meta_module.json").write_text('{"config": {}}')
     with pytest.raises(CheckpointNotFoundError, match="controller"):
         deploy_eval.load_modules(tmp_path, tmp_path / "nothing", "halfcheetah")
+
+
+def test_controller_x_in_deployment_follows_training_or_hides_x_on_velocity():
+    from remap_jax.config import ConfigError
+    from remap_jax.deploy import controller_x
+
+    absolute, relative = LowLevelConfig(), LowLevelConfig(x_observation="relative")
+    assert controller_x(absolute, DeployConfig()) == "absolute" and controller_x(relative, DeployConfig()) == "relative"
+    assert controller_x(absolute, DeployConfig(controller_x="hidden_on_velocity")) == "hidden_on_velocity"
+    with pytest.raises(ConfigError, match=r"deploy\.controller_x"):  # its goal channels were trained on x - m
+        controller_x(relative, DeployConfig(controller_x="hidden_on_velocity"))
