@@ -84,7 +84,6 @@ class Carry(NamedTuple):
     mask: jax.Array
     m: jax.Array
     u: jax.Array
-    g: jax.Array
     k_left: jax.Array
     hl: jax.Array
     sbar0: jax.Array
@@ -161,7 +160,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                "channel": jnp.zeros((n, HL), jnp.int32), "decoded": jnp.zeros((n, HL), jnp.int32),
                "fall_step": jnp.full((n,), -1, jnp.int32)}  # fmt: skip
         zf, zi = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32)
-        c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, jnp.zeros((n, 4)), zi, zi, jnp.zeros((n, 2)),
+        c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, zi, zi, jnp.zeros((n, 2)),
                    jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key, jnp.int32(0), jnp.int32(0))  # fmt: skip
         true_id, true_target = task.task_id, task.target
 
@@ -190,22 +189,22 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             p_act = stride.act(c.stride, p_obs, k_act) if adapt else stride.act_deterministic(c.stride, p_obs)
             k = stride_of(p_act, K)
             need = (c.k_left == 0) & (c.hl < HL)
-            new = (m, u, g, k, sbar, p_obs, p_act)
-            old = (c.m, c.u, c.g, c.k_left, c.sbar0, c.p_obs, c.p_act)
-            m, u, g, k, sbar, p_obs, p_act = select(need, new, old)
+            new = (m, u, k, sbar, p_obs, p_act)
+            old = (c.m, c.u, c.k_left, c.sbar0, c.p_obs, c.p_act)
+            m, u, k, sbar, p_obs, p_act = select(need, new, old)
             # the decoder's reading is scored in both channel sources (with "oracle" it is not acted on)
             rec = {
                 **c.records,
                 "z": write(c.records["z"], c.hl, need, z),
                 "decoded": write(c.records["decoded"], c.hl, need, decoded),
             }
-            return c._replace(m=m, u=u, g=g, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec)
+            return c._replace(m=m, u=u, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec)
 
         def body_fn(c: Carry) -> Carry:
             key, k_act, k_upd = jax.random.split(c.key, 3)
             c = decide(c._replace(key=key), k_act)
             running = c.hl < HL
-            obs = controller_obs(x_mode, c.s.obs, c.u, c.m)  # c.g = smai(c.u, c.m)
+            obs = controller_obs(x_mode, c.s.obs, c.u, c.m)  # (s, g = smai(u, m)), x as x_mode says
             ns = stack.step(c.s, controller.act_deterministic(mods.controller, obs))
             move = running & (c.alive > 0)
             s = select(move, ns, c.s)
