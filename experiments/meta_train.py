@@ -9,7 +9,9 @@ chunk.  Writes ``config.json``, ``metrics.jsonl`` (episode return, reward, every
 DPMM components and ELBO, env steps, wall time), TensorBoard events, orbax checkpoints
 (``--resume``), and at the end: ``meta_module/`` (the frozen module deployment loads),
 ``eval.json`` (decoder task accuracy on held-out task instances; DPMM components, their ARI and
-purity against the four tasks and the task counts per component; tracking error per task) and
+purity against the four tasks and the task counts per component; tracking error per task; the
+``R^2`` of a linear read-out of each task's target from the latent mean and from a posterior
+sample, :func:`remap_jax.meta.target_r2`) and
 the plots ``reward_curve.png``, ``latent_tsne.png``, ``confusion.png``, ``tracking.png`` (also
 after a stop by ``--max-wall-s``, with ``finished: false``; ``--resume`` then continues and
 rewrites them).
@@ -57,6 +59,7 @@ from remap_jax.meta import (
     module_of,
     module_record,
     save_module,
+    target_r2,
 )
 from remap_jax.runlog import RunDir
 
@@ -70,6 +73,7 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
     def one(k):
         _, (row, z, info, _) = prog.rollout(module.vae_params, module.policy, k, True)
         logits = prog.vae.apply(module.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)[2]
+        info = {**info, "z_sample": V.latent_samples(prog.vae, module.vae_params, row["ctx"], row["mask"], jax.random.fold_in(k, 1))}
         return row, z, info, jnp.argmax(logits, -1)
 
     outs = [one(k) for k in jax.random.split(key, cfg.eval_rounds)]
@@ -85,6 +89,14 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
     err = np.abs(quantity - info["target"])
     last = max(1, min(20, err.shape[0] // 4))
     per_task = {n: float(err[-last:][y[-last:] == i].mean()) if np.any(y[-last:] == i) else None for i, n in enumerate(TASK_NAMES)}
+    # how much of each task's target variance the latent carries after the warm-up steps: its
+    # mean (what the policy sees) and a posterior sample (what the decoder and the DPMM see)
+    ts, z_smp = info["target"][warm:].reshape(-1), info["z_sample"][warm:].reshape(zs.shape)
+
+    def r2(zz):
+        return {n: float(target_r2(jnp.asarray(zz[ys == i]), jnp.asarray(ts[ys == i]))) if np.sum(ys == i) > zz.shape[-1] + 1 else None
+                for i, n in enumerate(TASK_NAMES)}  # fmt: skip
+
     return {
         "summary": {
             "task_accuracy": acc_all,
@@ -95,6 +107,8 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
             # held-out latents per component (the components that hold any), one count per task
             "dpmm_task_counts": {str(k): counts[k].tolist() for k in np.nonzero(counts.sum(1))[0]},
             "tracking_error_final_per_task": per_task,
+            "latent_mean_target_r2_per_task": r2(zs),
+            "latent_sample_target_r2_per_task": r2(z_smp),
             "episode_return": float(np.mean(np.sum(row["reward"], axis=0))),
             "episodes": int(y.shape[1]),
         },

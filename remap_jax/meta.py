@@ -254,6 +254,17 @@ def label_purity(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:
     return jnp.sum(jnp.max(counts, axis=1)) / jnp.maximum(jnp.sum(counts), 1.0)
 
 
+def target_r2(z: jax.Array, target: jax.Array) -> jax.Array:
+    """How much of the target's variance a linear read-out of the latent explains: ``R^2`` of the
+    least-squares fit ``target ~ z w + b`` (1: the magnitude is in ``z``, 0: only the task is).
+    Within one task the policy has to read its target from ``z``; a latent whose mean moves by
+    far less than its posterior spread over a task's target range carries the task alone."""
+    zc, tc = z - jnp.mean(z, axis=0), target - jnp.mean(target)  # centred: the intercept is the means
+    w = jnp.linalg.lstsq(zc, tc)[0]  # a projection of tc, so the residual is at most its sum of squares
+    resid = jnp.sum(jnp.square(tc - zc @ w))
+    return 1.0 - resid / jnp.maximum(jnp.sum(jnp.square(tc)), 1e-12)
+
+
 # --------------------------------------------------------------------------- the frozen module
 
 

@@ -359,6 +359,9 @@ def test_meta_train_smoke_writes_outputs_and_resumes(tmp_path):
     assert 0 <= saved["task_accuracy"] <= 1 and -1 <= saved["dpmm_ari"] <= 1 and saved["dpmm_components"] >= 1
     counts = np.array(list(saved["dpmm_task_counts"].values()))  # components x tasks
     np.testing.assert_allclose(saved["dpmm_purity"], counts.max(1).sum() / counts.sum(), rtol=1e-6)
+    for name in ("latent_mean_target_r2_per_task", "latent_sample_target_r2_per_task"):  # in-sample R^2 of a fit with intercept
+        r2 = [v for v in saved[name].values() if v is not None]
+        assert r2 and all(-1e-4 <= v <= 1 + 1e-4 for v in r2), saved[name]
     module = load_module(out / "meta_module", meta_preset("smoke"))
     assert module.prior.active.shape == (8,)
 

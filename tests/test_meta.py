@@ -7,7 +7,7 @@ import numpy as np
 from remap_jax import dpmm
 from remap_jax import vae as V
 from remap_jax.config import DPMMConfig, MetaHParams, SACConfig, SACHParams
-from remap_jax.meta import component_task_counts, label_purity
+from remap_jax.meta import component_task_counts, label_purity, target_r2
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 
@@ -120,3 +120,12 @@ def test_component_task_counts_and_purity_by_hand():
     np.testing.assert_array_equal(counts, expected)
     # majority tasks hold 2 + 2 + 1 of the 6 points
     np.testing.assert_allclose(label_purity(labels, truth, 6), 5 / 6, rtol=1e-6)
+
+
+def test_target_r2_by_hand():
+    z = jnp.array([[0.0], [1.0], [2.0], [3.0]])
+    # centred sums: S_zt = 4, S_zz = S_tt = 5, so R^2 = S_zt^2 / (S_zz S_tt) = 16 / 25
+    np.testing.assert_allclose(target_r2(z, jnp.array([0.0, 2.0, 1.0, 3.0])), 0.64, rtol=1e-5)
+    # an exact affine read-out of two latent dimensions
+    z2 = jax.random.normal(jax.random.PRNGKey(0), (64, 2))
+    np.testing.assert_allclose(target_r2(z2, 3.0 * z2[:, 0] - z2[:, 1] + 2.0), 1.0, atol=1e-5)
