@@ -159,6 +159,13 @@ def parse_hparams(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
+def make_hparams(given: dict[str, float]) -> MetaSweep:
+    """The stage's hyperparameters: the defaults but for ``given`` (names of :data:`HP_NAMES`)."""
+    base = MetaSweep.default()
+    meta = MetaHParams.default(**{k: v for k, v in given.items() if k != "dpmm_alpha"})
+    return base._replace(meta=meta, dpmm=DPMMHParams.default(given["dpmm_alpha"]) if "dpmm_alpha" in given else base.dpmm)
+
+
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--hp", nargs="+", default=[], metavar="NAME=VALUE", help=f"hyperparameters, names {HP_NAMES}")
@@ -210,9 +217,7 @@ def train(
         continue_dir, record = module_record(continue_dir)
         check_continue(continue_dir, record, cfg, given)  # refused before anything is written
     rd = RunDir(out, cfg, resume=resume)
-    hp = MetaSweep.default()
-    hp = hp._replace(meta=MetaHParams.default(**{k: v for k, v in given.items() if k != "dpmm_alpha"}),
-                     dpmm=DPMMHParams.default(given["dpmm_alpha"]) if "dpmm_alpha" in given else hp.dpmm)  # fmt: skip
+    hp = make_hparams(given)
     ck_config = {**to_dict(cfg), "hparams": given}  # a resume must use the same hyperparameters
     prog = make_meta(cfg)
     state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)
@@ -241,17 +246,25 @@ def train(
     result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
-    record = {"env_steps": int(state.env_steps), "epochs": int(state.epoch), "hparams": given}
-    save_module(out / MODULE_DIR, cfg, state, **record, eval=None)  # first: a kill during the evaluation keeps the module
-    ev = evaluate(prog, cfg, module_of(state), jax.random.PRNGKey(seed + 1_000))
-    result.update(ev["summary"])
+    result.update(write_module_outputs(prog, cfg, state, out, seed, given))
     write_json(out / "eval.json", result)
-    save_module(out / MODULE_DIR, cfg, state, **record, eval=ev["summary"])
     plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["episode_return", "task_accuracy", "components"], title="meta")
+    return result
+
+
+def write_module_outputs(prog: MetaProgram, cfg: MetaConfig, state: MetaState, out: Path, seed: int, given: dict) -> dict:
+    """The end of a run (``meta_train.py``, or one member of ``meta_sweep.py``): ``out/meta_module``
+    (saved before the evaluation too, so a kill during it keeps the module), its evaluation on
+    held-out task instances (key ``seed + 1000``) and the plots of the latents, the decoder's
+    confusion and the tracking.  Returns the evaluation summary."""
+    record = {"env_steps": int(state.env_steps), "epochs": int(state.epoch), "hparams": given}
+    save_module(out / MODULE_DIR, cfg, state, **record, eval=None)
+    ev = evaluate(prog, cfg, module_of(state), jax.random.PRNGKey(seed + 1_000))
+    save_module(out / MODULE_DIR, cfg, state, **record, eval=ev["summary"])
     plots.latent_tsne(ev["z"], ev["y"], out / "latent_tsne.png", title=f"latents (ARI {ev['summary']['dpmm_ari']:.2f})")
     plots.confusion(ev["y"], ev["pred"], out / "confusion.png", title="decoder task prediction")
     tracking_figure(ev, out / "tracking.png", cfg.env.simplified.dt)
-    return result
+    return ev["summary"]
 
 
 if __name__ == "__main__":

@@ -52,13 +52,14 @@ class SweepConfig:
     devices: int = 1  # members spread over this many devices (remap_jax.parallel.map_members)
 
 
-def parse_grid(grid: Sequence[str]) -> dict[str, list[float]]:
-    """``["lr_critic=1e-3,3e-4", ...] -> {"lr_critic": [1e-3, 3e-4], ...}`` with clear errors."""
+def parse_grid(grid: Sequence[str], names: Sequence[str] = HPARAM_NAMES) -> dict[str, list[float]]:
+    """``["lr_critic=1e-3,3e-4", ...] -> {"lr_critic": [1e-3, 3e-4], ...}`` with clear errors;
+    ``names``: the hyperparameters that may be swept."""
     out: dict[str, list[float]] = {}
     for item in grid:
         name, sep, values = item.partition("=")
-        if not sep or name not in HPARAM_NAMES:
-            raise ConfigError("grid", item, f"name=v1,v2,... with name one of {HPARAM_NAMES}")
+        if not sep or name not in names:
+            raise ConfigError("grid", item, f"name=v1,v2,... with name one of {tuple(names)}")
         if name in out:
             raise ConfigError("grid", item, f"each name once ({name} repeats)")
         try:
@@ -68,10 +69,10 @@ def parse_grid(grid: Sequence[str]) -> dict[str, list[float]]:
     return out
 
 
-def members(cfg: SweepConfig) -> tuple[list[dict[str, float]], list[int]]:
-    """Grid points (one dict per point, cartesian product) and, per member, its seed; members
-    are ordered point-major: point 0 seed 0, point 0 seed 1, ..."""
-    grid = parse_grid(cfg.grid)
+def members(cfg, names: Sequence[str] = HPARAM_NAMES) -> tuple[list[dict[str, float]], list[int]]:
+    """Grid points (one dict per point, cartesian product of ``cfg.grid``) and the seeds
+    ``0 .. cfg.seeds - 1``; members are ordered point-major: point 0 seed 0, point 0 seed 1, ..."""
+    grid = parse_grid(cfg.grid, names)
     points = [dict(zip(grid, combo, strict=True)) for combo in itertools.product(*grid.values())] or [{}]
     return points, list(range(cfg.seeds))
 

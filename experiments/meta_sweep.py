@@ -1,0 +1,152 @@
+"""A grid of meta-stage hyperparameters times seeds as one vmapped, jitted program.
+
+    python experiments/meta_sweep.py --preset paper --out runs/meta_sweep \\
+        --grid beta_kl=1e-3,1e-4 lambda_r=0.333,1 --seeds 2
+    python experiments/meta_sweep.py --preset paper --out runs/meta_sweep_gmm --meta.dpmm.prior gmm --seeds 4
+
+Every member (grid point x seed) is one lane of ``jax.vmap`` over
+:func:`remap_jax.meta.make_meta`'s ``init`` and ``run_epochs``: one compile, and every jitted
+chunk runs all members' epochs together. Several processes on one GPU only take turns on it
+(``docs/results.md``). ``--devices N`` spreads the members over N devices, as ``sweep.py``
+does. Grid names are those of ``meta_train.py --hp`` (the loss weights of
+:class:`remap_jax.config.MetaHParams` and ``dpmm_alpha``). The DPMM prior and every other config
+field are static, so ``--meta.dpmm.prior`` takes one value per sweep. Seed ``s`` of the sweep
+is ``meta_train.py --seed <--seed + s>``. Members do not interact: a member that diverges
+(a non-finite loss) is marked ``diverged`` in the table, and the others go on as usual.
+
+Writes ``OUT/sweep.json`` and ``OUT/sweep.md`` (per member: hyperparameters, seed, status,
+decoder task accuracy, DPMM components and ARI, return, final tracking error and the latent's
+target R² per task; per grid point the mean and std over seeds), ``metrics.jsonl`` (means over
+the finite members), checkpoints and ``--resume``, and for every finite member
+``OUT/members/<i>/`` holding its ``meta_module/``, ``eval.json`` and plots, as ``meta_train.py``
+writes them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from meta_train import HP_NAMES, make_hparams, write_module_outputs
+from sweep import members
+
+from remap_jax import parallel
+from remap_jax.checkpoint import Checkpointer, write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import TASK_NAMES, ConfigError, MetaConfig, meta_preset, to_dict
+from remap_jax.driver import resume_state, run_chunks
+from remap_jax.meta import make_meta
+from remap_jax.runlog import RunDir, device_name, markdown_table
+
+# a member is finite while these are (the SAC critic and the task-inference loss)
+FINITE = ("inference_loss", "critic_loss")
+SHORT = {"goal_forward": "gf", "goal_backward": "gb", "velocity_forward": "vf", "velocity_backward": "vb"}
+
+
+@dataclasses.dataclass(frozen=True)
+class MetaSweepConfig:
+    meta: MetaConfig
+    grid: tuple[str, ...] = ("beta_kl=1e-3,1e-4",)  # name=v1,v2,... (names of meta_train.HP_NAMES)
+    seeds: int = 2
+    devices: int = 1  # members spread over this many devices (remap_jax.parallel.map_members)
+
+
+def preset(name: str) -> MetaSweepConfig:
+    return MetaSweepConfig(meta_preset(name))
+
+
+def finite_members(state, n: int) -> np.ndarray:
+    """``(n,)`` bool: the members whose encoder, decoder and high-level agent are finite (a
+    non-finite loss spoils the parameters for good, so this judges the whole run)."""
+    leaves = [x for x in jax.tree_util.tree_leaves((state.vae_params, state.agent)) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return np.logical_and.reduce([np.isfinite(np.asarray(x)).reshape(n, -1).all(1) for x in leaves])
+
+
+def member_row(point: dict, seed: int, summary: dict | None) -> dict:
+    """One line of the table: the member's hyperparameters, seed and evaluation (``None``:
+    it diverged)."""
+    row = {**point, "seed": seed, "status": "ok" if summary is not None else "diverged (non-finite loss)"}
+    if summary is None:
+        return row
+    row.update({k: summary[k] for k in ("task_accuracy", "dpmm_components", "dpmm_ari", "episode_return")})
+    for task in TASK_NAMES:
+        row[f"err_{SHORT[task]}"] = summary["tracking_error_final_per_task"][task]
+        row[f"r2_{SHORT[task]}"] = summary["latent_sample_target_r2_per_task"][task]
+    return row
+
+
+def main(argv: Sequence[str] | None = None) -> list[dict]:
+    run, cfg, _ = parse(argv, "meta_sweep.py", lambda ns: preset(ns.preset))
+    mcfg = cfg.meta
+    points, seeds = members(cfg, HP_NAMES)
+    rows = [(p, s) for p in points for s in seeds]
+    if parallel.sharded(mcfg.sac):
+        raise ConfigError("meta.sac.data_shards", mcfg.sac.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
+    n = -(-len(rows) // cfg.devices) * cfg.devices  # padded to a multiple of the devices
+    hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[make_hparams(p) for p, _ in rows]), n)
+    keys = parallel.pad_members(jnp.stack([jax.random.PRNGKey(run.seed + s) for _, s in rows]), n)
+    out = Path(run.out)
+    rd = RunDir(out, cfg, resume=run.resume)
+    prog = make_meta(mcfg)
+    init_v = jax.jit(parallel.map_members(prog.init, n, cfg.devices))
+    chunk_v = jax.jit(parallel.map_members(lambda st, hp: prog.run_epochs(st, hp, mcfg.epochs_per_chunk), n, cfg.devices))
+    state = init_v(keys, hps)
+    ck = Checkpointer(out / "checkpoints")
+    state, start, wall_s = resume_state(ck, state, to_dict(cfg), run.resume)
+    n_chunks = -(-mcfg.epochs // mcfg.epochs_per_chunk)
+
+    def finite(m: dict) -> np.ndarray:
+        return np.logical_and.reduce([np.isfinite(np.asarray(m[k])[: len(rows)]) for k in FINITE])
+
+    def chunk_fn(st, c):
+        st, m = chunk_v(st, hps)
+        ok = finite(m)
+        means = {k: float(np.asarray(v)[: len(rows)][ok].mean()) if ok.any() else float("nan") for k, v in m.items()}
+        return st, {**means, "members_diverged": int((~ok).sum())}
+
+    state, done = run_chunks(
+        state, chunk_fn, n_chunks=n_chunks, start=start // mcfg.epochs_per_chunk, steps_per_chunk=mcfg.epochs_per_chunk, rd=rd,
+        ck=ck, config=to_dict(cfg), wall_s=wall_s, max_wall_s=run.max_wall_s, checkpoint_every=1,
+        desc=f"meta sweep x{len(rows)}", extra=lambda st: {"env_steps": int(st.env_steps[0])},
+    )  # fmt: skip
+    rd.close()
+    ok = finite_members(state, n)
+    table = []
+    for i, (p, s) in enumerate(rows):
+        summary = None
+        if ok[i]:
+            member = jax.tree_util.tree_map(lambda x, i=i: x[i], state)
+            summary = write_module_outputs(prog, mcfg, member, out / "members" / f"{i:02d}", run.seed + s, p)
+            write_json(out / "members" / f"{i:02d}" / "eval.json", {"hparams": p, "seed": run.seed + s, **summary})
+        table.append(member_row(p, s, summary))
+    finished = done >= n_chunks
+    write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "finished": finished,
+                                    "epochs_done": int(state.epoch[0]), "env_steps": int(state.env_steps[0]), "members": table})  # fmt: skip
+    names = list(points[0])
+    summary_rows = []
+    for p in points:
+        got = [r for r in table if all(r[k] == p[k] for k in names) and r["status"] == "ok"]
+        line = {**p, "seeds_ok": f"{len(got)}/{len(seeds)}"}
+        for k in ("task_accuracy", "dpmm_ari", "episode_return", "err_vf", "err_vb"):
+            vals = [r[k] for r in got if r[k] is not None]
+            line[f"{k}_mean"] = float(np.mean(vals)) if vals else None
+            line[f"{k}_std"] = float(np.std(vals)) if vals else None
+        summary_rows.append(line)
+    per_member = [*names, "seed", "status", "task_accuracy", "dpmm_components", "dpmm_ari", "episode_return",
+                  *(f"err_{v}" for v in SHORT.values()), *(f"r2_{v}" for v in SHORT.values())]  # fmt: skip
+    md = (f"# Meta sweep, prior {mcfg.dpmm.prior}, {int(state.epoch[0])} epochs ({device_name()})\n\n## Per grid point (over seeds)\n\n"
+          + markdown_table(summary_rows, list(summary_rows[0]))
+          + "\n\n## Per member\n\n" + markdown_table(table, per_member) + "\n")  # fmt: skip
+    (out / "sweep.md").write_text(md)
+    print(md)
+    return table
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)
