@@ -31,7 +31,7 @@ from remap_jax import plots
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, ConfigError, DeployConfig, LowLevelConfig, MetaConfig, deploy_preset, from_dict
-from remap_jax.deploy import Modules, episode_tasks, make_deploy, summarize
+from remap_jax.deploy import Modules, controller_x, episode_tasks, make_deploy, summarize
 from remap_jax.lowlevel import controller_record, load_controller
 from remap_jax.meta import load_module, module_record
 from remap_jax.runlog import device_name
@@ -159,7 +159,8 @@ def deploy(
               "horizon": cfg.high_level_steps, **summary,
               "env_steps": {**steps, "deploy_adaptation": adapt_steps},
               "mean_stride": float(rec["stride"].mean()), "encoding_regression_r2": r2, "device": device_name(),
-              "targets_given": targets is not None, "channel_source": cfg.channel_source}  # fmt: skip
+              "targets_given": targets is not None, "channel_source": cfg.channel_source,
+              "controller_x": controller_x(low_cfg, cfg)}  # fmt: skip
         write_json(out / "eval.json", ev)
         results[mode] = ev
         print(f"{agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "

@@ -9,7 +9,7 @@ import pipeline
 import pytest
 
 from remap_jax.checkpoint import CheckpointNotFoundError, ConfigMismatchError
-from remap_jax.config import ConfigError
+from remap_jax.config import PRESET_X_OBSERVATION, ConfigError
 from remap_jax.runlog import RunDirError, markdown_table, update_markdown_section
 
 
@@ -84,6 +84,7 @@ def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
     for mode in ("task", "inferred"):
         ev = json.loads((out / "deploy" / "halfcheetah" / mode / "eval.json").read_text())
         assert keys <= set(ev) and ev["target_source"] == mode and ev["horizon"] == 8 and ev["seeds"] == 2
+        assert ev["controller_x"] == PRESET_X_OBSERVATION  # the smoke controller's own, no --controller-x given
         assert set(ev["env_steps"]) == {"meta", "low_level", "deploy_adaptation"} and ev["env_steps"]["deploy_adaptation"] > 0
         assert len(ev["per_task"]["goal_forward"]["mse_per_step"]) == 8 and len(ev["per_task"]["velocity_backward"]["targets"]) == 2
         for f in ("mse_per_step.png", "tracking.png", "latent_tsne.png", "confusion.png", "encoding_regression.png"):
