@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from meta_train import HP_NAMES, make_hparams, write_module_outputs
-from sweep import members
+from sweep import members, write_report
 
 from remap_jax import parallel
 from remap_jax.checkpoint import Checkpointer, write_json
@@ -41,7 +41,7 @@ from remap_jax.cli import main_guard, parse
 from remap_jax.config import TASK_NAMES, ConfigError, MetaConfig, meta_preset, to_dict
 from remap_jax.driver import resume_state, run_chunks
 from remap_jax.meta import make_meta
-from remap_jax.runlog import RunDir, device_name, markdown_table
+from remap_jax.runlog import RunDir, device_name
 
 # a member is finite while these are (the SAC critic and the task-inference loss)
 FINITE = ("inference_loss", "critic_loss")
@@ -127,23 +127,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     finished = done >= n_chunks
     write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "finished": finished,
                                     "epochs_done": int(state.epoch[0]), "env_steps": int(state.env_steps[0]), "members": table})  # fmt: skip
-    names = list(points[0])
-    summary_rows = []
-    for p in points:
-        got = [r for r in table if all(r[k] == p[k] for k in names) and r["status"] == "ok"]
-        line = {**p, "seeds_ok": f"{len(got)}/{len(seeds)}"}
-        for k in ("task_accuracy", "dpmm_ari", "episode_return", "err_vf", "err_vb"):
-            vals = [r[k] for r in got if r[k] is not None]
-            line[f"{k}_mean"] = float(np.mean(vals)) if vals else None
-            line[f"{k}_std"] = float(np.std(vals)) if vals else None
-        summary_rows.append(line)
-    per_member = [*names, "seed", "status", "task_accuracy", "dpmm_components", "dpmm_ari", "episode_return",
+    per_member = [*points[0], "seed", "status", "task_accuracy", "dpmm_components", "dpmm_ari", "episode_return",
                   *(f"err_{v}" for v in SHORT.values()), *(f"r2_{v}" for v in SHORT.values())]  # fmt: skip
-    md = (f"# Meta sweep, prior {mcfg.dpmm.prior}, {int(state.epoch[0])} epochs ({device_name()})\n\n## Per grid point (over seeds)\n\n"
-          + markdown_table(summary_rows, list(summary_rows[0]))
-          + "\n\n## Per member\n\n" + markdown_table(table, per_member) + "\n")  # fmt: skip
-    (out / "sweep.md").write_text(md)
-    print(md)
+    title = f"Meta sweep, prior {mcfg.dpmm.prior}, {int(state.epoch[0])} epochs ({device_name()})"
+    write_report(out, title, points, len(seeds), table, ["task_accuracy", "dpmm_ari", "episode_return", "err_vf", "err_vb"], per_member)
     return table
 
 

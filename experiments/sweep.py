@@ -77,6 +77,26 @@ def members(cfg, names: Sequence[str] = HPARAM_NAMES) -> tuple[list[dict[str, fl
     return points, list(range(cfg.seeds))
 
 
+def write_report(out: Path, title: str, points: list[dict], n_seeds: int, table: list[dict], stats: Sequence[str],
+                 member_columns: Sequence[str]) -> str:  # fmt: skip
+    """``out/sweep.md`` (also printed): per grid point the seeds that finished (status ``ok``)
+    and the mean and std over them of each of ``stats``, then one line per member of ``table``."""
+    per_point = []
+    for p in points:
+        got = [r for r in table if all(r[k] == p[k] for k in p) and r["status"] == "ok"]
+        line = {**p, "seeds_ok": f"{len(got)}/{n_seeds}"}
+        for k in stats:
+            vals = [r[k] for r in got if r.get(k) is not None]
+            line[f"{k}_mean"] = float(np.mean(vals)) if vals else None
+            line[f"{k}_std"] = float(np.std(vals)) if vals else None
+        per_point.append(line)
+    md = (f"# {title}\n\n## Per grid point (over seeds)\n\n" + markdown_table(per_point, list(per_point[0]))
+          + "\n\n## Per member\n\n" + markdown_table(table, list(member_columns)) + "\n")  # fmt: skip
+    (out / "sweep.md").write_text(md)
+    print(md)
+    return md
+
+
 def preset(name: str, env: str) -> SweepConfig:
     base = sac_preset(name, env)
     rounds, steps = {"smoke": (2, 10), "cpu": (4, 500)}.get(name, (10, 5000))
@@ -131,17 +151,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
                       "eval_tracking_error": float(last["eval_tracking_error"][i]) if finite else None,
                       "env_steps": int(state.env_steps[i])})  # fmt: skip
     write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "members": table})
-    names = list(points[0])
-    summary = []
-    for p in points:
-        rets = [r["eval_return"] for r in table if all(r[n] == p[n] for n in names) and r["status"] == "ok"]
-        summary.append({**p, "seeds_ok": f"{len(rets)}/{len(seeds)}", "return_mean": float(np.mean(rets)) if rets else None,
-                        "return_std": float(np.std(rets)) if rets else None})  # fmt: skip
-    md = (f"# Sweep on {cfg.env.name} ({device_name()})\n\n## Per grid point (over seeds)\n\n"
-          + markdown_table(summary, [*names, "seeds_ok", "return_mean", "return_std"])
-          + "\n\n## Per member\n\n" + markdown_table(table, [*names, "seed", "status", "eval_return", "eval_tracking_error", "env_steps"]) + "\n")  # fmt: skip
-    (out / "sweep.md").write_text(md)
-    print(md)
+    write_report(out, f"Sweep on {cfg.env.name} ({device_name()})", points, len(seeds), table, ["eval_return"],
+                 [*points[0], "seed", "status", "eval_return", "eval_tracking_error", "env_steps"])  # fmt: skip
     return table
 
 
