@@ -121,8 +121,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         summary = None
         if ok[i]:
             member = jax.tree_util.tree_map(lambda x, i=i: x[i], state)
-            summary = write_module_outputs(prog, mcfg, member, out / "members" / f"{i:02d}", run.seed + s, p)
-            write_json(out / "members" / f"{i:02d}" / "eval.json", {"hparams": p, "seed": run.seed + s, **summary})
+            head = {"hparams": p, "seed": run.seed + s, "epochs_done": int(member.epoch), "env_steps": int(member.env_steps)}
+            summary = write_module_outputs(prog, mcfg, member, out / "members" / f"{i:02d}", run.seed + s, p, head)
         table.append(member_row(p, s, summary))
     finished = done >= n_chunks
     write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "finished": finished,

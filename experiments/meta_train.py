@@ -246,20 +246,21 @@ def train(
     result = {"epochs_done": int(state.epoch), "finished": done >= n_chunks, "env_steps": int(state.env_steps)}
     if (origin := continuation(out)) is not None:
         result["continued_from"] = origin
-    result.update(write_module_outputs(prog, cfg, state, out, seed, given))
-    write_json(out / "eval.json", result)
+    result.update(write_module_outputs(prog, cfg, state, out, seed, given, result))
     plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["episode_return", "task_accuracy", "components"], title="meta")
     return result
 
 
-def write_module_outputs(prog: MetaProgram, cfg: MetaConfig, state: MetaState, out: Path, seed: int, given: dict) -> dict:
+def write_module_outputs(prog: MetaProgram, cfg: MetaConfig, state: MetaState, out: Path, seed: int, given: dict, head: dict) -> dict:
     """The end of a run (``meta_train.py``, or one member of ``meta_sweep.py``): ``out/meta_module``
     (saved before the evaluation too, so a kill during it keeps the module), its evaluation on
-    held-out task instances (key ``seed + 1000``) and the plots of the latents, the decoder's
-    confusion and the tracking.  Returns the evaluation summary."""
+    held-out task instances (key ``seed + 1000``) in ``out/eval.json`` after the entries of
+    ``head``, and the plots of the latents, the decoder's confusion and the tracking.  Returns
+    the evaluation summary."""
     record = {"env_steps": int(state.env_steps), "epochs": int(state.epoch), "hparams": given}
     save_module(out / MODULE_DIR, cfg, state, **record, eval=None)
     ev = evaluate(prog, cfg, module_of(state), jax.random.PRNGKey(seed + 1_000))
+    write_json(out / "eval.json", {**head, **ev["summary"]})
     save_module(out / MODULE_DIR, cfg, state, **record, eval=ev["summary"])
     plots.latent_tsne(ev["z"], ev["y"], out / "latent_tsne.png", title=f"latents (ARI {ev['summary']['dpmm_ari']:.2f})")
     plots.confusion(ev["y"], ev["pred"], out / "confusion.png", title="decoder task prediction")
