@@ -12,7 +12,7 @@ does. Grid names are those of ``meta_train.py --hp`` (the loss weights of
 :class:`remap_jax.config.MetaHParams` and ``dpmm_alpha``). The DPMM prior and every other config
 field are static, so ``--meta.dpmm.prior`` takes one value per sweep. Seed ``s`` of the sweep
 is ``meta_train.py --seed <--seed + s>``. Members do not interact: a member that diverges
-(a non-finite loss) is marked ``diverged`` in the table, and the others go on as usual.
+(non-finite parameters, :func:`finite_members`) is marked ``diverged`` in the table, and the others go on as usual.
 
 Writes ``OUT/sweep.json`` and ``OUT/sweep.md`` (per member: hyperparameters, seed, status,
 decoder task accuracy, DPMM components and ARI, return, final tracking error and the latent's
@@ -43,8 +43,6 @@ from remap_jax.driver import resume_state, run_chunks
 from remap_jax.meta import make_meta
 from remap_jax.runlog import RunDir, device_name
 
-# a member is finite while these are (the SAC critic and the task-inference loss)
-FINITE = ("inference_loss", "critic_loss")
 SHORT = {"goal_forward": "gf", "goal_backward": "gb", "velocity_forward": "vf", "velocity_backward": "vb"}
 
 
@@ -100,12 +98,9 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     state, start, wall_s = resume_state(ck, state, to_dict(cfg), run.resume)
     n_chunks = -(-mcfg.epochs // mcfg.epochs_per_chunk)
 
-    def finite(m: dict) -> np.ndarray:
-        return np.logical_and.reduce([np.isfinite(np.asarray(m[k])[: len(rows)]) for k in FINITE])
-
     def chunk_fn(st, c):
         st, m = chunk_v(st, hps)
-        ok = finite(m)
+        ok = finite_members(st, n)[: len(rows)]
         means = {k: float(np.asarray(v)[: len(rows)][ok].mean()) if ok.any() else float("nan") for k, v in m.items()}
         return st, {**means, "members_diverged": int((~ok).sum())}
 
@@ -115,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         desc=f"meta sweep x{len(rows)}", extra=lambda st: {"env_steps": int(st.env_steps[0])},
     )  # fmt: skip
     rd.close()
-    ok = finite_members(state, n)
+    ok = finite_members(state, n)  # also right after a resume of a finished sweep, when no chunk ran
     table = []
     for i, (p, s) in enumerate(rows):
         summary = None
