@@ -12,7 +12,7 @@ does. Grid names are those of ``meta_train.py --hp`` (the loss weights of
 :class:`remap_jax.config.MetaHParams` and ``dpmm_alpha``). The DPMM prior and every other config
 field are static, so ``--meta.dpmm.prior`` takes one value per sweep. Seed ``s`` of the sweep
 is ``meta_train.py --seed <--seed + s>``. Members do not interact: a member that diverges
-(non-finite parameters, :func:`finite_members`) is marked ``diverged`` in the table, and the others go on as usual.
+(non-finite parameters, :func:`remap_jax.parallel.finite_members`) is marked ``diverged`` in the table, and the others go on as usual.
 
 Writes ``OUT/sweep.json`` and ``OUT/sweep.md`` (per member: hyperparameters, seed, status,
 decoder task accuracy, DPMM components and ARI, return, final tracking error and the latent's
@@ -58,13 +58,6 @@ def preset(name: str) -> MetaSweepConfig:
     return MetaSweepConfig(meta_preset(name))
 
 
-def finite_members(state, n: int) -> np.ndarray:
-    """``(n,)`` bool: the members whose encoder, decoder and high-level agent are finite (a
-    non-finite loss spoils the parameters for good, so this judges the whole run)."""
-    leaves = [x for x in jax.tree_util.tree_leaves((state.vae_params, state.agent)) if jnp.issubdtype(x.dtype, jnp.floating)]
-    return np.logical_and.reduce([np.isfinite(np.asarray(x)).reshape(n, -1).all(1) for x in leaves])
-
-
 def member_row(point: dict, seed: int, summary: dict | None) -> dict:
     """One line of the table: the member's hyperparameters, seed and evaluation (``None``:
     it diverged)."""
@@ -100,7 +93,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
 
     def chunk_fn(st, c):
         st, m = chunk_v(st, hps)
-        ok = finite_members(st, n)[: len(rows)]
+        ok = parallel.finite_members((st.vae_params, st.agent), n)[: len(rows)]
         means = {k: float(np.asarray(v)[: len(rows)][ok].mean()) if ok.any() else float("nan") for k, v in m.items()}
         return st, {**means, "members_diverged": int((~ok).sum())}
 
@@ -110,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         desc=f"meta sweep x{len(rows)}", extra=lambda st: {"env_steps": int(st.env_steps[0])},
     )  # fmt: skip
     rd.close()
-    ok = finite_members(state, n)  # also right after a resume of a finished sweep, when no chunk ran
+    ok = parallel.finite_members((state.vae_params, state.agent), n)  # also right after a resume of a finished sweep, when no chunk ran
     table = []
     for i, (p, s) in enumerate(rows):
         summary = None

@@ -127,10 +127,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     state, start, wall_s = resume_state(ck, state, to_dict(cfg), run.resume)
     last: dict[str, np.ndarray] = {}
 
+    def finite(state) -> np.ndarray:
+        """Members whose parameters and last evaluation are finite (the others diverged)."""
+        return parallel.finite_members(state.agent, n)[: len(rows)] & np.isfinite(last["eval_return"])
+
     def chunk_fn(state, r):
         state, m = round_v(state, hps, fold_v(keys, 1_000 + r))
         last.update({k: np.asarray(v)[: len(rows)] for k, v in m.items()})
-        ok = np.isfinite(last["eval_return"]) & np.isfinite(last["critic_loss"])
+        ok = finite(state)
         return state, {"env_steps": int(state.env_steps[0]), "members_diverged": int((~ok).sum()),
                        "eval_return_mean": float(last["eval_return"][ok].mean()) if ok.any() else float("nan"),
                        "eval_return_best": float(last["eval_return"][ok].max()) if ok.any() else float("nan")}  # fmt: skip
@@ -143,12 +147,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     if not last:  # resumed a finished sweep: evaluate once more for the table
         _, m = round_v(state, hps, fold_v(keys, 99))
         last = {k: np.asarray(v)[: len(rows)] for k, v in m.items()}
-    table = []
+    ok, table = finite(state), []
     for i, (p, s) in enumerate(rows):
-        finite = bool(np.isfinite(last["eval_return"][i]) and np.isfinite(last["critic_loss"][i]))
-        table.append({**p, "seed": s, "status": "ok" if finite else "diverged (NaN)",
-                      "eval_return": float(last["eval_return"][i]) if finite else None,
-                      "eval_tracking_error": float(last["eval_tracking_error"][i]) if finite else None,
+        table.append({**p, "seed": s, "status": "ok" if ok[i] else "diverged (NaN)",
+                      "eval_return": float(last["eval_return"][i]) if ok[i] else None,
+                      "eval_tracking_error": float(last["eval_tracking_error"][i]) if ok[i] else None,
                       "env_steps": int(state.env_steps[i])})  # fmt: skip
     write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "members": table})
     write_report(out, f"Sweep on {cfg.env.name} ({device_name()})", points, len(seeds), table, ["eval_return"],

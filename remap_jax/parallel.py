@@ -129,3 +129,11 @@ def _by_prefix(flags: Any, tree: Any, if_true: Callable, if_false: Callable) -> 
 def pad_members(tree: Any, n: int) -> Any:
     """Repeat the last member so the leading axis reaches ``n`` (results of the copies are dropped)."""
     return jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n - x.shape[0], axis=0)]) if n > x.shape[0] else x, tree)
+
+
+def finite_members(tree: Any, n: int) -> np.ndarray:
+    """``(n,)`` bool: the members (leading axis of every leaf) whose floating leaves of ``tree``
+    are all finite.  A non-finite loss spoils a member's parameters for good, so their state
+    judges the whole run; one definition of a diverged sweep member."""
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)]
+    return np.logical_and.reduce([np.isfinite(np.asarray(x)).reshape(n, -1).all(1) for x in leaves])

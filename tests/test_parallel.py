@@ -167,3 +167,11 @@ def test_pad_members_repeats_the_last():
     np.testing.assert_array_equal(parallel.pad_members(t, 4)["a"], [1.0, 2.0, 3.0, 3.0])
     with pytest.raises(ConfigError, match=r"sweep\.devices"):
         parallel.map_members(lambda x: x, 3, 2)
+
+
+def test_finite_members_flags_the_member_with_a_non_finite_leaf():
+    """Only floating leaves count, and one NaN or inf anywhere in a member marks it."""
+    tree = {"w": jnp.ones((3, 2, 2)).at[1, 0, 1].set(jnp.nan), "b": jnp.zeros((3, 4)).at[2, 3].set(jnp.inf),
+            "step": jnp.full((3,), -1, jnp.int32)}  # fmt: skip
+    assert parallel.finite_members(tree, 3).tolist() == [True, False, False]
+    assert parallel.finite_members({"w": jnp.ones((2, 5))}, 2).tolist() == [True, True]
