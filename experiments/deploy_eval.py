@@ -30,7 +30,17 @@ import numpy as np
 from remap_jax import plots
 from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import BODIES, TASK_NAMES, ConfigError, DeployConfig, LowLevelConfig, MetaConfig, deploy_preset, from_dict
+from remap_jax.config import (
+    BODIES,
+    TARGET_SOURCES,
+    TASK_NAMES,
+    ConfigError,
+    DeployConfig,
+    LowLevelConfig,
+    MetaConfig,
+    deploy_preset,
+    from_dict,
+)
 from remap_jax.deploy import Modules, controller_x, episode_tasks, make_deploy, summarize
 from remap_jax.lowlevel import controller_record, load_controller
 from remap_jax.meta import load_module, module_record
@@ -135,16 +145,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--agent", required=True, choices=BODIES)
         p.add_argument("--meta", required=True, help="meta_train run dir (or its meta_module/)")
         p.add_argument("--low", required=True, help="low_level_train run dir (or its controller/)")
-        p.add_argument("--modes", nargs="+", default=["task", "inferred"], choices=("task", "inferred"))
+        p.add_argument("--modes", nargs="+", default=list(TARGET_SOURCES), choices=TARGET_SOURCES)
         p.add_argument("--targets", nargs=4, type=float, default=None, help="one target per task (goal fwd, goal bwd, vel fwd, vel bwd)")
 
     run, dcfg, ns = parse(argv, "deploy_eval.py", lambda ns: deploy_preset(ns.preset), add)
     return deploy(dcfg, ns.agent, ns.meta, ns.low, Path(run.out), tuple(ns.modes), ns.targets, run.seed)
 
 
-def deploy(
-    dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, modes=("task", "inferred"), targets=None, seed: int = 0
-) -> dict:
+def deploy(dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, modes=TARGET_SOURCES, targets=None, seed: int = 0) -> dict:
     """Adapt and evaluate ``agent`` in each mode; ``OUT/<agent>/<mode>/eval.json`` and figures."""
     meta_cfg, low_cfg, mods, steps = load_modules(meta_dir, low_dir, agent)
     results = {}

@@ -48,6 +48,7 @@ from remap_jax.cli import main_guard, parse
 from remap_jax.config import (
     BODIES,
     PAPER_ENV_STEPS,
+    TARGET_SOURCES,
     TASK_NAMES,
     ConfigError,
     LowLevelGroupConfig,
@@ -249,13 +250,13 @@ def write_report(out: Path, cfg: PipelineConfig, env_rows: list[dict], stages: S
     for agent in cfg.agents:
         lines += [f"## {agent}", "", "Squared tracking error per high-level step (mean over seeds, std in brackets).", ""]
         rows = [{"": "paper (HalfCheetah)", **PAPER_HALFCHEETAH}]
-        for mode in ("task", "inferred"):
+        for mode in TARGET_SOURCES:
             p = out / "deploy" / agent / mode / "eval.json"
             if p.exists():
                 ev = json.loads(p.read_text())
                 rows.append({"": f"ours, target_source={mode}", **{c: f"{ev[c]:.3g} ({ev[c + '_std']:.2g})" for c in cols}})
         lines += [markdown_table(rows, ["", *cols]), ""]
-        for mode in ("task", "inferred"):
+        for mode in TARGET_SOURCES:
             d = Path("deploy") / agent / mode
             if (out / d / "mse_per_step.png").exists():
                 lines += [f"![{agent} {mode} MSE]({d / 'mse_per_step.png'}) ![{agent} {mode} tracking]({d / 'tracking.png'})", ""]

@@ -20,7 +20,7 @@ import jax
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import main_guard, parse
-from remap_jax.config import ALL_ENVS, EnvConfig, SACConfig, SACHParams, env_config, to_dict
+from remap_jax.config import ALL_ENVS, ENV_REWARDS, EnvConfig, SACConfig, SACHParams, env_config, to_dict
 from remap_jax.driver import resume_state, run_chunks
 from remap_jax.runlog import RunDir
 from remap_jax.sac.train import make_train
@@ -60,7 +60,7 @@ def preset(name: str, env: str, reward: str = "task") -> SACRunConfig:
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--env", default="simplified", choices=ALL_ENVS)
-        p.add_argument("--reward", default="task", choices=("task", "forward"), help="task reward or brax's forward-running reward")
+        p.add_argument("--reward", default="task", choices=ENV_REWARDS, help="task reward or brax's forward-running reward")
 
     run, cfg, _ = parse(argv, "sac_train.py", lambda ns: preset(ns.preset, ns.env, ns.reward), add)
     if cfg.total_steps % cfg.chunk_steps:

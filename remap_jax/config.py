@@ -17,7 +17,7 @@ import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, is_dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import jax.numpy as jnp
 from flax import struct
@@ -35,10 +35,30 @@ TASK_NAMES: tuple[str, ...] = (
 )
 PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
 PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
-STD_HEADS: tuple[str, ...] = ("tanh_log_std", "softplus")  # SACConfig.std_head (sac.networks.Actor)
-PREFILL_POLICIES: tuple[str, ...] = ("uniform", "initial")  # SACConfig.prefill_policy
-PLACEMENTS: tuple[str, ...] = ("devices", "vmap")  # SACConfig.shard_placement
-X_OBSERVATIONS: tuple[str, ...] = ("absolute", "hidden_on_velocity", "relative")  # LowLevelConfig.x_observation
+# the choices of the string fields: each once, as the field's type and as the tuple that
+# validation, the CLIs and the networks check against
+Dynamics = Literal["mass_damper", "kinematic"]  # SimplifiedConfig.dynamics
+AbstractState = Literal["com", "root"]  # EnvConfig.abstract_state
+EnvReward = Literal["task", "forward"]  # EnvConfig.reward
+PrefillPolicy = Literal["uniform", "initial"]  # SACConfig.prefill_policy
+Placement = Literal["devices", "vmap"]  # SACConfig.shard_placement
+StdHead = Literal["tanh_log_std", "softplus"]  # SACConfig.std_head (sac.networks.Actor)
+LowReward = Literal["squared", "absolute"]  # LowLevelConfig.reward
+XObservation = Literal["absolute", "hidden_on_velocity", "relative"]  # LowLevelConfig.x_observation
+TargetSource = Literal["task", "inferred"]  # DeployConfig.target_source
+ChannelSource = Literal["model", "oracle"]  # DeployConfig.channel_source
+ControllerX = Literal["hidden_on_velocity"]  # DeployConfig.controller_x (None: as trained)
+DYNAMICS: tuple[str, ...] = get_args(Dynamics)
+ABSTRACT_STATES: tuple[str, ...] = get_args(AbstractState)
+ENV_REWARDS: tuple[str, ...] = get_args(EnvReward)
+PREFILL_POLICIES: tuple[str, ...] = get_args(PrefillPolicy)
+PLACEMENTS: tuple[str, ...] = get_args(Placement)
+STD_HEADS: tuple[str, ...] = get_args(StdHead)
+LOW_REWARDS: tuple[str, ...] = get_args(LowReward)
+X_OBSERVATIONS: tuple[str, ...] = get_args(XObservation)
+TARGET_SOURCES: tuple[str, ...] = get_args(TargetSource)
+CHANNEL_SOURCES: tuple[str, ...] = get_args(ChannelSource)
+CONTROLLER_XS: tuple[str, ...] = get_args(ControllerX)
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
 # reward, curriculum); the run records the changes in ``continued_from.json``
@@ -99,7 +119,7 @@ class SimplifiedConfig:
     Euler, velocity clipped to ``+-v_max``.  ``kinematic``: ``x' = x + a_max * a``.
     """
 
-    dynamics: Literal["mass_damper", "kinematic"] = "mass_damper"
+    dynamics: Dynamics = "mass_damper"
     mass: float = 1.0
     damping: float = 10.0
     force_scale: float = 50.0
@@ -122,14 +142,14 @@ class EnvConfig:
 
     name: str = "simplified"
     horizon: int = 200
-    abstract_state: Literal["com", "root"] = "com"
+    abstract_state: AbstractState = "com"
     tasks: TaskConfig = field(default_factory=TaskConfig)
     # MJX bodies: brax's defaults where None
     reset_noise_scale: float | None = None
     terminate_when_unhealthy: bool = True
     # "task": -|target - Phi_u(s)|; "forward": the body's own brax reward (forward velocity +
     # healthy bonus - control cost), to check SAC on the standard locomotion benchmark
-    reward: Literal["task", "forward"] = "task"
+    reward: EnvReward = "task"
     # MJX bodies: the root's x position in the observation (goal tracking needs it); brax's
     # locomotion envs leave it out, so the forward-reward benchmark against brax does too
     observe_x: bool = True
@@ -164,7 +184,7 @@ class SACConfig:
     replay_size: int = 100_000
     prefill_steps: int = 1_000  # env steps per env before learning starts
     # the prefill's actions: "uniform" on [-1, 1], or "initial", the untrained policy's samples (brax's SAC)
-    prefill_policy: Literal["uniform", "initial"] = "uniform"
+    prefill_policy: PrefillPolicy = "uniform"
     grad_updates_per_step: int = 1
     normalize_observations: bool = False
     # data parallelism (remap_jax.parallel): envs, replay and each batch split `data_shards`
@@ -172,12 +192,12 @@ class SACConfig:
     # "devices" puts one shard per device, "vmap" runs the shards vmapped on one device (the
     # same numbers, for tests and for checking a multi-device config on one device)
     data_shards: int = 1
-    shard_placement: Literal["devices", "vmap"] = "devices"
+    shard_placement: Placement = "devices"
     update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
     flat_optimizer: bool = False  # Adam over raveled parameters (optax.flatten; speed only, other opt-state layout)
     stacked_critics: bool = False  # the twin critics as one vmapped ensemble (batched matmuls; speed only, other parameter layout)
     # the actor's std from its raw output (sac.networks.Actor): "tanh_log_std" or brax's "softplus"
-    std_head: Literal["tanh_log_std", "softplus"] = "tanh_log_std"
+    std_head: StdHead = "tanh_log_std"
 
 
 @struct.dataclass
@@ -303,7 +323,7 @@ class LowLevelConfig:
     # paper eq. `low_level_reward`: -(Phi_u(s) - m)^2 - action_cost |a|^2; "absolute" uses
     # -|Phi_u(s) - m| (the authors' code).  Bodies that can fall add `healthy_bonus` per step
     # alive in both forms (without it, ending the episode early would pay).
-    reward: Literal["squared", "absolute"] = "squared"
+    reward: LowReward = "squared"
     action_cost: float = 0.05
     # 10, not 1: at 1 a Hopper learned to fall faster than random actions do (episodes of 12-16
     # steps against about 25), since ending the episode ended the penalty (docs/results.md,
@@ -316,7 +336,7 @@ class LowLevelConfig:
     # the body reports it; "hidden_on_velocity" 0 on velocity channels; "relative" 0 on velocity
     # channels and x - m on goal channels.  An absolute x leaves the range seen in training once
     # a body runs far, and the controller then stops (docs/results.md, "x out of range")
-    x_observation: Literal["absolute", "hidden_on_velocity", "relative"] = "absolute"
+    x_observation: XObservation = "absolute"
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks
     # env-step budget (prefill included; 0: none): training ends at ``epochs`` or here, whichever
@@ -343,11 +363,11 @@ class DeployConfig:
     high_level_steps: int = 100
     max_stride: int = 20
     seeds: int = 5
-    target_source: Literal["task", "inferred"] = "task"
+    target_source: TargetSource = "task"
     # where the channel comes from: ``model`` (the frozen decoder's argmax, the method) or
     # ``oracle`` (the true task; a diagnostic that separates task-inference errors from the
     # controller's tracking errors, never the reported result)
-    channel_source: Literal["model", "oracle"] = "model"
+    channel_source: ChannelSource = "model"
     adaptation_episodes: int = 50  # per task, on targets apart from the evaluation ones
     adaptation_rounds: int = 1  # passes over the adaptation episodes
     # stride predictor: a small SAC agent, tanh output -> integer stride 1..max_stride, one
@@ -360,7 +380,7 @@ class DeployConfig:
     velocity_limit: float = 3.0  # |m_t| on velocity channels is clipped to this
     # the controller's view of x (LowLevelConfig.x_observation): None as it was trained, or
     # "hidden_on_velocity", which an "absolute" controller also takes (its goal channels see x as trained)
-    controller_x: Literal["hidden_on_velocity"] | None = None
+    controller_x: ControllerX | None = None
 
 
 @dataclass(frozen=True)
@@ -430,9 +450,9 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
     _one_of(f"{prefix}.name", cfg.name, ALL_ENVS)
     if not isinstance(cfg.horizon, int) or cfg.horizon <= 0:
         raise ConfigError(f"{prefix}.horizon", cfg.horizon, "an integer > 0")
-    _one_of(f"{prefix}.abstract_state", cfg.abstract_state, ("com", "root"))
+    _one_of(f"{prefix}.abstract_state", cfg.abstract_state, ABSTRACT_STATES)
     validate_tasks(cfg.tasks, f"{prefix}.tasks")
-    _one_of(f"{prefix}.reward", cfg.reward, ("task", "forward"))
+    _one_of(f"{prefix}.reward", cfg.reward, ENV_REWARDS)
     if cfg.reward == "forward" and cfg.name == "simplified":
         raise ConfigError(f"{prefix}.reward", cfg.reward, "'task' for the simplified agent (it has no body reward)")
     if not cfg.observe_x and (cfg.reward != "forward" or cfg.name == "simplified"):
@@ -440,7 +460,7 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
     if cfg.reset_noise_scale is not None:
         _nonneg(f"{prefix}.reset_noise_scale", cfg.reset_noise_scale)
     s = cfg.simplified
-    _one_of(f"{prefix}.simplified.dynamics", s.dynamics, ("mass_damper", "kinematic"))
+    _one_of(f"{prefix}.simplified.dynamics", s.dynamics, DYNAMICS)
     for n in ("mass", "dt", "v_max", "a_max", "force_scale"):
         _positive(f"{prefix}.simplified.{n}", getattr(s, n))
     _nonneg(f"{prefix}.simplified.damping", s.damping)
@@ -542,7 +562,7 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     validate_env(cfg.env, f"{prefix}.env")
     _one_of(f"{prefix}.env.name", cfg.env.name, BODIES)
     _positive_ints(prefix, cfg, ("epochs", "rollouts_per_epoch", "chunk_steps", "checkpoint_every"))
-    _one_of(f"{prefix}.reward", cfg.reward, ("squared", "absolute"))
+    _one_of(f"{prefix}.reward", cfg.reward, LOW_REWARDS)
     _one_of(f"{prefix}.x_observation", cfg.x_observation, X_OBSERVATIONS)
     if cfg.max_env_steps < 0 or cfg.max_env_steps >= 2**31:
         raise ConfigError(f"{prefix}.max_env_steps", cfg.max_env_steps, "0 (no budget) or a positive env-step count below 2**31")
@@ -585,10 +605,10 @@ def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
         cfg,
         ("episodes_per_task", "high_level_steps", "max_stride", "seeds", "adaptation_episodes", "adaptation_rounds", "stride_batch"),
     )
-    _one_of(f"{prefix}.target_source", cfg.target_source, ("task", "inferred"))
-    _one_of(f"{prefix}.channel_source", cfg.channel_source, ("model", "oracle"))
+    _one_of(f"{prefix}.target_source", cfg.target_source, TARGET_SOURCES)
+    _one_of(f"{prefix}.channel_source", cfg.channel_source, CHANNEL_SOURCES)
     if cfg.controller_x is not None:
-        _one_of(f"{prefix}.controller_x", cfg.controller_x, ("hidden_on_velocity",))
+        _one_of(f"{prefix}.controller_x", cfg.controller_x, CONTROLLER_XS)
     _nonneg(f"{prefix}.stride_cost", cfg.stride_cost)
     _positive(f"{prefix}.velocity_limit", cfg.velocity_limit)
     if cfg.stride_replay < cfg.stride_batch:

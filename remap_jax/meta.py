@@ -130,6 +130,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             z = latent(params, ctx, mask)
             o = jnp.concatenate([s.obs, z], -1)
             a = agent.act_deterministic(ag, o) if deterministic else (agent.act_prefill if prefill else agent.act)(ag, o, k_act)
+            if not deterministic:  # the running statistics of (s, z), as sac.train keeps them (no-op unless normalised)
+                ag = agent.observe(ag, o)
             ns = stack.step(s, a)
             row = {"ctx": ctx, "mask": mask, "obs": s.obs, "action": a, "reward": ns.reward, "next_obs": ns.obs, "done": ns.done,
                    "truncation": ns.info["truncation"], "task_id": s.info["task_id"]}  # fmt: skip
@@ -154,25 +156,28 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         buf = replay.init(ex, local.replay_size)
 
         n_pre = max(1, -(-cfg.sac.prefill_steps // horizon))  # whole episodes
-        buf = _prefill(params, ag, buf, k_pre, n_pre)
+        ag, buf = _prefill(params, ag, buf, k_pre, n_pre)
         return MetaState(params, vae_opt(hp.meta).init(params), ag, prior, jnp.array(False), buf, key,
                          jnp.int32(n_pre * horizon * n_env), jnp.int32(0))  # fmt: skip
 
     def _prefill(params, ag, buf, key, n_rounds):
-        def one(buf, k):
-            (_, buf), _ = rollout(
+        """Whole episodes with the initial policy into the replay; the agent comes back with the
+        running statistics of what it saw (unchanged unless observations are normalised)."""
+
+        def one(carry, k):
+            (ag, buf), _ = rollout(
                 params,
-                ag,
+                carry[0],
                 k,
                 False,
                 on_step=lambda ag, buf, row, _k: (ag, replay.add(buf, row), {}),
-                extra=buf,
+                extra=carry[1],
                 stack=shard_stack,
                 prefill=True,
             )
-            return buf, None
+            return (ag, buf), None
 
-        return jax.lax.scan(one, buf, jax.random.split(key, n_rounds))[0]
+        return jax.lax.scan(one, (ag, buf), jax.random.split(key, n_rounds))[0]
 
     def epoch(state: MetaState, hp: MetaSweep) -> tuple[MetaState, dict]:
         key, k_col, k_rec, k_lat, k_prior = jax.random.split(state.key, 5)
