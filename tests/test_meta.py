@@ -1,13 +1,15 @@
 """Task inference: loss terms by hand, the encoder mask, no SAC gradient into the encoder."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from remap_jax import dpmm
 from remap_jax import vae as V
-from remap_jax.config import DPMMConfig, MetaHParams, SACConfig, SACHParams
-from remap_jax.meta import component_task_counts, label_purity, target_r2
+from remap_jax.config import DPMMConfig, MetaHParams, SACConfig, SACHParams, meta_preset
+from remap_jax.meta import MetaSweep, component_task_counts, label_purity, make_meta, target_r2
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 
@@ -129,3 +131,19 @@ def test_target_r2_by_hand():
     # an exact affine read-out of two latent dimensions
     z2 = jax.random.normal(jax.random.PRNGKey(0), (64, 2))
     np.testing.assert_allclose(target_r2(z2, 3.0 * z2[:, 0] - z2[:, 1] + 2.0), 1.0, atol=1e-5)
+
+
+def test_normalised_observations_keep_the_statistics_of_what_the_policy_saw():
+    """With ``sac.normalize_observations`` the high-level agent's running statistics count every
+    ``(s, z)`` it acted on in the prefill and in collection (not in evaluation), and their ``s``
+    part is the mean of the replay's rows."""
+    cfg = meta_preset("smoke")
+    cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, normalize_observations=True))
+    prog, hp = make_meta(cfg), MetaSweep.default()
+    st = prog.init(jax.random.PRNGKey(0), hp)
+    n = int(st.env_steps)  # the prefill's whole episodes
+    rows = np.asarray(st.buffer.data["obs"][:n])
+    assert int(st.buffer.size) == n and int(st.agent.obs_stats.count.to_numpy()) == n
+    np.testing.assert_allclose(np.asarray(st.agent.obs_stats.mean[: rows.shape[1]]), rows.mean(0), rtol=1e-4, atol=1e-5)
+    st2, _ = prog.run_epochs(st, hp, 1)
+    assert int(st2.agent.obs_stats.count.to_numpy()) == int(st2.env_steps)
