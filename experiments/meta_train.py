@@ -3,6 +3,7 @@
     python experiments/meta_train.py --preset cpu --out runs/meta
     python experiments/meta_train.py --preset paper --out runs/meta --resume
     python experiments/meta_train.py --preset cpu --out runs/meta_gmm --dpmm.prior gmm   # ablation
+    python experiments/meta_train.py --preset cpu --out runs/meta_oracle --policy-input oracle   # diagnostic
 
 The program is :func:`remap_jax.meta.make_meta`, run ``epochs_per_chunk`` epochs per jitted
 chunk.  Writes ``config.json``, ``metrics.jsonl`` (episode return, reward, every loss term,

@@ -48,6 +48,7 @@ XObservation = Literal["absolute", "hidden_on_velocity", "relative"]  # LowLevel
 TargetSource = Literal["task", "inferred"]  # DeployConfig.target_source
 ChannelSource = Literal["model", "oracle"]  # DeployConfig.channel_source
 ControllerX = Literal["hidden_on_velocity"]  # DeployConfig.controller_x (None: as trained)
+PolicyInput = Literal["latent", "oracle"]  # MetaConfig.policy_input
 DYNAMICS: tuple[str, ...] = get_args(Dynamics)
 ABSTRACT_STATES: tuple[str, ...] = get_args(AbstractState)
 ENV_REWARDS: tuple[str, ...] = get_args(EnvReward)
@@ -59,6 +60,7 @@ X_OBSERVATIONS: tuple[str, ...] = get_args(XObservation)
 TARGET_SOURCES: tuple[str, ...] = get_args(TargetSource)
 CHANNEL_SOURCES: tuple[str, ...] = get_args(ChannelSource)
 CONTROLLER_XS: tuple[str, ...] = get_args(ControllerX)
+POLICY_INPUTS: tuple[str, ...] = get_args(PolicyInput)
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
 # reward, curriculum); the run records the changes in ``continued_from.json``
@@ -274,6 +276,14 @@ class MetaConfig:
     latent_buffer_size: int = 4096
     epochs_per_chunk: int = 10  # epochs per jitted chunk (one log line; the checkpoint unit)
     eval_rounds: int = 4  # deterministic evaluation episodes per env on held-out task instances
+    # what the high-level policy sees beside s: "latent" (the method: the encoder mean z) or
+    # "oracle" (the true task one-hot and its target over the range's largest magnitude, a
+    # diagnostic of what the policy can do with a perfect latent; such a module is not deployed)
+    policy_input: PolicyInput = "latent"
+    # > 0: the high-level policy sees x clipped to +-policy_x_clip (in training and deployment;
+    # velocity episodes run far past the goal ranges, docs/results.md "What the high-level
+    # policy can do with a perfect latent"); 0: x as it is
+    policy_x_clip: float = 0.0
     # the prefill acts with the initial policy on (s, z) (meta_preset keeps it so in every preset)
     sac: SACConfig = field(default_factory=lambda: SACConfig(prefill_policy="initial"))
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
@@ -527,6 +537,8 @@ def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
     )
     if cfg.context_len > cfg.env.horizon:
         raise ConfigError(f"{prefix}.context_len", cfg.context_len, f"<= {prefix}.env.horizon={cfg.env.horizon}")
+    _one_of(f"{prefix}.policy_input", cfg.policy_input, POLICY_INPUTS)
+    _nonneg(f"{prefix}.policy_x_clip", cfg.policy_x_clip)
     validate_sac(cfg.sac, f"{prefix}.sac")
     validate_dpmm(cfg.dpmm, f"{prefix}.dpmm")
     if cfg.latent_buffer_size % cfg.dpmm.num_batches:
@@ -615,6 +627,16 @@ def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
         raise ConfigError(f"{prefix}.stride_replay", cfg.stride_replay, f">= {prefix}.stride_batch={cfg.stride_batch}")
 
 
+def validate_deployable_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
+    """A meta module deployment can run: its policy reads the latent, not the true task."""
+    if cfg.policy_input != "latent":
+        raise ConfigError(
+            f"{prefix}.policy_input",
+            cfg.policy_input,
+            "'latent' (an oracle module's policy reads the true task, which deployment must infer)",
+        )
+
+
 def validate_pipeline(cfg: PipelineConfig) -> None:
     _one_of("preset", cfg.preset, PRESETS)
     if not cfg.agents:
@@ -622,6 +644,7 @@ def validate_pipeline(cfg: PipelineConfig) -> None:
     for a in cfg.agents:
         _one_of("agents", a, BODIES)
     validate_meta(cfg.meta)
+    validate_deployable_meta(cfg.meta)
     validate_low_level(cfg.low_level)
     validate_deploy(cfg.deploy)
     for name in ("low_level_group", "paper_budgets"):

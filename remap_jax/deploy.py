@@ -38,9 +38,20 @@ from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import replay
 from remap_jax import vae as V
-from remap_jax.config import TASK_NAMES, ConfigError, DeployConfig, LowLevelConfig, MetaConfig, SACConfig, SACHParams, TaskConfig, validate
+from remap_jax.config import (
+    TASK_NAMES,
+    ConfigError,
+    DeployConfig,
+    LowLevelConfig,
+    MetaConfig,
+    SACConfig,
+    SACHParams,
+    TaskConfig,
+    validate,
+    validate_deployable_meta,
+)
 from remap_jax.lowlevel import controller_obs, smai
-from remap_jax.meta import MetaModule
+from remap_jax.meta import MetaModule, policy_state
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
 
@@ -133,6 +144,7 @@ def controller_x(low_cfg: LowLevelConfig, cfg: DeployConfig) -> str:
 
 def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig) -> DeployProgram:
     validate(cfg)
+    validate_deployable_meta(meta_cfg)
     x_mode = controller_x(low_cfg, cfg)
     HL, K = cfg.high_level_steps, cfg.max_stride
     max_low = HL * K
@@ -176,7 +188,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         def decide(c: Carry, k_act) -> Carry:
             sbar = abstract(c.s)
             z = vae.apply(mods.meta.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
-            a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([sbar, z], -1))
+            a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([policy_state(sbar, meta_cfg), z], -1))
             logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
             decoded = jnp.argmax(logits, -1).astype(jnp.int32)
             u = decoded if cfg.channel_source == "model" else true_id

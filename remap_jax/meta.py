@@ -19,6 +19,11 @@ One epoch, all inside one jit:
 ``run_epochs(state, hp, n)`` runs ``n`` epochs as a ``lax.scan``; ``hp = MetaSweep(meta, sac)``
 is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task reward
 ``-|target - Phi_u(s)|`` per step; ``episode_return`` sums it over the ``env.horizon`` steps.
+
+``policy_input = "oracle"`` (a diagnostic, not the method) gives the policy the true task and
+target (:func:`oracle_input`) in place of ``z``; the encoder, decoder and DPMM train as usual on
+the trajectories that policy collects, so such a run shows what the high-level policy can track
+with a perfect latent.
 """
 
 from __future__ import annotations
@@ -93,7 +98,9 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     shard_stack = envs.wrap(env, local.num_envs, auto_reset=False) if shards else stack
     obs_dim, act_dim = env.observation_size, env.action_size
     vae = V.VAE(cfg.gru_hidden, cfg.latent_dim, cfg.decoder_hidden)
-    agent = make_agent(obs_dim + cfg.latent_dim, act_dim, cfg.sac)
+    oracle = cfg.policy_input == "oracle"
+    ranges = cfg.env.tasks.ranges()
+    agent = make_agent(obs_dim + (V.NUM_TASKS + 1 if oracle else cfg.latent_dim), act_dim, cfg.sac)
 
     def vae_opt(hp: MetaHParams):
         return optax.adam(hp.lr_vae)
@@ -102,16 +109,23 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         """The policy's latent: the encoder mean, with no gradient to the encoder."""
         return jax.lax.stop_gradient(vae.apply(params, ctx, mask, method=V.VAE.encode)[0])
 
+    def policy_obs(obs, z, task_id, target):
+        """``(s, z)``, or ``(s, oracle_input)`` under ``policy_input = "oracle"`` (where jit drops
+        the unused ``z``); ``s`` as :func:`policy_state` gives it."""
+        return jnp.concatenate([policy_state(obs, cfg), oracle_input(task_id, target, ranges) if oracle else z], -1)
+
     def example_row():
         z = jnp.zeros
         return {"ctx": z((H, 5)), "mask": z((H,)), "obs": z((obs_dim,)), "action": z((act_dim,)), "reward": z(()),
-                "next_obs": z((obs_dim,)), "done": z(()), "truncation": z(()), "task_id": jnp.zeros((), jnp.int32)}  # fmt: skip
+                "next_obs": z((obs_dim,)), "done": z(()), "truncation": z(()), "task_id": jnp.zeros((), jnp.int32),
+                **({"target": z(())} if oracle else {})}  # fmt: skip
 
     def sac_batch(params, rows) -> L.Transition:
         """Replay rows -> SAC transitions with latents from the current encoder."""
         nctx, nmask = V.push(rows["ctx"], rows["mask"], V.context_row(rows["obs"], rows["reward"], rows["next_obs"]))
-        obs = jnp.concatenate([rows["obs"], latent(params, rows["ctx"], rows["mask"])], -1)
-        nobs = jnp.concatenate([rows["next_obs"], latent(params, nctx, nmask)], -1)
+        task = rows["task_id"], rows.get("target")  # one task per episode: the next step's too
+        obs = policy_obs(rows["obs"], latent(params, rows["ctx"], rows["mask"]), *task)
+        nobs = policy_obs(rows["next_obs"], latent(params, nctx, nmask), *task)
         return L.Transition(obs, rows["action"], rows["reward"], nobs, rows["done"], rows["truncation"])
 
     def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None, stack=stack, prefill=False):
@@ -128,13 +142,14 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             s, ctx, mask, ag, extra = carry
             k_act, k_upd = jax.random.split(k)
             z = latent(params, ctx, mask)
-            o = jnp.concatenate([s.obs, z], -1)
+            o = policy_obs(s.obs, z, s.info["task_id"], s.info["target"])
             a = agent.act_deterministic(ag, o) if deterministic else (agent.act_prefill if prefill else agent.act)(ag, o, k_act)
             if not deterministic:  # the running statistics of (s, z), as sac.train keeps them (no-op unless normalised)
                 ag = agent.observe(ag, o)
             ns = stack.step(s, a)
             row = {"ctx": ctx, "mask": mask, "obs": s.obs, "action": a, "reward": ns.reward, "next_obs": ns.obs, "done": ns.done,
-                   "truncation": ns.info["truncation"], "task_id": s.info["task_id"]}  # fmt: skip
+                   "truncation": ns.info["truncation"], "task_id": s.info["task_id"],
+                   **({"target": s.info["target"]} if oracle else {})}  # fmt: skip
             ctx2, mask2 = V.push(ctx, mask, V.context_row(s.obs, ns.reward, ns.obs))
             metrics = {}
             if on_step is not None:
@@ -245,6 +260,21 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         return parallel.map_shards(run, cfg.sac, (layout, False), (layout, False))(state, hp)
 
     return MetaProgram(init, run_epochs, rollout, vae, agent)
+
+
+def policy_state(s: jax.Array, cfg: MetaConfig) -> jax.Array:
+    """The simplified agent's state ``(x, v)`` as the high-level policy sees it: x clipped to
+    ``+-cfg.policy_x_clip`` when that is set (the same in training and deployment)."""
+    if cfg.policy_x_clip <= 0:
+        return s
+    return s.at[..., 0].set(jnp.clip(s[..., 0], -cfg.policy_x_clip, cfg.policy_x_clip))
+
+
+def oracle_input(task_id: jax.Array, target: jax.Array, ranges: tuple[tuple[float, float], ...]) -> jax.Array:
+    """The ``policy_input = "oracle"`` diagnostic's stand-in for ``z``: the task one-hot and the
+    target over the largest magnitude of its task's range (a goal of -5 in [-10, 0) gives -0.5)."""
+    scale = jnp.max(jnp.abs(jnp.asarray(ranges, jnp.float32)), axis=1)[task_id]
+    return jnp.concatenate([jax.nn.one_hot(task_id, V.NUM_TASKS), (target / scale)[..., None]], -1)
 
 
 def component_task_counts(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:

@@ -5,11 +5,13 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from remap_jax import dpmm
 from remap_jax import vae as V
-from remap_jax.config import DPMMConfig, MetaHParams, SACConfig, SACHParams, meta_preset
-from remap_jax.meta import MetaSweep, component_task_counts, label_purity, make_meta, target_r2
+from remap_jax.config import ConfigError, DeployConfig, DPMMConfig, MetaHParams, SACConfig, SACHParams, low_level_preset, meta_preset
+from remap_jax.deploy import make_deploy
+from remap_jax.meta import MetaSweep, component_task_counts, label_purity, make_meta, oracle_input, policy_state, target_r2
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 
@@ -147,3 +149,30 @@ def test_normalised_observations_keep_the_statistics_of_what_the_policy_saw():
     np.testing.assert_allclose(np.asarray(st.agent.obs_stats.mean[: rows.shape[1]]), rows.mean(0), rtol=1e-4, atol=1e-5)
     st2, _ = prog.run_epochs(st, hp, 1)
     assert int(st2.agent.obs_stats.count.to_numpy()) == int(st2.env_steps)
+
+
+def test_oracle_policy_input_and_clipped_x_by_hand_and_an_oracle_module_is_not_deployed():
+    """``policy_input = "oracle"``: the policy acts on ``(s, one-hot task, target / max|range|)``
+    (by hand, and as the running statistics of the prefill count it), and deployment refuses
+    such a module by name; ``policy_x_clip`` clips the x it sees, by hand."""
+    ranges = ((0.0, 10.0), (-10.0, 0.0), (0.5, 3.0), (-3.0, -0.5))
+    got = oracle_input(jnp.array([1, 2]), jnp.array([-5.0, 1.5]), ranges)
+    np.testing.assert_allclose(got, [[0, 1, 0, 0, -0.5], [0, 0, 1, 0, 0.5]], rtol=1e-6)
+    s = jnp.array([[-30.0, -2.0], [4.0, 1.0], [15.0, 3.0]])  # (x, v)
+    clipped = policy_state(s, dataclasses.replace(meta_preset("smoke"), policy_x_clip=12.0))
+    np.testing.assert_array_equal(clipped, [[-12.0, -2.0], [4.0, 1.0], [12.0, 3.0]])
+    np.testing.assert_array_equal(policy_state(s, meta_preset("smoke")), s)  # 0: x as it is
+
+    cfg = meta_preset("smoke")
+    cfg = dataclasses.replace(cfg, policy_input="oracle", sac=dataclasses.replace(cfg.sac, normalize_observations=True))
+    prog = make_meta(cfg)
+    st = prog.init(jax.random.PRNGKey(0), MetaSweep.default())
+    n = int(st.env_steps)
+    d = st.buffer.data
+    seen = jnp.concatenate([d["obs"][:n], oracle_input(d["task_id"][:n], d["target"][:n], cfg.env.tasks.ranges())], -1)
+    assert st.agent.obs_stats.mean.shape == (2 + V.NUM_TASKS + 1,)
+    np.testing.assert_allclose(np.asarray(st.agent.obs_stats.mean), np.asarray(seen).mean(0), rtol=1e-4, atol=1e-5)
+    assert np.ptp(np.asarray(d["task_id"][:n])) > 0  # several tasks, so the one-hot part is not constant
+
+    with pytest.raises(ConfigError, match=r"meta\.policy_input"):
+        make_deploy(cfg, low_level_preset("smoke", "halfcheetah"), DeployConfig())
