@@ -68,6 +68,8 @@ def member_row(point: dict, seed: int, summary: dict | None) -> dict:
     for task in TASK_NAMES:
         row[f"err_{SHORT[task]}"] = summary["tracking_error_final_per_task"][task]
         row[f"r2_{SHORT[task]}"] = summary["latent_sample_target_r2_per_task"][task]
+        if "target_head_error_per_task" in summary:
+            row[f"head_err_{SHORT[task]}"] = summary["target_head_error_per_task"][task]
     return row
 
 
@@ -79,7 +81,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     if parallel.sharded(mcfg.sac):
         raise ConfigError("meta.sac.data_shards", mcfg.sac.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
     n = -(-len(rows) // cfg.devices) * cfg.devices  # padded to a multiple of the devices
-    hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[make_hparams(p) for p, _ in rows]), n)
+    hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[make_hparams(p, mcfg) for p, _ in rows]), n)
     keys = parallel.pad_members(jnp.stack([jax.random.PRNGKey(run.seed + s) for _, s in rows]), n)
     out = Path(run.out)
     rd = RunDir(out, cfg, resume=run.resume)
@@ -116,7 +118,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     write_json(out / "sweep.json", {"device": device_name(), "config": to_dict(cfg), "finished": finished,
                                     "epochs_done": int(state.epoch[0]), "env_steps": int(state.env_steps[0]), "members": table})  # fmt: skip
     per_member = [*points[0], "seed", "status", "task_accuracy", "dpmm_components", "dpmm_ari", "episode_return",
-                  *(f"err_{v}" for v in SHORT.values()), *(f"r2_{v}" for v in SHORT.values())]  # fmt: skip
+                  *(f"err_{v}" for v in SHORT.values()), *(f"r2_{v}" for v in SHORT.values()),
+                  *((f"head_err_{v}" for v in SHORT.values()) if mcfg.target_head else ())]  # fmt: skip
     title = f"Meta sweep, prior {mcfg.dpmm.prior}, {int(state.epoch[0])} epochs ({device_name()})"
     write_report(out, title, points, len(seeds), table, ["task_accuracy", "dpmm_ari", "episode_return", "err_vf", "err_vb"], per_member)
     return table

@@ -4,6 +4,7 @@
     python experiments/meta_train.py --preset paper --out runs/meta --resume
     python experiments/meta_train.py --preset cpu --out runs/meta_gmm --dpmm.prior gmm   # ablation
     python experiments/meta_train.py --preset cpu --out runs/meta_oracle --policy-input oracle   # diagnostic
+    python experiments/meta_train.py --preset cpu --out runs/meta_head --target-head --hp lambda_m=10   # extension
 
 The program is :func:`remap_jax.meta.make_meta`, run ``epochs_per_chunk`` epochs per jitted
 chunk.  Writes ``config.json``, ``metrics.jsonl`` (episode return, reward, every loss term,
@@ -12,7 +13,7 @@ DPMM components and ELBO, env steps, wall time), TensorBoard events, orbax check
 ``eval.json`` (decoder task accuracy on held-out task instances; DPMM components, their ARI and
 purity against the four tasks and the task counts per component; tracking error per task; the
 ``R^2`` of a linear read-out of each task's target from the latent mean and from a posterior
-sample, :func:`remap_jax.meta.target_r2`) and
+sample, :func:`remap_jax.meta.target_r2`; with ``--target-head`` the head's error per task) and
 the plots ``reward_curve.png``, ``latent_tsne.png``, ``confusion.png``, ``tracking.png`` (also
 after a stop by ``--max-wall-s``, with ``finished: false``; ``--resume`` then continues and
 rewrites them).
@@ -61,6 +62,7 @@ from remap_jax.meta import (
     module_record,
     save_module,
     target_r2,
+    target_scale,
 )
 from remap_jax.runlog import RunDir
 
@@ -73,9 +75,11 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
     @jax.jit
     def one(k):
         _, (row, z, info, _) = prog.rollout(module.vae_params, module.policy, k, True)
-        logits = prog.vae.apply(module.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)[2]
+        pred = prog.vae.apply(module.vae_params, z, row["action"], row["obs"], method=V.VAE.decode)
         info = {**info, "z_sample": V.latent_samples(prog.vae, module.vae_params, row["ctx"], row["mask"], jax.random.fold_in(k, 1))}
-        return row, z, info, jnp.argmax(logits, -1)
+        if cfg.target_head:  # the head's target from the encoder mean, in the task's units
+            info["target_hat"] = pred[3] * target_scale(row["task_id"], cfg.env.tasks.ranges())
+        return row, z, info, jnp.argmax(pred[2], -1)
 
     outs = [one(k) for k in jax.random.split(key, cfg.eval_rounds)]
     # the rounds side by side along the env axis: z (T, E, D), the rest (T, E)
@@ -89,7 +93,11 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
     quantity = np.where(np.isin(y, (2, 3)), info["v"], info["x"])
     err = np.abs(quantity - info["target"])
     last = max(1, min(20, err.shape[0] // 4))
-    per_task = {n: float(err[-last:][y[-last:] == i].mean()) if np.any(y[-last:] == i) else None for i, n in enumerate(TASK_NAMES)}
+
+    def task_means(vals, ids):  # the mean of vals over each task's entries
+        return {n: float(vals[ids == i].mean()) if np.any(ids == i) else None for i, n in enumerate(TASK_NAMES)}
+
+    per_task = task_means(err[-last:], y[-last:])
     # how much of each task's target variance the latent carries after the warm-up steps: its
     # mean (what the policy sees) and a posterior sample (what the decoder and the DPMM see)
     ts, z_smp = info["target"][warm:].reshape(-1), info["z_sample"][warm:].reshape(zs.shape)
@@ -98,6 +106,9 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
         return {n: float(target_r2(jnp.asarray(zz[ys == i]), jnp.asarray(ts[ys == i]))) if np.sum(ys == i) > zz.shape[-1] + 1 else None
                 for i, n in enumerate(TASK_NAMES)}  # fmt: skip
 
+    head = {}
+    if cfg.target_head:  # mean |m_hat - target| after the warm-up steps
+        head = {"target_head_error_per_task": task_means(np.abs(info["target_hat"][warm:] - info["target"][warm:]).reshape(-1), ys)}
     return {
         "summary": {
             "task_accuracy": acc_all,
@@ -110,6 +121,7 @@ def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Ar
             "tracking_error_final_per_task": per_task,
             "latent_mean_target_r2_per_task": r2(zs),
             "latent_sample_target_r2_per_task": r2(z_smp),
+            **head,
             "episode_return": float(np.mean(np.sum(row["reward"], axis=0))),
             "episodes": int(y.shape[1]),
         },
@@ -160,8 +172,11 @@ def parse_hparams(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
-def make_hparams(given: dict[str, float]) -> MetaSweep:
-    """The stage's hyperparameters: the defaults but for ``given`` (names of :data:`HP_NAMES`)."""
+def make_hparams(given: dict[str, float], cfg: MetaConfig | None = None) -> MetaSweep:
+    """The stage's hyperparameters: the defaults but for ``given`` (names of :data:`HP_NAMES`);
+    with ``cfg``, a weight that its config has no term for is refused."""
+    if cfg is not None and "lambda_m" in given and not cfg.target_head:
+        raise ConfigError("hp", f"lambda_m={given['lambda_m']}", "given with meta.target_head on (the weight of its loss)")
     base = MetaSweep.default()
     meta = MetaHParams.default(**{k: v for k, v in given.items() if k != "dpmm_alpha"})
     return base._replace(meta=meta, dpmm=DPMMHParams.default(given["dpmm_alpha"]) if "dpmm_alpha" in given else base.dpmm)
@@ -217,8 +232,8 @@ def train(
     if continue_dir is not None:
         continue_dir, record = module_record(continue_dir)
         check_continue(continue_dir, record, cfg, given)  # refused before anything is written
+    hp = make_hparams(given, cfg)
     rd = RunDir(out, cfg, resume=resume)
-    hp = make_hparams(given)
     ck_config = {**to_dict(cfg), "hparams": given}  # a resume must use the same hyperparameters
     prog = make_meta(cfg)
     state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)

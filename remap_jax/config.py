@@ -284,6 +284,10 @@ class MetaConfig:
     # velocity episodes run far past the goal ranges, docs/results.md "What the high-level
     # policy can do with a perfect latent"); 0: x as it is
     policy_x_clip: float = 0.0
+    # an extension (not the paper's): the decoder also regresses the task's target, over its
+    # range's largest magnitude, from z alone (weight MetaHParams.lambda_m), as it classifies the
+    # task, so that the latent has to carry the magnitude (docs/results.md "A target head")
+    target_head: bool = False
     # the prefill acts with the initial policy on (s, z) (meta_preset keeps it so in every preset)
     sac: SACConfig = field(default_factory=lambda: SACConfig(prefill_policy="initial"))
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
@@ -298,11 +302,12 @@ class MetaHParams:
     lambda_r: jnp.ndarray
     lambda_y: jnp.ndarray
     beta_kl: jnp.ndarray
+    lambda_m: jnp.ndarray  # the target head's MSE (MetaConfig.target_head; no effect without it)
 
     @classmethod
     def default(cls, **kw: float) -> MetaHParams:
         # lambda_y 0.5, not the authors' 0.05: docs/choices.md (our state and reward terms are 10-100x smaller)
-        vals = dict(lr_vae=3e-4, lambda_s=1 / 3, lambda_r=1 / 3, lambda_y=0.5, beta_kl=1e-3)
+        vals = dict(lr_vae=3e-4, lambda_s=1 / 3, lambda_r=1 / 3, lambda_y=0.5, beta_kl=1e-3, lambda_m=1.0)
         vals.update(kw)
         return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
 

@@ -149,7 +149,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
     HL, K = cfg.high_level_steps, cfg.max_stride
     max_low = HL * K
     body = envs.make_from_config(dataclasses.replace(low_cfg.env, horizon=max_low + 1))
-    vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
+    vae = V.make_vae(meta_cfg)
     policy = make_agent(2 + meta_cfg.latent_dim, 1, meta_cfg.sac)
     controller = make_agent(body.observation_size + 4, body.action_size, low_cfg.sac)
     s_cfg = SACConfig(hidden=cfg.stride_hidden, num_envs=1, batch_size=cfg.stride_batch, replay_size=cfg.stride_replay)

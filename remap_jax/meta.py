@@ -20,6 +20,10 @@ One epoch, all inside one jit:
 is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task reward
 ``-|target - Phi_u(s)|`` per step; ``episode_return`` sums it over the ``env.horizon`` steps.
 
+``target_head`` (an extension) adds the decoder's target regression to ``L_rec``; the replay
+rows then keep each episode's target, which the head is fitted to in units of
+:func:`target_unit`.
+
 ``policy_input = "oracle"`` (a diagnostic, not the method) gives the policy the true task and
 target (:func:`oracle_input`) in place of ``z``; the encoder, decoder and DPMM train as usual on
 the trajectories that policy collects, so such a run shows what the high-level policy can track
@@ -97,8 +101,9 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     stack = envs.wrap(env, n_env, auto_reset=False)
     shard_stack = envs.wrap(env, local.num_envs, auto_reset=False) if shards else stack
     obs_dim, act_dim = env.observation_size, env.action_size
-    vae = V.VAE(cfg.gru_hidden, cfg.latent_dim, cfg.decoder_hidden)
+    vae = V.make_vae(cfg)
     oracle = cfg.policy_input == "oracle"
+    keep_target = oracle or cfg.target_head  # replay rows carry the episode's target
     ranges = cfg.env.tasks.ranges()
     agent = make_agent(obs_dim + (V.NUM_TASKS + 1 if oracle else cfg.latent_dim), act_dim, cfg.sac)
 
@@ -118,7 +123,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         z = jnp.zeros
         return {"ctx": z((H, 5)), "mask": z((H,)), "obs": z((obs_dim,)), "action": z((act_dim,)), "reward": z(()),
                 "next_obs": z((obs_dim,)), "done": z(()), "truncation": z(()), "task_id": jnp.zeros((), jnp.int32),
-                **({"target": z(())} if oracle else {})}  # fmt: skip
+                **({"target": z(())} if keep_target else {})}  # fmt: skip
 
     def sac_batch(params, rows) -> L.Transition:
         """Replay rows -> SAC transitions with latents from the current encoder."""
@@ -149,7 +154,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             ns = stack.step(s, a)
             row = {"ctx": ctx, "mask": mask, "obs": s.obs, "action": a, "reward": ns.reward, "next_obs": ns.obs, "done": ns.done,
                    "truncation": ns.info["truncation"], "task_id": s.info["task_id"],
-                   **({"target": s.info["target"]} if oracle else {})}  # fmt: skip
+                   **({"target": s.info["target"]} if keep_target else {})}  # fmt: skip
             ctx2, mask2 = V.push(ctx, mask, V.context_row(s.obs, ns.reward, ns.obs))
             metrics = {}
             if on_step is not None:
@@ -221,6 +226,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             params, opt_state = carry
             k_s, k_z = jax.random.split(k)
             rows = replay.sample(buf, k_s, cfg.rec_batch_size // d)
+            if cfg.target_head:
+                rows = {**rows, "target_unit": target_unit(rows["task_id"], rows["target"], ranges)}
             (_, info), g = jax.value_and_grad(V.inference_loss, has_aux=True)(params, vae, rows, state.prior, state.fitted, hp.meta, k_z)
             upd, opt_state = opt.update(parallel.mean(g, cfg.sac), opt_state)
             return (optax.apply_updates(params, upd), opt_state), info
@@ -270,11 +277,21 @@ def policy_state(s: jax.Array, cfg: MetaConfig) -> jax.Array:
     return s.at[..., 0].set(jnp.clip(s[..., 0], -cfg.policy_x_clip, cfg.policy_x_clip))
 
 
+def target_scale(task_id: jax.Array, ranges: tuple[tuple[float, float], ...]) -> jax.Array:
+    """The largest magnitude of each task's target range (10 for goals in [-10, 0))."""
+    return jnp.max(jnp.abs(jnp.asarray(ranges, jnp.float32)), axis=1)[task_id]
+
+
+def target_unit(task_id: jax.Array, target: jax.Array, ranges: tuple[tuple[float, float], ...]) -> jax.Array:
+    """A target over :func:`target_scale` (a goal of -5 in [-10, 0) gives -0.5): the units of the
+    oracle's input and of the decoder's target head."""
+    return target / target_scale(task_id, ranges)
+
+
 def oracle_input(task_id: jax.Array, target: jax.Array, ranges: tuple[tuple[float, float], ...]) -> jax.Array:
-    """The ``policy_input = "oracle"`` diagnostic's stand-in for ``z``: the task one-hot and the
-    target over the largest magnitude of its task's range (a goal of -5 in [-10, 0) gives -0.5)."""
-    scale = jnp.max(jnp.abs(jnp.asarray(ranges, jnp.float32)), axis=1)[task_id]
-    return jnp.concatenate([jax.nn.one_hot(task_id, V.NUM_TASKS), (target / scale)[..., None]], -1)
+    """The ``policy_input = "oracle"`` diagnostic's stand-in for ``z``: the task one-hot and
+    :func:`target_unit`."""
+    return jnp.concatenate([jax.nn.one_hot(task_id, V.NUM_TASKS), target_unit(task_id, target, ranges)[..., None]], -1)
 
 
 def component_task_counts(labels: jax.Array, truth: jax.Array, k_max: int) -> jax.Array:

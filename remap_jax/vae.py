@@ -1,6 +1,9 @@
 """Task inference (paper section `meta_knowledge_acquisition`, eqs. `rec_loss` and the KL term):
 a GRU encoder over a context window of transitions ``(s, r, s')`` gives ``q(z | c)``, a
-diagonal Gaussian; the decoder ``(z, a_high, s) -> (s'_hat, r_hat, task logits)``.
+diagonal Gaussian; the decoder ``(z, a_high, s) -> (s'_hat, r_hat, task logits)``, and with
+``MetaConfig.target_head`` (an extension, not in the paper) a fourth head ``z -> m_hat``, the
+task's target over its range's largest magnitude, fitted like the task logits to the label the
+simplified agent's training knows.
 
 Contexts are ``(H, 5)`` arrays (``x, v, r, x', v'``, oldest first) with a mask ``(H,)`` that is
 0 on padded steps (fewer than ``H`` transitions since the episode began).  Padded steps leave
@@ -17,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from remap_jax import dpmm
-from remap_jax.config import MetaHParams
+from remap_jax.config import MetaConfig, MetaHParams
 
 CONTEXT_SCALE = jnp.array([10.0, 3.0, 10.0, 10.0, 3.0], jnp.float32)  # x, v, r, x', v'
 NUM_TASKS = 4
@@ -61,21 +64,25 @@ class Encoder(nn.Module):
 
 
 class Decoder(nn.Module):
-    """``(z, a_high, s) -> (s'_hat, r_hat, task logits)``: one MLP per head."""
+    """``(z, a_high, s) -> (s'_hat, r_hat, task logits)``: one MLP per head; with
+    ``target_head`` a fourth, ``z -> m_hat`` (from the latent alone, so that ``z`` has to carry
+    the target rather than the decoder reading it off ``s``)."""
 
     hidden: int
     obs_dim: int = 2
+    target_head: bool = False
 
     @nn.compact
-    def __call__(self, z: jax.Array, a: jax.Array, s: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def __call__(self, z: jax.Array, a: jax.Array, s: jax.Array) -> tuple[jax.Array, ...]:
         x = jnp.concatenate([z, a, s / CONTEXT_SCALE[:2]], axis=-1)
 
-        def mlp(out, name):
-            h = nn.relu(nn.Dense(self.hidden, name=f"{name}_0")(x))
+        def mlp(inp, out, name):
+            h = nn.relu(nn.Dense(self.hidden, name=f"{name}_0")(inp))
             h = nn.relu(nn.Dense(self.hidden, name=f"{name}_1")(h))
             return nn.Dense(out, name=f"{name}_out")(h)
 
-        return mlp(self.obs_dim, "state"), mlp(1, "reward")[..., 0], mlp(NUM_TASKS, "task")
+        heads = mlp(x, self.obs_dim, "state"), mlp(x, 1, "reward")[..., 0], mlp(x, NUM_TASKS, "task")
+        return (*heads, mlp(z, 1, "target")[..., 0]) if self.target_head else heads
 
 
 class VAE(nn.Module):
@@ -84,10 +91,11 @@ class VAE(nn.Module):
     hidden: int
     latent_dim: int
     decoder_hidden: int
+    target_head: bool = False
 
     def setup(self):
         self.encoder = Encoder(self.hidden, self.latent_dim)
-        self.decoder = Decoder(self.decoder_hidden)
+        self.decoder = Decoder(self.decoder_hidden, target_head=self.target_head)
 
     def encode(self, ctx, mask):
         return self.encoder(ctx, mask)
@@ -99,6 +107,11 @@ class VAE(nn.Module):
         mean, logvar = self.encoder(ctx, mask)
         z = sample_latent(mean, logvar, key)
         return (mean, logvar, z), self.decoder(z, a, s)
+
+
+def make_vae(cfg: MetaConfig) -> VAE:
+    """The task-inference model of a meta config (training and deployment build it here)."""
+    return VAE(cfg.gru_hidden, cfg.latent_dim, cfg.decoder_hidden, cfg.target_head)
 
 
 def sample_latent(mean: jax.Array, logvar: jax.Array, key: jax.Array) -> jax.Array:
@@ -119,16 +132,26 @@ def latent_samples(vae: VAE, params, ctx: jax.Array, mask: jax.Array, key: jax.A
     return sample_latent(mean, logvar, key)
 
 
-def reconstruction_loss(pred: tuple, s_next: jax.Array, r: jax.Array, y: jax.Array, hp: MetaHParams) -> tuple[jax.Array, dict]:
+def reconstruction_loss(
+    pred: tuple, s_next: jax.Array, r: jax.Array, y: jax.Array, hp: MetaHParams, target: jax.Array | None = None
+) -> tuple[jax.Array, dict]:
     """``L_rec = l_s MSE(s') + l_r MSE(r) + l_y CE(task)`` (eq. `rec_loss`); states and rewards in
-    the context's scaled units, MSE averaged over the batch (and state dimensions)."""
-    s_hat, r_hat, logits = pred
+    the context's scaled units, MSE averaged over the batch (and state dimensions).  With a
+    target head (``pred`` of four) ``+ l_m MSE(m_hat, target)``, ``target`` in the head's units
+    (the task's target over its range's largest magnitude)."""
+    s_hat, r_hat, logits = pred[:3]
     mse_s = jnp.mean(jnp.square((s_hat - s_next) / CONTEXT_SCALE[:2]))
     mse_r = jnp.mean(jnp.square((r_hat - r) / CONTEXT_SCALE[2]))
     ce = jnp.mean(-jnp.take_along_axis(jax.nn.log_softmax(logits), y[..., None].astype(jnp.int32), axis=-1)[..., 0])
     loss = hp.lambda_s * mse_s + hp.lambda_r * mse_r + hp.lambda_y * ce
     acc = jnp.mean(jnp.argmax(logits, -1) == y)
-    return loss, {"rec_loss": loss, "mse_state": mse_s, "mse_reward": mse_r, "ce_task": ce, "task_accuracy": acc}
+    info = {"mse_state": mse_s, "mse_reward": mse_r, "ce_task": ce, "task_accuracy": acc}
+    if len(pred) == 4:
+        if target is None:
+            raise ValueError("a decoder with a target head needs the batch's targets (its 'target_unit')")
+        info["mse_target"] = jnp.mean(jnp.square(pred[3] - target))
+        loss = loss + hp.lambda_m * info["mse_target"]
+    return loss, {"rec_loss": loss, **info}
 
 
 def kl_standard_normal(mean: jax.Array, logvar: jax.Array) -> jax.Array:
@@ -144,9 +167,9 @@ def prior_kl(mean: jax.Array, logvar: jax.Array, state: dpmm.DPMMState, fitted: 
 
 def inference_loss(params, vae: VAE, batch: dict, state: dpmm.DPMMState, fitted: jax.Array, hp: MetaHParams, key: jax.Array):
     """``L_I = L_rec + beta_KL * KL`` on a batch of replay rows (``ctx, mask, action, obs,
-    next_obs, reward, task_id``)."""
+    next_obs, reward, task_id``, and ``target_unit`` for a target head)."""
     (mean, logvar, _), pred = vae.apply(params, batch["ctx"], batch["mask"], batch["action"], batch["obs"], key)
-    rec, info = reconstruction_loss(pred, batch["next_obs"], batch["reward"], batch["task_id"], hp)
+    rec, info = reconstruction_loss(pred, batch["next_obs"], batch["reward"], batch["task_id"], hp, batch.get("target_unit"))
     kl = jnp.mean(prior_kl(mean, logvar, state, fitted))
     loss = rec + hp.beta_kl * kl
     return loss, {**info, "kl": kl, "inference_loss": loss}

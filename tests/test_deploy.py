@@ -73,7 +73,7 @@ def _tiny_modules():
     low_cfg = dataclasses.replace(LowLevelConfig(), env=env_config("simplified", horizon=64))
     low_cfg = dataclasses.replace(low_cfg, sac=dataclasses.replace(low_cfg.sac, hidden=(8,)))
     key = jax.random.PRNGKey(0)
-    vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
+    vae = V.make_vae(meta_cfg)
     params = vae.init(
         key, jnp.zeros((1, meta_cfg.context_len, 5)), jnp.zeros((1, meta_cfg.context_len)), jnp.zeros((1, 1)), jnp.zeros((1, 2)), key
     )
@@ -129,7 +129,7 @@ def test_oracle_channel_is_the_true_task_and_model_channel_is_the_decoders_argma
     np.testing.assert_array_equal(recs["oracle"]["channel"], np.broadcast_to(np.asarray(task.task_id)[:, None], (8, 4)))
     # the decoder's reading is scored in both sources: at the first decision (same empty context) they agree
     np.testing.assert_array_equal(recs["oracle"]["decoded"][:, 0], recs["model"]["decoded"][:, 0])
-    vae = V.VAE(meta_cfg.gru_hidden, meta_cfg.latent_dim, meta_cfg.decoder_hidden)
+    vae = V.make_vae(meta_cfg)
     H, n = meta_cfg.context_len, 8
     z = vae.apply(mods.meta.vae_params, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), method=V.VAE.encode)[0]
     sbar = jnp.zeros((n, 2))  # the simplified agent starts at rest at the origin

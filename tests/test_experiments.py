@@ -309,7 +309,7 @@ def test_paper_budget_flags_give_each_body_the_paper_env_steps(tmp_path, monkeyp
         )
 
 
-def test_meta_hparams_parse_with_clear_errors():
+def test_meta_hparams_parse_with_clear_errors(tmp_path):
     import meta_train
 
     assert meta_train.parse_hparams(["beta_kl=1e-2", "lambda_y=0.5"]) == {"beta_kl": 0.01, "lambda_y": 0.5}
@@ -317,6 +317,9 @@ def test_meta_hparams_parse_with_clear_errors():
         meta_train.parse_hparams(["beta=1"])
     with pytest.raises(ConfigError, match="a number"):
         meta_train.parse_hparams(["beta_kl=big"])
+    with pytest.raises(ConfigError, match="target_head"):  # a weight without its term, refused before anything is written
+        meta_train.main(["--preset", "smoke", "--out", str(tmp_path / "m"), "--hp", "lambda_m=2"])
+    assert not (tmp_path / "m").exists()
 
 
 def test_meta_sweep_member_equals_the_run_alone_and_a_nan_member_is_isolated(tmp_path):
@@ -328,21 +331,26 @@ def test_meta_sweep_member_equals_the_run_alone_and_a_nan_member_is_isolated(tmp
 
     with pytest.raises(ConfigError, match="grid"):  # names are those of meta_train.py --hp
         meta_sweep.main(["--preset", "smoke", "--out", str(tmp_path / "bad"), "--grid", "lr_critic=1e-3"])
-    table = meta_sweep.main(["--preset", "smoke", "--out", str(tmp_path / "s"), "--grid", "beta_kl=nan,1e-3", "--seeds", "1"])
-    alone = meta_train.main(["--preset", "smoke", "--out", str(tmp_path / "a"), "--hp", "beta_kl=1e-3"])
+    # with the decoder's target head (MetaConfig.target_head), so that its path is run end to end too
+    table = meta_sweep.main(
+        ["--preset", "smoke", "--out", str(tmp_path / "s"), "--grid", "beta_kl=nan,1e-3", "--seeds", "1", "--meta.target-head"]
+    )
+    alone = meta_train.main(["--preset", "smoke", "--out", str(tmp_path / "a"), "--hp", "beta_kl=1e-3", "--target-head"])
     assert [r["status"] for r in table] == ["diverged (non-finite loss)", "ok"]
     assert not (tmp_path / "s" / "members" / "00").exists() and (tmp_path / "s" / "members" / "01" / "meta_module").is_dir()
     member = json.loads((tmp_path / "s" / "members" / "01" / "eval.json").read_text())
     for k in ("task_accuracy", "episode_return", "dpmm_components", "dpmm_ari"):
         np.testing.assert_allclose(member[k], alone[k], rtol=1e-5, atol=1e-6, err_msg=k)
-    for task, err in alone["tracking_error_final_per_task"].items():
-        assert (err is None) == (member["tracking_error_final_per_task"][task] is None)
-        if err is not None:
-            np.testing.assert_allclose(member["tracking_error_final_per_task"][task], err, rtol=1e-4)
+    for key in ("tracking_error_final_per_task", "target_head_error_per_task"):
+        for task, err in alone[key].items():
+            assert (err is None) == (member[key][task] is None)
+            if err is not None:
+                np.testing.assert_allclose(member[key][task], err, rtol=1e-4, err_msg=f"{key} {task}")
+    assert any(alone["target_head_error_per_task"].values())
     logged = [json.loads(x) for x in (tmp_path / "s" / "metrics.jsonl").read_text().splitlines()]
     alone_log = [json.loads(x) for x in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
     assert [r["members_diverged"] for r in logged] == [1, 1]  # the means below are over the finite member alone
-    for k in ("critic_loss", "inference_loss", "episode_return"):
+    for k in ("critic_loss", "inference_loss", "mse_target", "episode_return"):
         np.testing.assert_allclose(logged[-1][k], alone_log[-1][k], rtol=1e-4, err_msg=k)
     assert "diverged" in (tmp_path / "s" / "sweep.md").read_text()
 

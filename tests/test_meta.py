@@ -11,7 +11,7 @@ from remap_jax import dpmm
 from remap_jax import vae as V
 from remap_jax.config import ConfigError, DeployConfig, DPMMConfig, MetaHParams, SACConfig, SACHParams, low_level_preset, meta_preset
 from remap_jax.deploy import make_deploy
-from remap_jax.meta import MetaSweep, component_task_counts, label_purity, make_meta, oracle_input, policy_state, target_r2
+from remap_jax.meta import MetaSweep, component_task_counts, label_purity, make_meta, oracle_input, policy_state, target_r2, target_unit
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 
@@ -29,6 +29,41 @@ def test_reconstruction_loss_by_hand():
     np.testing.assert_allclose([info["mse_state"], info["mse_reward"], info["ce_task"]], [mse_s, mse_r, ce], rtol=1e-6)
     np.testing.assert_allclose(loss, 0.5 * mse_s + 0.25 * mse_r + 0.1 * ce, rtol=1e-6)
     assert float(info["task_accuracy"]) == 1.0
+
+
+def test_target_head_reads_z_alone_and_its_loss_by_hand():
+    """``target_head``: ``L_rec`` gains ``lambda_m MSE(m_hat, target / max|range|)`` (by hand), the
+    head sees ``z`` only (``a`` and ``s`` leave it unchanged), its loss reaches the encoder, and a
+    decoder without the head keeps the paper's three outputs and parameters."""
+    ranges = ((0.0, 10.0), (-10.0, 0.0), (0.5, 3.0), (-3.0, -0.5))
+    np.testing.assert_allclose(target_unit(jnp.array([0, 1, 3]), jnp.array([4.0, -2.5, -1.5]), ranges), [0.4, -0.25, -0.5], rtol=1e-6)
+    three = (jnp.array([[1.0, 0.0]]), jnp.array([2.0]), jnp.array([[0.0, 0.0, jnp.log(2.0), 0.0]]))
+    args = (jnp.array([[0.0, 3.0]]), jnp.array([-3.0]), jnp.array([2]))
+    base, _ = V.reconstruction_loss(three, *args, HP)
+    loss, info = V.reconstruction_loss((*three, jnp.array([0.2])), *args, HP, target=jnp.array([0.5]))
+    np.testing.assert_allclose(info["mse_target"], 0.3**2, rtol=1e-5)
+    np.testing.assert_allclose(loss, base + 1.0 * 0.3**2, rtol=1e-6)  # lambda_m = 1 by default
+    with pytest.raises(ValueError, match="target"):
+        V.reconstruction_loss((*three, jnp.array([0.2])), *args, HP)
+
+    cfg = dataclasses.replace(meta_preset("smoke"), target_head=True)
+    vae, plain = V.make_vae(cfg), V.make_vae(meta_preset("smoke"))
+    ctx, mask = jax.random.normal(jax.random.PRNGKey(0), (4, cfg.context_len, 5)), jnp.ones((4, cfg.context_len))
+    a, s = jnp.zeros((4, 1)), jax.random.normal(jax.random.PRNGKey(1), (4, 2))
+    params = vae.init(jax.random.PRNGKey(2), ctx, mask, a, s, jax.random.PRNGKey(3))
+    p_plain = plain.init(jax.random.PRNGKey(2), ctx, mask, a, s, jax.random.PRNGKey(3))
+    assert set(params["params"]["decoder"]) - set(p_plain["params"]["decoder"]) == {"target_0", "target_1", "target_out"}
+    z = jax.random.normal(jax.random.PRNGKey(4), (4, cfg.latent_dim))
+    out = vae.apply(params, z, a, s, method=V.VAE.decode)
+    assert len(out) == 4 and len(plain.apply(p_plain, z, a, s, method=V.VAE.decode)) == 3
+    np.testing.assert_array_equal(out[3], vae.apply(params, z, a + 1.0, s * 5.0, method=V.VAE.decode)[3])
+    assert not np.allclose(out[3], vae.apply(params, z + 1.0, a, s, method=V.VAE.decode)[3])
+    batch = {"ctx": ctx, "mask": mask, "action": a, "obs": s, "next_obs": s, "reward": jnp.zeros(4), "task_id": jnp.zeros(4, jnp.int32),
+             "target_unit": jnp.full((4,), 0.7)}  # fmt: skip
+    prior = dpmm.init(jax.random.PRNGKey(5), cfg.dpmm, jax.random.normal(jax.random.PRNGKey(5), (64, cfg.latent_dim)))
+    hp_m = MetaHParams.default(lambda_s=0.0, lambda_r=0.0, lambda_y=0.0, beta_kl=0.0)  # the head's term alone
+    g = jax.grad(lambda p: V.inference_loss(p, vae, batch, prior, jnp.array(False), hp_m, jax.random.PRNGKey(6))[0])(params)
+    assert float(jnp.max(jnp.abs(g["params"]["encoder"]["Dense_0"]["kernel"]))) > 0
 
 
 def test_kl_terms_by_hand_and_prior_switch():
