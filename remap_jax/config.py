@@ -48,7 +48,7 @@ XObservation = Literal["absolute", "hidden_on_velocity", "relative"]  # LowLevel
 TargetSource = Literal["task", "inferred"]  # DeployConfig.target_source
 ChannelSource = Literal["model", "oracle"]  # DeployConfig.channel_source
 ControllerX = Literal["hidden_on_velocity"]  # DeployConfig.controller_x (None: as trained)
-PolicyInput = Literal["latent", "oracle"]  # MetaConfig.policy_input
+PolicyInput = Literal["latent", "latent_head", "oracle"]  # MetaConfig.policy_input
 DYNAMICS: tuple[str, ...] = get_args(Dynamics)
 ABSTRACT_STATES: tuple[str, ...] = get_args(AbstractState)
 ENV_REWARDS: tuple[str, ...] = get_args(EnvReward)
@@ -276,7 +276,8 @@ class MetaConfig:
     latent_buffer_size: int = 4096
     epochs_per_chunk: int = 10  # epochs per jitted chunk (one log line; the checkpoint unit)
     eval_rounds: int = 4  # deterministic evaluation episodes per env on held-out task instances
-    # what the high-level policy sees beside s: "latent" (the method: the encoder mean z) or
+    # what the high-level policy sees beside s: "latent" (the method: the encoder mean z),
+    # "latent_head" (z and the target head's m_hat of it, an extension that needs target_head) or
     # "oracle" (the true task one-hot and its target over the range's largest magnitude, a
     # diagnostic of what the policy can do with a perfect latent; such a module is not deployed)
     policy_input: PolicyInput = "latent"
@@ -543,6 +544,10 @@ def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
     if cfg.context_len > cfg.env.horizon:
         raise ConfigError(f"{prefix}.context_len", cfg.context_len, f"<= {prefix}.env.horizon={cfg.env.horizon}")
     _one_of(f"{prefix}.policy_input", cfg.policy_input, POLICY_INPUTS)
+    if cfg.policy_input == "latent_head" and not cfg.target_head:
+        raise ConfigError(
+            f"{prefix}.policy_input", cfg.policy_input, f"'latent' or 'oracle' without {prefix}.target_head (the head it reads)"
+        )
     _nonneg(f"{prefix}.policy_x_clip", cfg.policy_x_clip)
     validate_sac(cfg.sac, f"{prefix}.sac")
     validate_dpmm(cfg.dpmm, f"{prefix}.dpmm")
@@ -634,11 +639,11 @@ def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
 
 def validate_deployable_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
     """A meta module deployment can run: its policy reads the latent, not the true task."""
-    if cfg.policy_input != "latent":
+    if cfg.policy_input == "oracle":
         raise ConfigError(
             f"{prefix}.policy_input",
             cfg.policy_input,
-            "'latent' (an oracle module's policy reads the true task, which deployment must infer)",
+            "'latent' or 'latent_head' (an oracle module's policy reads the true task, which deployment must infer)",
         )
 
 

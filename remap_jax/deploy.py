@@ -51,7 +51,7 @@ from remap_jax.config import (
     validate_deployable_meta,
 )
 from remap_jax.lowlevel import controller_obs, smai
-from remap_jax.meta import MetaModule, policy_state
+from remap_jax.meta import MetaModule, policy_latent, policy_latent_size, policy_state
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
 
@@ -150,7 +150,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
     max_low = HL * K
     body = envs.make_from_config(dataclasses.replace(low_cfg.env, horizon=max_low + 1))
     vae = V.make_vae(meta_cfg)
-    policy = make_agent(2 + meta_cfg.latent_dim, 1, meta_cfg.sac)
+    policy = make_agent(2 + policy_latent_size(meta_cfg), 1, meta_cfg.sac)
     controller = make_agent(body.observation_size + 4, body.action_size, low_cfg.sac)
     s_cfg = SACConfig(hidden=cfg.stride_hidden, num_envs=1, batch_size=cfg.stride_batch, replay_size=cfg.stride_replay)
     stride = make_agent(STRIDE_OBS, 1, s_cfg)
@@ -188,7 +188,8 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         def decide(c: Carry, k_act) -> Carry:
             sbar = abstract(c.s)
             z = vae.apply(mods.meta.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
-            a_high = policy.act_deterministic(mods.meta.policy, jnp.concatenate([policy_state(sbar, meta_cfg), z], -1))
+            seen = jnp.concatenate([policy_state(sbar, meta_cfg), policy_latent(vae, mods.meta.vae_params, z, meta_cfg)], -1)
+            a_high = policy.act_deterministic(mods.meta.policy, seen)
             logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
             decoded = jnp.argmax(logits, -1).astype(jnp.int32)
             u = decoded if cfg.channel_source == "model" else true_id

@@ -22,7 +22,8 @@ is a pytree, so seeds and sweeps are ``jax.vmap``.  The reward is the task rewar
 
 ``target_head`` (an extension) adds the decoder's target regression to ``L_rec``; the replay
 rows then keep each episode's target, which the head is fitted to in units of
-:func:`target_unit`.
+:func:`target_unit`; ``policy_input = "latent_head"`` gives the policy that read-out beside ``z``
+(:func:`policy_latent`, in deployment too).
 
 ``policy_input = "oracle"`` (a diagnostic, not the method) gives the policy the true task and
 target (:func:`oracle_input`) in place of ``z``; the encoder, decoder and DPMM train as usual on
@@ -105,7 +106,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     oracle = cfg.policy_input == "oracle"
     keep_target = oracle or cfg.target_head  # replay rows carry the episode's target
     ranges = cfg.env.tasks.ranges()
-    agent = make_agent(obs_dim + (V.NUM_TASKS + 1 if oracle else cfg.latent_dim), act_dim, cfg.sac)
+    agent = make_agent(obs_dim + policy_latent_size(cfg), act_dim, cfg.sac)
 
     def vae_opt(hp: MetaHParams):
         return optax.adam(hp.lr_vae)
@@ -114,10 +115,11 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         """The policy's latent: the encoder mean, with no gradient to the encoder."""
         return jax.lax.stop_gradient(vae.apply(params, ctx, mask, method=V.VAE.encode)[0])
 
-    def policy_obs(obs, z, task_id, target):
-        """``(s, z)``, or ``(s, oracle_input)`` under ``policy_input = "oracle"`` (where jit drops
-        the unused ``z``); ``s`` as :func:`policy_state` gives it."""
-        return jnp.concatenate([policy_state(obs, cfg), oracle_input(task_id, target, ranges) if oracle else z], -1)
+    def policy_obs(params, obs, z, task_id, target):
+        """``(s, policy_latent)``, or ``(s, oracle_input)`` under ``policy_input = "oracle"`` (where
+        jit drops the unused ``z``); ``s`` as :func:`policy_state` gives it."""
+        rest = oracle_input(task_id, target, ranges) if oracle else jax.lax.stop_gradient(policy_latent(vae, params, z, cfg))
+        return jnp.concatenate([policy_state(obs, cfg), rest], -1)
 
     def example_row():
         z = jnp.zeros
@@ -129,8 +131,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         """Replay rows -> SAC transitions with latents from the current encoder."""
         nctx, nmask = V.push(rows["ctx"], rows["mask"], V.context_row(rows["obs"], rows["reward"], rows["next_obs"]))
         task = rows["task_id"], rows.get("target")  # one task per episode: the next step's too
-        obs = policy_obs(rows["obs"], latent(params, rows["ctx"], rows["mask"]), *task)
-        nobs = policy_obs(rows["next_obs"], latent(params, nctx, nmask), *task)
+        obs = policy_obs(params, rows["obs"], latent(params, rows["ctx"], rows["mask"]), *task)
+        nobs = policy_obs(params, rows["next_obs"], latent(params, nctx, nmask), *task)
         return L.Transition(obs, rows["action"], rows["reward"], nobs, rows["done"], rows["truncation"])
 
     def rollout(params, agent_state, key, deterministic: bool, task=None, on_step=None, extra=None, stack=stack, prefill=False):
@@ -147,7 +149,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             s, ctx, mask, ag, extra = carry
             k_act, k_upd = jax.random.split(k)
             z = latent(params, ctx, mask)
-            o = policy_obs(s.obs, z, s.info["task_id"], s.info["target"])
+            o = policy_obs(params, s.obs, z, s.info["task_id"], s.info["target"])
             a = agent.act_deterministic(ag, o) if deterministic else (agent.act_prefill if prefill else agent.act)(ag, o, k_act)
             if not deterministic:  # the running statistics of (s, z), as sac.train keeps them (no-op unless normalised)
                 ag = agent.observe(ag, o)
@@ -286,6 +288,22 @@ def target_unit(task_id: jax.Array, target: jax.Array, ranges: tuple[tuple[float
     """A target over :func:`target_scale` (a goal of -5 in [-10, 0) gives -0.5): the units of the
     oracle's input and of the decoder's target head."""
     return target / target_scale(task_id, ranges)
+
+
+def policy_latent_size(cfg: MetaConfig) -> int:
+    """How many inputs the high-level policy has beside ``s`` (``cfg.policy_input``)."""
+    return {"latent": cfg.latent_dim, "latent_head": cfg.latent_dim + 1, "oracle": V.NUM_TASKS + 1}[cfg.policy_input]
+
+
+def policy_latent(vae: V.VAE, params: dict, z: jax.Array, cfg: MetaConfig) -> jax.Array:
+    """What the high-level policy reads of the latent ``z`` (the encoder mean): ``z`` itself, or
+    under ``policy_input = "latent_head"`` ``(z, m_hat)``, the target head's read-out of ``z`` in
+    :func:`target_unit` (the same in training and deployment)."""
+    if cfg.policy_input != "latent_head":
+        return z
+    zeros = jnp.zeros((*z.shape[:-1], 1))  # the head reads z alone; a and s only feed the other heads
+    m_hat = vae.apply(params, z, zeros, jnp.concatenate([zeros, zeros], -1), method=V.VAE.decode)[3]
+    return jnp.concatenate([z, m_hat[..., None]], -1)
 
 
 def oracle_input(task_id: jax.Array, target: jax.Array, ranges: tuple[tuple[float, float], ...]) -> jax.Array:

@@ -11,7 +11,17 @@ from remap_jax import dpmm
 from remap_jax import vae as V
 from remap_jax.config import ConfigError, DeployConfig, DPMMConfig, MetaHParams, SACConfig, SACHParams, low_level_preset, meta_preset
 from remap_jax.deploy import make_deploy
-from remap_jax.meta import MetaSweep, component_task_counts, label_purity, make_meta, oracle_input, policy_state, target_r2, target_unit
+from remap_jax.meta import (
+    MetaSweep,
+    component_task_counts,
+    label_purity,
+    make_meta,
+    oracle_input,
+    policy_latent,
+    policy_state,
+    target_r2,
+    target_unit,
+)
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 
@@ -64,6 +74,16 @@ def test_target_head_reads_z_alone_and_its_loss_by_hand():
     hp_m = MetaHParams.default(lambda_s=0.0, lambda_r=0.0, lambda_y=0.0, beta_kl=0.0)  # the head's term alone
     g = jax.grad(lambda p: V.inference_loss(p, vae, batch, prior, jnp.array(False), hp_m, jax.random.PRNGKey(6))[0])(params)
     assert float(jnp.max(jnp.abs(g["params"]["encoder"]["Dense_0"]["kernel"]))) > 0
+
+    # policy_input = "latent_head": the policy reads (z, m_hat(z)); it needs the head; it deploys
+    lh = dataclasses.replace(cfg, policy_input="latent_head")
+    np.testing.assert_allclose(policy_latent(vae, params, z, lh), jnp.concatenate([z, out[3][:, None]], -1), rtol=1e-6)
+    np.testing.assert_array_equal(policy_latent(vae, params, z, cfg), z)
+    actor = make_meta(lh).agent.init(jax.random.PRNGKey(7), SACHParams.default()).actor_params
+    assert actor["params"]["MLP_0"]["Dense_0"]["kernel"].shape[0] == 2 + cfg.latent_dim + 1  # (x, v, z, m_hat)
+    with pytest.raises(ConfigError, match=r"meta\.policy_input"):
+        make_meta(dataclasses.replace(lh, target_head=False))
+    make_deploy(lh, low_level_preset("smoke", "halfcheetah"), DeployConfig())  # no refusal
 
 
 def test_kl_terms_by_hand_and_prior_switch():
