@@ -172,10 +172,10 @@ def parse_hparams(items: Sequence[str]) -> dict[str, float]:
     return out
 
 
-def make_hparams(given: dict[str, float], cfg: MetaConfig | None = None) -> MetaSweep:
+def make_hparams(given: dict[str, float], cfg: MetaConfig) -> MetaSweep:
     """The stage's hyperparameters: the defaults but for ``given`` (names of :data:`HP_NAMES`);
-    with ``cfg``, a weight that its config has no term for is refused."""
-    if cfg is not None and "lambda_m" in given and not cfg.target_head:
+    a weight that ``cfg`` has no term for is refused."""
+    if "lambda_m" in given and not cfg.target_head:
         raise ConfigError("hp", f"lambda_m={given['lambda_m']}", "given with meta.target_head on (the weight of its loss)")
     base = MetaSweep.default()
     meta = MetaHParams.default(**{k: v for k, v in given.items() if k != "dpmm_alpha"})

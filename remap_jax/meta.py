@@ -112,7 +112,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         return optax.adam(hp.lr_vae)
 
     def latent(params, ctx, mask):
-        """The policy's latent: the encoder mean, with no gradient to the encoder."""
+        """The encoder mean ``z``, with no gradient to the encoder (the policy reads
+        :func:`policy_latent` of it)."""
         return jax.lax.stop_gradient(vae.apply(params, ctx, mask, method=V.VAE.encode)[0])
 
     def policy_obs(params, obs, z, task_id, target):
