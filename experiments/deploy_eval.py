@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import jax
@@ -59,25 +59,33 @@ def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple
     return meta_cfg, low_cfg, mods, steps
 
 
-def evaluate_mode(meta_cfg, low_cfg, dcfg: DeployConfig, mods: Modules, key: jax.Array, targets: np.ndarray | None) -> tuple[dict, int]:
-    """Adaptation then evaluation for every seed (vmapped); records with a leading seed axis."""
+def evaluator(meta_cfg, low_cfg, dcfg: DeployConfig, targets: np.ndarray | None) -> Callable[[Modules, jax.Array, str], tuple[dict, int]]:
+    """``evaluate(mods, key, target_source)``: adaptation then evaluation for every seed
+    (vmapped); records with a leading seed axis, and the adaptation's env steps.  One compiled
+    program serves both target sources (a traced flag) and any modules (arguments, not
+    constants); ``dcfg.target_source`` is not read."""
     prog = make_deploy(meta_cfg, low_cfg, dcfg)
     tasks_cfg = low_cfg.env.tasks
 
-    def one_seed(k):
+    def one_seed(mods, k, inferred):
         k_init, k_ad_t, k_ad, k_ev_t, k_ev = jax.random.split(k, 5)
         st, buf = prog.init_stride(k_init)
         adapt_steps = jnp.int32(0)
         for r in range(dcfg.adaptation_rounds):
             task = episode_tasks(jax.random.fold_in(k_ad_t, r), tasks_cfg, dcfg.adaptation_episodes)
-            st, buf, _, n = prog.run(mods, st, buf, jax.random.fold_in(k_ad, r), task, True)
+            st, buf, _, n = prog.run(mods, st, buf, jax.random.fold_in(k_ad, r), task, True, inferred)
             adapt_steps = adapt_steps + n
         tgt = None if targets is None else jnp.broadcast_to(jnp.asarray(targets, jnp.float32)[:, None], (4, dcfg.episodes_per_task))
-        _, _, rec, _ = prog.run(mods, st, buf, k_ev, episode_tasks(k_ev_t, tasks_cfg, dcfg.episodes_per_task, tgt), False)
+        _, _, rec, _ = prog.run(mods, st, buf, k_ev, episode_tasks(k_ev_t, tasks_cfg, dcfg.episodes_per_task, tgt), False, inferred)
         return rec, adapt_steps
 
-    rec, steps = jax.jit(jax.vmap(one_seed))(jax.random.split(key, dcfg.seeds))
-    return jax.tree_util.tree_map(np.asarray, rec), int(np.sum(steps))
+    run = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, None)))
+
+    def evaluate(mods: Modules, key: jax.Array, target_source: str) -> tuple[dict, int]:
+        rec, steps = run(mods, jax.random.split(key, dcfg.seeds), jnp.asarray(target_source == "inferred"))
+        return jax.tree_util.tree_map(np.asarray, rec), int(np.sum(steps))
+
+    return evaluate
 
 
 def figures(rec: dict, out: Path, title: str) -> dict:
@@ -156,11 +164,12 @@ def deploy(dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, mo
     """Adapt and evaluate ``agent`` in each mode; ``OUT/<agent>/<mode>/eval.json`` and figures."""
     meta_cfg, low_cfg, mods, steps = load_modules(meta_dir, low_dir, agent)
     results = {}
+    evaluate = evaluator(meta_cfg, low_cfg, dcfg, targets)
     for mode in modes:
         cfg = dataclasses.replace(dcfg, target_source=mode)
         out = Path(out_root) / agent / mode
         out.mkdir(parents=True, exist_ok=True)
-        rec, adapt_steps = evaluate_mode(meta_cfg, low_cfg, cfg, mods, jax.random.PRNGKey(seed), targets)
+        rec, adapt_steps = evaluate(mods, jax.random.PRNGKey(seed), mode)
         summary = summarize(rec)
         r2 = figures(rec, out, f"{agent} ({mode})")
         ev = {"agent": agent, "target_source": mode, "seeds": cfg.seeds, "episodes_per_task": cfg.episodes_per_task,

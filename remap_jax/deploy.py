@@ -111,7 +111,10 @@ class Carry(NamedTuple):
 
 class DeployProgram(NamedTuple):
     init_stride: object
-    run: object  # run(modules, stride_state, buffer, key, tasks, adapt) -> (stride_state, buffer, records, env_steps)
+    # run(modules, stride_state, buffer, key, tasks, adapt, inferred=None) -> (stride_state, buffer, records, env_steps);
+    # ``inferred`` (a traced bool; None: ``cfg.target_source == "inferred"``) picks the target
+    # source at run time, so both modes are one compiled program
+    run: object
 
 
 class Modules(NamedTuple):
@@ -162,8 +165,9 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
     def init_stride(key: jax.Array) -> tuple[AgentState, replay.ReplayState]:
         return stride.init(key, s_hp), replay.init(example, cfg.stride_replay)
 
-    def run(mods: Modules, st: AgentState, buf: replay.ReplayState, key: jax.Array, task: T.Task, adapt: bool):
+    def run(mods: Modules, st: AgentState, buf: replay.ReplayState, key: jax.Array, task: T.Task, adapt: bool, inferred=None):
         n = task.task_id.shape[0]
+        inferred = jnp.asarray(cfg.target_source == "inferred" if inferred is None else inferred)
         stack = envs.wrap(body, n, horizon=max_low + 1, auto_reset=False)
         k_reset, key = jax.random.split(key)
         s0 = stack.reset_with_task(k_reset, task)
@@ -195,7 +199,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             u = decoded if cfg.channel_source == "model" else true_id
             q_u = stack.task_quantity(c.s, u)
             m_prev = jnp.where((c.hl == 0) | (u != c.u), q_u, c.m)
-            m_star = true_target if cfg.target_source == "task" else infer_target(c.ctx, c.mask, u, q_u)
+            m_star = jnp.where(inferred, infer_target(c.ctx, c.mask, u, q_u), true_target)
             m = residual_magnitude(m_prev, m_star, a_high[:, 0], T.IS_VELOCITY[u], v_lim)
             g = smai(u, m)
             p_obs = jnp.concatenate([g, q_u[:, None], (m - q_u)[:, None]], -1)

@@ -86,13 +86,21 @@ def confusion(labels: np.ndarray, predicted: np.ndarray, out: str | Path, title:
 
 
 def latent_tsne(z: np.ndarray, labels: np.ndarray, out: str | Path, title: str = "", seed: int = 0, max_points: int = 2000) -> Path:
-    """t-SNE (scikit-learn) of latents coloured by true task."""
+    """t-SNE (scikit-learn) of latents coloured by true task.  Fitted on one thread: its
+    OpenMP loop over a few thousand points at most gains little from more, and where the CPU is
+    busy (training, JAX's own threads, tests side by side) its threads wait on each other: two
+    16-point fits took 81 s in the pipeline's smoke test with another test beside it."""
     from sklearn.manifold import TSNE
+    from threadpoolctl import threadpool_limits
 
     rng = np.random.default_rng(seed)
     idx = rng.permutation(len(z))[:max_points]
     z, labels = np.asarray(z)[idx], np.asarray(labels)[idx]
-    emb = z if z.shape[1] <= 2 else TSNE(2, perplexity=min(30.0, max(2.0, (len(z) - 1) / 3)), random_state=seed).fit_transform(z)
+    if z.shape[1] <= 2:
+        emb = z
+    else:
+        with threadpool_limits(1):
+            emb = TSNE(2, perplexity=min(30.0, max(2.0, (len(z) - 1) / 3)), random_state=seed).fit_transform(z)
     fig, ax = plt.subplots(figsize=(5, 4.4))
     for c, name in enumerate(TASK_NAMES):
         m = labels == c
