@@ -17,7 +17,11 @@ initial physics state depends on ``reset_mode``:
 * ``"fresh"``: a full reset (new reset noise, ``mjx.forward``) of the done envs.  On an H100
   with 4096 falling bodies this costs about 20% (docs/benchmarks.md).
 
-Either restart runs only on steps where some env is done (a ``lax.cond`` over the batch).
+``restart_branch`` says when the restart is computed: ``"cond"`` (default) only on steps where
+some env is done (a ``lax.cond`` over the batch), ``"always"`` on every step, selected per env
+as brax's own auto-reset does.  Both give the same states; on a GPU a ``cond`` reads its
+predicate on the host once per step, which ``"always"`` avoids at the price of the restart's
+work on every step (``experiments/bench_envs.py`` times both).
 ``info["last_obs"]`` holds the observation before the reset, which a replay buffer stores as
 the next observation of the last transition.
 """
@@ -119,12 +123,15 @@ def select(mask: jax.Array, new, old):
 class AutoResetWrapper(Wrapper):
     """Restarts every done env of a batch with a new task (see the module docstring for modes)."""
 
-    def __init__(self, env: VmapWrapper, reset_mode: str = "cached"):
+    def __init__(self, env: VmapWrapper, reset_mode: str = "cached", restart_branch: str = "cond"):
         super().__init__(env)
         if reset_mode not in ("cached", "fresh"):
             raise ValueError(f"reset_mode must be 'cached' or 'fresh', got {reset_mode!r}")
+        if restart_branch not in ("cond", "always"):
+            raise ValueError(f"restart_branch must be 'cond' or 'always', got {restart_branch!r}")
         self.num_envs = env.num_envs
         self.reset_mode = reset_mode
+        self.restart_branch = restart_branch
 
     def _init(self, state: State, rng: jax.Array) -> State:
         info = {**state.info, "autoreset_key": jax.random.split(rng, self.num_envs), "last_obs": state.obs}
@@ -145,6 +152,8 @@ class AutoResetWrapper(Wrapper):
         nstate = nstate.replace(info={**nstate.info, "last_obs": nstate.obs})
         done = nstate.done > 0
         restart = self._restart_cached if self.reset_mode == "cached" else self._restart_fresh
+        if self.restart_branch == "always":
+            return restart(nstate, done)  # per-env selects only: envs that are not done keep their state
         # batch-level cond: steps on which no env is done skip the restart entirely
         return jax.lax.cond(jnp.any(done), lambda s: restart(s, done), lambda s: s, nstate)
 
@@ -193,7 +202,10 @@ def random_action_scan(step, state, key: jax.Array, action_shape: tuple[int, ...
     return state, out
 
 
-def wrap(env: TaskEnv, num_envs: int, horizon: int | None = None, auto_reset: bool = True, reset_mode: str = "cached") -> Wrapper:
+def wrap(
+    env: TaskEnv, num_envs: int, horizon: int | None = None, auto_reset: bool = True, reset_mode: str = "cached",
+    restart_branch: str = "cond",
+) -> Wrapper:  # fmt: skip
     """The batched training stack around ``env``; ``horizon`` defaults to ``env.cfg.horizon``."""
     wrapped: Wrapper = VmapWrapper(EpisodeWrapper(env, env.cfg.horizon if horizon is None else horizon), num_envs)
-    return AutoResetWrapper(wrapped, reset_mode) if auto_reset else wrapped
+    return AutoResetWrapper(wrapped, reset_mode, restart_branch) if auto_reset else wrapped

@@ -3,8 +3,9 @@
 "raw" is brax's own env (or, for the simplified agent, its bare dynamics) vmapped over the batch;
 "wrapped" is the full training stack of :func:`envs.wrap` (task reward, episode limit with
 truncation, auto-reset to new tasks from cached initial states, the default); "fresh reset" is
-the same stack with ``reset_mode="fresh"`` (a full physics reset of done envs).  Both step with the same random actions inside one
-``lax.scan`` under ``jit``.  Writes ``OUT/bench_envs.json`` and a table in ``docs/benchmarks.md``.
+the same stack with ``reset_mode="fresh"`` (a full physics reset of done envs).  ``--variants``
+adds ``always`` (ours restarting without a ``lax.cond``) and ``brax_wrap`` (brax's own training
+stack).  All step with the same random actions inside one ``lax.scan`` under ``jit``.  Writes ``OUT/bench_envs.json`` and a table in ``docs/benchmarks.md``.
 
     python experiments/bench_envs.py --preset cpu --out runs/bench_envs
 """
@@ -39,35 +40,53 @@ def _timed_scan(step_fn, state0, action_size: int, batch: int, steps: int, repea
     return compile_s, min(times)
 
 
-def bench_env(name: str, batch: int, steps: int, repeats: int = 3) -> dict:
+VARIANTS = ("wrapped", "raw", "fresh", "always", "brax_wrap")
+COLUMNS = {"wrapped": "wrapped_steps_per_s", "raw": "raw_steps_per_s", "fresh": "wrapped_fresh_reset_steps_per_s",
+           "always": "wrapped_restart_always_steps_per_s", "brax_wrap": "brax_wrap_steps_per_s"}  # fmt: skip
+
+
+def bench_env(name: str, batch: int, steps: int, repeats: int = 3, variants: Sequence[str] = VARIANTS[:3]) -> dict:
+    """Steps/s of each of ``variants``: ``wrapped`` (our stack, :func:`envs.wrap`), ``raw``
+    (brax's env vmapped, no wrappers), ``fresh`` (ours with ``reset_mode="fresh"``),
+    ``always`` (ours with ``restart_branch="always"``: no ``lax.cond``), ``brax_wrap``
+    (brax's own training stack, ``brax.envs.training.wrap``: episode limit, vmap, auto-reset
+    to its cached first state; MJX bodies only)."""
     env = envs.make(name)
-    wrapped = envs.wrap(env, batch)
     key = jax.random.PRNGKey(0)
-    w_compile, w_s = _timed_scan(wrapped.step, jax.jit(wrapped.reset)(key), env.action_size, batch, steps, repeats)
-    fresh = envs.wrap(env, batch, reset_mode="fresh")
-    _, f_s = _timed_scan(fresh.step, jax.jit(fresh.reset)(key), env.action_size, batch, steps, repeats)
-    if name == "simplified":
-        p0 = PointState(jnp.zeros(batch), jnp.zeros(batch), jnp.ones(batch))
-        raw_step = jax.vmap(lambda p, a: point_step(p, a, env.scfg))
-        r_compile, r_s = _timed_scan(raw_step, p0, 1, batch, steps, repeats)
-    else:
-        raw = env.brax_env
-        r_compile, r_s = _timed_scan(
-            jax.vmap(raw.step), jax.jit(jax.vmap(raw.reset))(jax.random.split(key, batch)), env.action_size, batch, steps, repeats
-        )
-    n = batch * steps
-    return {
-        "env": name,
-        "batch": batch,
-        "steps": steps,
-        "wrapped_steps_per_s": n / w_s,
-        "raw_steps_per_s": n / r_s,
-        "wrapped_fresh_reset_steps_per_s": n / f_s,
-        "overhead_pct": 100.0 * (r_s and (w_s / r_s - 1.0)),
-        "wrapped_compile_s": w_compile,
-        "raw_compile_s": r_compile,
-        "device": device_name(),
-    }
+    row, compile_s = {"env": name, "batch": batch, "steps": steps}, {}
+
+    def ours(**kw):
+        stack = envs.wrap(env, batch, **kw)
+        return stack.step, jax.jit(stack.reset)(key)
+
+    def raw():
+        if name == "simplified":
+            p0 = PointState(jnp.zeros(batch), jnp.zeros(batch), jnp.ones(batch))
+            return jax.vmap(lambda p, a: point_step(p, a, env.scfg)), p0
+        return jax.vmap(env.brax_env.step), jax.jit(jax.vmap(env.brax_env.reset))(jax.random.split(key, batch))
+
+    def brax_wrap():
+        from brax.envs.wrappers.training import wrap as brax_training_wrap
+
+        stack = brax_training_wrap(env.brax_env, episode_length=env.cfg.horizon)
+        # its step returns info entries and dtypes its reset lacks: one step first, or every
+        # timed call (fed the last one's state) would compile the scan anew
+        s0 = jax.jit(stack.reset)(jax.random.split(key, batch))
+        return stack.step, jax.jit(stack.step)(s0, jnp.zeros((batch, env.action_size)))
+
+    makers = {"wrapped": ours, "raw": raw, "fresh": lambda: ours(reset_mode="fresh"), "always": lambda: ours(restart_branch="always"),
+              "brax_wrap": brax_wrap}  # fmt: skip
+    for v in variants:
+        if v == "brax_wrap" and name == "simplified":
+            continue
+        step, state0 = makers[v]()
+        compile_s[v], secs = _timed_scan(step, state0, env.action_size, batch, steps, repeats)
+        row[COLUMNS[v]] = batch * steps / secs
+    if "wrapped" in variants and "raw" in variants:
+        row["overhead_pct"] = 100.0 * (row["raw_steps_per_s"] / row["wrapped_steps_per_s"] - 1.0)
+    row.update({f"{v}_compile_s": c for v, c in compile_s.items()})
+    row["device"] = device_name()
+    return row
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
@@ -76,6 +95,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--batch", type=int, default=None)
         p.add_argument("--steps", type=int, default=None)
         p.add_argument("--repeats", type=int, default=3)
+        p.add_argument("--variants", nargs="+", default=list(VARIANTS[:3]), choices=VARIANTS, help="what to time (bench_env)")
         p.add_argument("--no-docs", action="store_true", help="do not update docs/benchmarks.md")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_envs.json (e.g. one from a GPU)")
 
@@ -96,10 +116,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for n in names:
-        rows.append(bench_env(n, batch, steps, ns.repeats))
-        r = rows[-1]
+        rows.append(bench_env(n, batch, steps, ns.repeats, ns.variants))
         print(
-            f"{n:12s} batch {batch:5d}  wrapped {r['wrapped_steps_per_s']:12,.0f}/s  raw {r['raw_steps_per_s']:12,.0f}/s  overhead {r['overhead_pct']:+.1f}%",
+            f"{n:12s} batch {batch:5d}  "
+            + "  ".join(f"{v} {rows[-1][COLUMNS[v]]:12,.0f}/s" for v in ns.variants if COLUMNS[v] in rows[-1]),
             flush=True,
         )
         write_json(out / "bench_envs.json", rows)
@@ -116,12 +136,9 @@ def write_docs(rows: list[dict], preset: str) -> str:
             "env",
             "batch",
             "steps",
-            "wrapped_steps_per_s",
-            "raw_steps_per_s",
+            *(c for c in COLUMNS.values() if any(c in r for r in rows)),
             "overhead_pct",
-            "wrapped_fresh_reset_steps_per_s",
-            "wrapped_compile_s",
-            "raw_compile_s",
+            *(c for c in ("wrapped_compile_s", "raw_compile_s") if any(c in r for r in rows)),
         ],
     )
     print(table)

@@ -14,11 +14,14 @@ from remap_jax.runlog import RunDirError, markdown_table, update_markdown_sectio
 
 
 def test_bench_envs_smoke(tmp_path):
-    rows = bench_envs.main(["--preset", "smoke", "--out", str(tmp_path), "--envs", "simplified", "--no-docs", "--repeats", "1"])
+    argv = ["--preset", "smoke", "--out", str(tmp_path), "--envs", "simplified", "--no-docs", "--repeats", "1"]
+    rows = bench_envs.main([*argv, "--variants", "wrapped", "raw", "always", "brax_wrap"])
     saved = json.loads((tmp_path / "bench_envs.json").read_text())
     assert saved == json.loads(json.dumps(rows))
     r = saved[0]
-    assert {"env", "batch", "steps", "wrapped_steps_per_s", "raw_steps_per_s"} <= set(r)
+    assert {"env", "batch", "steps", "wrapped_steps_per_s", "raw_steps_per_s", "wrapped_restart_always_steps_per_s"} <= set(r)
+    assert "brax_wrap_steps_per_s" not in r and "wrapped_fresh_reset_steps_per_s" not in r  # MJX bodies only; not asked for
+    np.testing.assert_allclose(r["overhead_pct"], 100 * (r["raw_steps_per_s"] / r["wrapped_steps_per_s"] - 1))
     assert r["env"] == "simplified" and r["batch"] == 2 and r["steps"] == 5
     assert r["wrapped_steps_per_s"] > 0 and r["raw_steps_per_s"] > 0
 

@@ -54,6 +54,29 @@ def test_auto_reset_draws_fresh_tasks(reset_mode):
     assert 0.6 < changed < 0.9  # a fresh uniform draw over 4 tasks differs 3/4 of the time
 
 
+@pytest.mark.parametrize("reset_mode", ["cached", "fresh"])
+def test_restart_without_a_cond_gives_the_same_states(reset_mode):
+    """``restart_branch="always"`` (the restart computed on every step, selected per env, as
+    brax's auto-reset does) and the default ``lax.cond`` give the same rollout, leaf for leaf,
+    on steps where no env, some envs and every env are done."""
+    env = envs.make("simplified", horizon=3, simplified=SimplifiedConfig(reset_noise_scale=0.1))
+    states = {}
+    for branch in ("cond", "always"):
+        stack = envs.wrap(env, 4, reset_mode=reset_mode, restart_branch=branch)
+        step = jax.jit(stack.step)
+        s = envs.set_horizon(stack.reset(jax.random.PRNGKey(0)), jnp.array([2, 2, 3, 3]))
+        done = []
+        for t in range(7):
+            s = step(s, jnp.sin(jnp.arange(4.0) + t)[:, None])
+            done.append(np.asarray(s.done))
+        states[branch] = s
+    assert {int(d.sum()) for d in done} == {0, 2, 4}  # steps with none, some and every env done
+    for x, y in zip(jax.tree_util.tree_leaves(states["cond"]), jax.tree_util.tree_leaves(states["always"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="restart_branch"):
+        envs.wrap(env, 4, restart_branch="sometimes")
+
+
 def test_truncation_flag_and_done_does_not_carry_over():
     env = envs.make("simplified", horizon=5)
     inner = envs.EpisodeWrapper(env, 5)
