@@ -17,7 +17,6 @@ frozen.  Writes ``OUT/<agent>/<target_source>/eval.json`` (SPEC section 3) and t
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -166,18 +165,17 @@ def deploy(dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, mo
     results = {}
     evaluate = evaluator(meta_cfg, low_cfg, dcfg, targets)
     for mode in modes:
-        cfg = dataclasses.replace(dcfg, target_source=mode)
         out = Path(out_root) / agent / mode
         out.mkdir(parents=True, exist_ok=True)
         rec, adapt_steps = evaluate(mods, jax.random.PRNGKey(seed), mode)
         summary = summarize(rec)
         r2 = figures(rec, out, f"{agent} ({mode})")
-        ev = {"agent": agent, "target_source": mode, "seeds": cfg.seeds, "episodes_per_task": cfg.episodes_per_task,
-              "horizon": cfg.high_level_steps, **summary,
+        ev = {"agent": agent, "target_source": mode, "seeds": dcfg.seeds, "episodes_per_task": dcfg.episodes_per_task,
+              "horizon": dcfg.high_level_steps, **summary,
               "env_steps": {**steps, "deploy_adaptation": adapt_steps},
               "mean_stride": float(rec["stride"].mean()), "encoding_regression_r2": r2, "device": device_name(),
-              "targets_given": targets is not None, "channel_source": cfg.channel_source,
-              "controller_x": controller_x(low_cfg, cfg)}  # fmt: skip
+              "targets_given": targets is not None, "channel_source": dcfg.channel_source,
+              "controller_x": controller_x(low_cfg, dcfg)}  # fmt: skip
         write_json(out / "eval.json", ev)
         results[mode] = ev
         print(f"{agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "
