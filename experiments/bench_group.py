@@ -33,11 +33,12 @@ from remap_jax.runlog import device_name, markdown_table, time_calls, update_mar
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 
 
-def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed: int) -> dict:
-    """Median wall seconds of ``chunk(state, hp, steps)`` after a compiling call."""
+def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed: int, *init_args) -> dict:
+    """Median wall seconds of ``chunk(state, hp, steps)`` after a compiling call; the state is
+    ``init(key, hp, *init_args)`` (the group's budgets)."""
     hp = SACHParams.default()
     t0 = time.perf_counter()
-    state = jax.block_until_ready(jax.jit(init)(jax.random.PRNGKey(seed), hp))
+    state = jax.block_until_ready(jax.jit(init)(jax.random.PRNGKey(seed), hp, *init_args))
     init_s = time.perf_counter() - t0
     run = jax.jit(chunk, static_argnums=2)  # as the training programs jit it (the compile cache serves both)
     _, first_s, times = time_calls(lambda st, _: run(st, hp, steps)[0], state, repeats)
@@ -101,7 +102,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             "first_chunk_s": sum(r["first_chunk_s"] for r in rows)})  # fmt: skip
     prog = make_low_level_group(group)
     record({"run": "group", "bodies": n, "env_steps": n * env_steps, "updates": n * updates,
-            **time_chunks(prog.init, prog.run_chunk, ns.steps, ns.repeats, run.seed)})  # fmt: skip
+            **time_chunks(prog.init, prog.run_chunk, ns.steps, ns.repeats, run.seed, prog.budget)})  # fmt: skip
     seq, grp = rows[-2], rows[-1]
     grp["speedup_vs_one_after_another"] = seq["chunk_s"] / grp["chunk_s"]
     write_json(out / "bench_group.json", rows)

@@ -137,7 +137,7 @@ def run(
     rd = RunDir(out, group, resume=resume)
     hp = SACHParams.default()
     prog = make_low_level_group(group)
-    state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)
+    state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp, prog.budget)  # budgets as data: one program for any
     chunk = jax.jit(prog.run_chunk, static_argnums=2)
     ck = Checkpointer(out / "checkpoints")
     state, start, wall_s = resume_state(ck, state, to_dict(group), resume)

@@ -87,7 +87,7 @@ def max_chunks(cfg: LowLevelConfig) -> int:
 def outcome(cfg: LowLevelConfig, epoch: int, env_steps: int) -> dict:
     """A body's training result fields: how far it got and whether (and why) it is over."""
     return {"epochs_done": epoch, "finished": bool(training_done(cfg, epoch, env_steps)),
-            "budget_reached": bool(budget_spent(cfg, env_steps)), "env_steps": env_steps}  # fmt: skip
+            "budget_reached": bool(budget_spent(cfg.max_env_steps, env_steps)), "env_steps": env_steps}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

@@ -61,19 +61,20 @@ def controller_obs(mode: str, body_obs: jax.Array, task_id: jax.Array, magnitude
     return jnp.concatenate([body_obs, smai(task_id, magnitude)], axis=-1)
 
 
-def budget_spent(cfg: LowLevelConfig, env_steps):
-    """Whether ``env_steps`` has reached the env-step budget ``cfg.max_env_steps`` (never, when
-    there is none: ``env_steps < 0``, all false in the input's shape and type).  Elementwise on
-    Python numbers, numpy or traced arrays."""
-    return env_steps >= cfg.max_env_steps if cfg.max_env_steps else env_steps < 0
+def budget_spent(budget, env_steps):
+    """Whether ``env_steps`` has reached the env-step budget ``budget`` (``cfg.max_env_steps``;
+    0: none, never reached).  Elementwise on Python numbers, numpy or traced arrays, the budget
+    as well (the group keeps its bodies' budgets as data, :mod:`remap_jax.lowlevel_group`)."""
+    return (budget > 0) & (env_steps >= budget)
 
 
-def training_done(cfg: LowLevelConfig, epoch, env_steps):
+def training_done(cfg: LowLevelConfig, epoch, env_steps, budget=None):
     """Whether a controller's training is over: its curriculum has run ``cfg.epochs`` epochs or
-    it has spent its env-step budget (:func:`budget_spent`).  Elementwise on Python numbers,
-    numpy or traced arrays (the group freezes a body inside its jitted step with it, the
-    drivers stop on it between chunks)."""
-    return (epoch >= cfg.epochs) | budget_spent(cfg, env_steps)
+    it has spent its env-step budget (:func:`budget_spent`; ``budget``: ``cfg.max_env_steps``
+    unless given, the group passes its traced one).  Elementwise on Python numbers, numpy or
+    traced arrays (the group freezes a body inside its jitted step with it, the drivers stop
+    on it between chunks)."""
+    return (epoch >= cfg.epochs) | budget_spent(cfg.max_env_steps if budget is None else budget, env_steps)
 
 
 def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool) -> jax.Array:

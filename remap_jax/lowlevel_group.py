@@ -12,8 +12,8 @@ group: observations get zeros at the end (normalised, still zeros), and the poli
 so the padded dimensions are 0 in every action, absent from the log-probabilities and from the
 target entropy: the same SAC as the body's own.  Each body keeps its own env stack, reward,
 curriculum (:class:`remap_jax.lowlevel.SMAIWrapper`), replay rows (padded) and counters; a body
-whose training is done (its epochs or its env-step budget,
-:func:`remap_jax.lowlevel.training_done`, checked after every step) stops stepping
+whose training is done (its epochs or its env-step budget, kept as data so that any budgets
+share one program, :func:`remap_jax.lowlevel.training_done`, checked after every step) stops stepping
 (``lax.cond``) and its learner is frozen while the others go on.  :func:`unpad` gives a body's
 controller at its own sizes, the same functions (``tests/test_lowlevel_group.py``), which
 :func:`remap_jax.lowlevel.save_controller` saves as any other.
@@ -45,10 +45,11 @@ class GroupState(NamedTuple):
     key: jax.Array
     env_steps: jax.Array  # (B,) int32, transitions simulated per body (prefill included)
     episodes: jax.Array  # (B,) int32
+    budget: jax.Array  # (B,) int32, each body's env-step budget (0: none); data, not a constant
 
 
 class GroupProgram(NamedTuple):
-    init: Callable[[jax.Array, SACHParams], GroupState]
+    init: Callable[[jax.Array, SACHParams, jax.Array], GroupState]  # (key, hp, budget)
     run_chunk: Callable[[GroupState, SACHParams, int], tuple[GroupState, dict]]
     epochs: Callable[[GroupState], jax.Array]  # (B,) each body's curriculum epoch
     done: Callable[[GroupState], jax.Array]  # (B,) bool, each body's training is over
@@ -57,6 +58,7 @@ class GroupProgram(NamedTuple):
     act_sizes: tuple[int, ...]
     obs_size: int  # the padded sizes
     act_size: int
+    budget: np.ndarray  # (B,) int32, the bodies' ``max_env_steps``: ``init``'s usual ``budget``
 
 
 def action_masks(act_sizes: Sequence[int]) -> jax.Array:
@@ -99,7 +101,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
 
     def done(state: GroupState) -> jax.Array:
         ep = epochs(state)
-        return jnp.stack([jnp.asarray(training_done(c, ep[b], state.env_steps[b])) for b, c in enumerate(cfgs)])
+        return jnp.stack([training_done(c, ep[b], state.env_steps[b], state.budget[b]) for b, c in enumerate(cfgs)])
 
     def stacked(trees: Sequence):
         return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
@@ -129,7 +131,10 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
                                episodes=state.episodes + m["episodes_done"])  # fmt: skip
         return state, m
 
-    def init(key: jax.Array, hp: SACHParams) -> GroupState:
+    def init(key: jax.Array, hp: SACHParams, budget: jax.Array) -> GroupState:
+        """The group's state after the prefill; ``budget``: ``(B,)`` env-step budgets, an
+        argument (usually ``GroupProgram.budget``), so that runs of any budgets share one
+        compiled program."""
         k_agent, k_env, k_pre, key = jax.random.split(key, 4)
         agents = jax.vmap(lambda k: agent_for(None).init(k, hp))(jax.random.split(k_agent, n))
         # brax keeps `std_eps` a Python float; stacked it is a weakly typed array, which a
@@ -139,7 +144,8 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         rows = padded_row(0, env_states[0], jnp.zeros((sac.num_envs, act_max)), env_states[0])
         example = _body(rows, 0)
         buffer = stacked([replay.init(example, sac.replay_size)] * n)
-        state = GroupState(agents, env_states, buffer, key, jnp.zeros(n, jnp.int32), jnp.zeros(n, jnp.int32))
+        zeros = jnp.zeros(n, jnp.int32)
+        state = GroupState(agents, env_states, buffer, key, zeros, zeros, jnp.asarray(budget, jnp.int32).reshape(n))
         state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(sac.prefill_steps, 1)))
         return state
 
@@ -163,7 +169,8 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         state, metrics = jax.lax.scan(one, state, None, length=n_steps)
         return state, jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), metrics)
 
-    return GroupProgram(init, run_chunk, epochs, done, progs, obs_sizes, act_sizes, obs_max, act_max)
+    budgets = np.asarray([c.max_env_steps for c in cfgs], np.int32)
+    return GroupProgram(init, run_chunk, epochs, done, progs, obs_sizes, act_sizes, obs_max, act_max, budgets)
 
 
 # --------------------------------------------------------------------------- padding

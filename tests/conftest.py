@@ -5,6 +5,7 @@ persistent compilation cache is on for the whole run."""
 from __future__ import annotations
 
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -58,6 +59,7 @@ def pytest_collection_modifyitems(config, items):
         params = getattr(getattr(item, "callspec", None), "params", {})
         name = params.get("name")
         if name not in BODIES:
-            name = next((b for b in BODIES if b in item.name), None)
+            words = set(re.split(r"[_\[\]-]", item.name))  # whole words: "constant" is not "ant"
+            name = next((b for b in BODIES if b in words), None)
         if name is not None:
             item.add_marker(pytest.mark.xdist_group(name))

@@ -119,7 +119,7 @@ def test_unknown_preset_and_agent():
     _raises("agent", lambda: low_level_preset("cpu", "simplified"))
 
 
-@pytest.mark.parametrize("budget", [-1, 2**31])
+@pytest.mark.parametrize("budget", [-1, 2**31, 4 * (8 + 1) - 1])  # the last: below the smoke prefill and one step
 def test_low_level_env_step_budget_out_of_range(budget):
     cfg = dataclasses.replace(low_level_preset("smoke", "hopper"), max_env_steps=budget)
     _raises("low_level.max_env_steps", lambda: validate(cfg))

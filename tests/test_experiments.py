@@ -308,7 +308,7 @@ def test_paper_budget_flags_give_each_body_the_paper_env_steps(tmp_path, monkeyp
     assert seen["alone"].max_env_steps == 6_870_000
     with pytest.raises(ConfigError, match="max_env_steps"):  # one budget or the other
         low_level_train.main(
-            ["--agent", "walker2d", "--preset", "smoke", "--out", str(tmp_path / "b"), "--paper-budget", "--max-env-steps", "9"]
+            ["--agent", "walker2d", "--preset", "smoke", "--out", str(tmp_path / "b"), "--paper-budget", "--max-env-steps", "900"]
         )
 
 

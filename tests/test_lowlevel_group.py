@@ -123,7 +123,7 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
 
     # pad is unpad's inverse: a body's own learner placed into another group state comes back
     # exactly, the other body and the padding keep that state's values
-    fresh = jax.jit(prog.init)(jax.random.PRNGKey(5), SACHParams.default())
+    fresh = jax.jit(prog.init)(jax.random.PRNGKey(5), SACHParams.default(), prog.budget)
     for b in range(2):
         placed = pad(prog, fresh, b, unpad(prog, state, b))
         for x, y in zip(jax.tree_util.tree_leaves(unpad(prog, placed, b)), jax.tree_util.tree_leaves(unpad(prog, state, b)), strict=True):
