@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import distrax
@@ -11,7 +12,7 @@ import numpy as np
 import optax
 import pytest
 
-from remap_jax.config import ConfigError, LowLevelConfig, SACConfig, SACHParams, from_dict, low_level_group_preset
+from remap_jax.config import ConfigError, LowLevelConfig, LowLevelGroupConfig, SACConfig, SACHParams, from_dict, low_level_group_preset
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 from remap_jax.sac.networks import Actor, sample_action, squashed_gaussian
@@ -67,7 +68,7 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
     import low_level_group
 
     from remap_jax.lowlevel import controller_record, load_controller
-    from remap_jax.lowlevel_group import action_masks, pad, param_slicers, unpad
+    from remap_jax.lowlevel_group import action_masks, make_low_level_group, pad, param_slicers, unpad
 
     out = tmp_path / "group"
     argv = ["--agents", *AGENTS, "--preset", "smoke", "--out", str(out)]
@@ -151,6 +152,16 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
     row = rows2[0]
     assert len(rows2) == 1 and row["ant/env_steps"] == budget and row["ant/grad_steps"] == 4
     assert row["hopper/epoch"] == hopper_rec["epochs"] and row["hopper/grad_steps"] == int(unpad(prog, state, 0).grad_steps)
+    # the budgets are data: the budgeted group lowers to the same init and chunk as the first
+    # (so it reads both from the compile cache instead of compiling them again)
+    budgeted = make_low_level_group(LowLevelGroupConfig(tuple(dataclasses.replace(c, max_env_steps=budget) for c in group.bodies)))
+    assert budgeted.budget.tolist() == [budget, budget] and prog.budget.tolist() == [0, 0]
+    hp, key = SACHParams.default(), jax.random.PRNGKey(0)
+    lowered = [jax.jit(p.init).lower(key, hp, p.budget) for p in (prog, budgeted)]
+    assert lowered[0].as_text() == lowered[1].as_text()
+    st = jax.eval_shape(prog.init, key, hp, prog.budget)
+    chunks = [jax.jit(p.run_chunk, static_argnums=2).lower(st, hp, group.bodies[0].chunk_steps).as_text() for p in (prog, budgeted)]
+    assert chunks[0] == chunks[1]
     again_dir, again_rec = controller_record(out2 / "hopper")  # saved with the run's budget (every body's)
     assert again_rec["config"]["max_env_steps"] == budget
     again = load_controller(again_dir, from_dict(LowLevelConfig, again_rec["config"]), prog.obs_sizes[0], prog.act_sizes[0])
