@@ -588,7 +588,8 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     _one_of(f"{prefix}.x_observation", cfg.x_observation, X_OBSERVATIONS)
     if cfg.max_env_steps < 0 or cfg.max_env_steps >= 2**31:
         raise ConfigError(f"{prefix}.max_env_steps", cfg.max_env_steps, "0 (no budget) or a positive env-step count below 2**31")
-    if 0 < cfg.max_env_steps < (least := cfg.sac.num_envs * (cfg.sac.prefill_steps + 1)):
+    # the programs' prefill runs at least one step (remap_jax.sac.train), then one training step
+    if 0 < cfg.max_env_steps < (least := cfg.sac.num_envs * (max(cfg.sac.prefill_steps, 1) + 1)):
         raise ConfigError(
             f"{prefix}.max_env_steps", cfg.max_env_steps, f">= {least}, the prefill and one training step of {cfg.sac.num_envs} envs"
         )

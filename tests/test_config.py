@@ -125,6 +125,13 @@ def test_low_level_env_step_budget_out_of_range(budget):
     _raises("low_level.max_env_steps", lambda: validate(cfg))
 
 
+def test_low_level_budget_covers_the_one_prefill_step_of_a_zero_prefill():
+    cfg = low_level_preset("smoke", "hopper")  # 4 envs
+    cfg = dataclasses.replace(cfg, sac=dataclasses.replace(cfg.sac, prefill_steps=0), max_env_steps=4)
+    _raises("low_level.max_env_steps", lambda: validate(cfg))  # the prefill still runs one step
+    validate(dataclasses.replace(cfg, max_env_steps=8))
+
+
 def test_low_level_training_ends_at_epochs_or_budget():
     import numpy as np
 
