@@ -187,17 +187,23 @@ def scaling(ns, s: dict, run, out: Path) -> list[dict]:
                 rows.append(row)
                 write_json(out / "bench_sac_scaling.json", rows)
     if not ns.no_docs:
-        table = [{"env": r["env"], "updates/step": r["updates"], "shards": r["devices"], "placement": r["placement"], "device": r["device"],
-                  "envs": s["num_envs"] * r["devices"], "batch": s["batch"] * r["devices"],
-                  "env steps/s": r["ours"]["env_steps_per_s"] if r["ours"] else r["note"],
-                  "grad updates/s": r["ours"]["grad_updates_per_s"] if r["ours"] else "-"} for r in rows]  # fmt: skip
-        body = ("`experiments/bench_sac.py --scaling ...`: our trainer data-parallel in N shards (`SACConfig.data_shards`, "
-                "mesh axis `data`; placement `devices`: one GPU each, `vmap`: all on one GPU), weak scaling: 128 envs and "
-                "batch 512 per shard, gradients averaged across shards.\n\n"
-                + markdown_table(table, list(table[0])))  # fmt: skip
-        update_markdown_section(DOCS, f"bench_sac_scaling_{run.preset}", body, title="Benchmarks")
-        print(body)
+        print(write_scaling_docs(rows, run.preset))
     return rows
+
+
+def write_scaling_docs(rows: list[dict], preset: str) -> str:
+    """The ``--scaling`` table (rows of one preset) into ``docs/benchmarks.md``."""
+    s = SIZES[preset]
+    table = [{"env": r["env"], "updates/step": r["updates"], "shards": r["devices"], "placement": r["placement"], "device": r["device"],
+              "envs": s["num_envs"] * r["devices"], "batch": s["batch"] * r["devices"],
+              "env steps/s": r["ours"]["env_steps_per_s"] if r["ours"] else r["note"],
+              "grad updates/s": r["ours"]["grad_updates_per_s"] if r["ours"] else "-"} for r in rows]  # fmt: skip
+    body = (f"`experiments/bench_sac.py --preset {preset} --scaling ...`: our trainer data-parallel in N shards (`SACConfig.data_shards`, "
+            "mesh axis `data`; placement `devices`: one GPU each, `vmap`: all on one GPU), weak scaling: "
+            f"{s['num_envs']} envs and batch {s['batch']} per shard, gradients averaged across shards.\n\n"
+            + markdown_table(table, list(table[0])))  # fmt: skip
+    update_markdown_section(DOCS, f"bench_sac_scaling_{preset}", body, title="Benchmarks")
+    return body
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
@@ -214,7 +220,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             default=None,
             metavar="JSON",
             help="only write the docs table from saved rows: bench_sac.json files (lists) or docs/data "
-            "files that keep them under 'rows', in this order",
+            "files that keep them under 'rows', in this order; with --scaling, bench_sac_scaling.json files",
         )
         p.add_argument("--unroll", type=int, default=1, help="SACConfig.update_unroll for our trainer")
         p.add_argument("--flat-optimizer", action="store_true", help="SACConfig.flat_optimizer for our trainer")
@@ -243,6 +249,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     out = Path(run.out)
     out.mkdir(parents=True, exist_ok=True)
     if ns.docs_from:
+        if ns.scaling:  # saved bench_sac_scaling.json lists
+            rows = [r for f in ns.docs_from for r in json.loads(Path(f).read_text())]
+            print(write_scaling_docs(rows, run.preset))
+            return rows
         rows = [r for f in ns.docs_from for r in saved_rows(Path(f))]
         print(write_docs(rows, run.preset))
         return rows

@@ -189,6 +189,27 @@ def test_markdown_table_formats_counts_floats_and_missing_values():
     assert text.splitlines() == ["| a | b | c |", "|---|---|---|", "| 2,149,154 | 0.123 |  |", "| True | 38,100,000 |  |"]
 
 
+def test_bench_sac_scaling_table_from_saved_rows(tmp_path, monkeypatch):
+    """``--scaling --docs-from``: the weak-scaling table from a saved bench_sac_scaling.json
+    (rows as :func:`bench_sac.scaling` writes them, one of them not run)."""
+    import bench_sac
+
+    monkeypatch.setattr(bench_sac, "DOCS", tmp_path / "benchmarks.md")
+    row = {"env": "halfcheetah", "updates": 8, "placement": "vmap", "device": "GPU X", "preset": "paper", "unroll": 1}
+    rows = [{**row, "devices": 1, "ours": {"env_steps_per_s": 12000.0, "grad_updates_per_s": 750.0}},
+            {**row, "devices": 2, "ours": {"env_steps_per_s": 20000.0, "grad_updates_per_s": 625.0}},
+            {**row, "devices": 8, "placement": "devices", "ours": None, "note": "not run: 1 device(s) visible"}]  # fmt: skip
+    (tmp_path / "s.json").write_text(json.dumps(rows))
+    argv = ["--preset", "paper", "--out", str(tmp_path / "o"), "--scaling", "1", "--docs-from", str(tmp_path / "s.json")]
+    assert bench_sac.main(argv) == rows
+    lines = (tmp_path / "benchmarks.md").read_text().splitlines()
+    body = [ln for ln in lines if ln.startswith("| halfcheetah")]
+    assert body == ["| halfcheetah | 8 | 1 | vmap | GPU X | 128 | 512 | 12,000 | 750 |",
+                    "| halfcheetah | 8 | 2 | vmap | GPU X | 256 | 1,024 | 20,000 | 625 |",
+                    "| halfcheetah | 8 | 8 | devices | GPU X | 1,024 | 4,096 | not run: 1 device(s) visible | - |"]  # fmt: skip
+    assert any("128 envs and batch 512 per shard" in ln for ln in lines)
+
+
 def test_markdown_section_update(tmp_path):
     p = tmp_path / "b.md"
     update_markdown_section(p, "a", "one", title="T")
