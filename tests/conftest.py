@@ -9,8 +9,16 @@ import re
 import sys
 from pathlib import Path
 
-import jax
-import pytest
+# The tests are compile-bound (their programs run a few steps): XLA's CPU backend without its
+# LLVM optimisations compiles them faster (the full suite, 2 cores, fresh cache: 1,333 s against
+# 1,518 s) and computes the same operations.  Set before jax starts its backend; the
+# multi-device child of test_parallel.py inherits it.
+_FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_FAST_COMPILE}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = Path(os.environ.get("REMAP_JAX_TEST_CACHE", Path(__file__).resolve().parent.parent / ".jax_cache"))
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
