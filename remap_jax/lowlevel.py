@@ -25,6 +25,7 @@ reports per-channel tracking errors (used by ``low_level_train.py``);
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import NamedTuple
 
@@ -184,8 +185,12 @@ class SMAIWrapper(Wrapper):
         return s.replace(pipeline_state=select(mask, moved.pipeline_state, s.pipeline_state), obs=select(mask, moved.obs, s.obs))
 
 
+@functools.lru_cache(maxsize=16)
 def make_low_level(cfg: LowLevelConfig) -> SACProgram:
-    """SAC on the SMAI-wrapped body (:func:`remap_jax.sac.train.make_train`)."""
+    """SAC on the SMAI-wrapped body (:func:`remap_jax.sac.train.make_train`).
+
+    One program per config (frozen, hashable) in a process: a second run with the same config
+    (a resume, a test) gets the same functions, so jax's trace and compile caches serve it."""
     validate(cfg)
     return make_train(cfg.env, cfg.sac, wrap_stack=lambda stack, training: SMAIWrapper(stack, cfg, training))
 

@@ -21,6 +21,7 @@ controller at its own sizes, the same functions (``tests/test_lowlevel_group.py`
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -72,9 +73,11 @@ def _body(tree, b: int):
     return jax.tree_util.tree_map(lambda x: x[b], tree)
 
 
+@functools.lru_cache(maxsize=8)
 def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     """The program for ``group.bodies`` (see the module docstring); every body's config as for
-    :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared."""
+    :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared.  One program per config
+    in a process, as for :func:`remap_jax.lowlevel.make_low_level`."""
     validate(group)
     cfgs: tuple[LowLevelConfig, ...] = group.bodies
     sac = cfgs[0].sac
@@ -170,6 +173,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         return state, jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), metrics)
 
     budgets = np.asarray([c.max_env_steps for c in cfgs], np.int32)
+    budgets.setflags(write=False)  # the program is shared by every caller with this config
     return GroupProgram(init, run_chunk, epochs, done, progs, obs_sizes, act_sizes, obs_max, act_max, budgets)
 
 

@@ -33,6 +33,7 @@ with a perfect latent.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 from typing import NamedTuple
 
@@ -82,7 +83,10 @@ class MetaProgram(NamedTuple):
     agent: object
 
 
+@functools.lru_cache(maxsize=16)
 def make_meta(cfg: MetaConfig) -> MetaProgram:
+    """The acquisition program for ``cfg``; one per config in a process, as for
+    :func:`remap_jax.lowlevel.make_low_level`."""
     validate(cfg)
     env = envs.make_from_config(cfg.env)
     n_env, horizon, H = cfg.sac.num_envs, cfg.env.horizon, cfg.context_len
