@@ -129,13 +129,14 @@ def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards
             "first_epoch_s": stamps[0], "total_s": time.perf_counter() - t0, "finite": bool(np.isfinite(float(m["critic_loss"])))}  # fmt: skip
 
 
-def saved_rows(path: Path) -> list[dict]:
-    """The rows of a saved table with both trainers: a ``bench_sac.json`` list, or a dict that
+def saved_rows(path: Path, keys: tuple[str, ...] = ("ours", "brax")) -> list[dict]:
+    """The rows of a saved table, each with every one of ``keys``: a ``bench_sac.json`` list
+    (both trainers; ``("devices", "ours")`` for a ``bench_sac_scaling.json``), or a dict that
     keeps them under ``rows`` (the files in ``docs/data``)."""
     data = json.loads(path.read_text())
     rows = data if isinstance(data, list) else data.get("rows")
-    if not isinstance(rows, list) or not all(isinstance(r, dict) and "ours" in r and "brax" in r for r in rows):
-        raise ValueError(f"{path}: no rows with both 'ours' and 'brax' (a bench_sac.json list, or a dict with 'rows')")
+    if not isinstance(rows, list) or not all(isinstance(r, dict) and all(k in r for k in keys) for r in rows):
+        raise ValueError(f"{path}: no rows with all of {list(keys)} (a saved list of rows, or a dict with 'rows')")
     return rows
 
 
@@ -250,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     out.mkdir(parents=True, exist_ok=True)
     if ns.docs_from:
         if ns.scaling:  # saved bench_sac_scaling.json lists
-            rows = [r for f in ns.docs_from for r in json.loads(Path(f).read_text())]
+            rows = [r for f in ns.docs_from for r in saved_rows(Path(f), ("devices", "ours"))]
             print(write_scaling_docs(rows, run.preset))
             return rows
         rows = [r for f in ns.docs_from for r in saved_rows(Path(f))]

@@ -208,6 +208,9 @@ def test_bench_sac_scaling_table_from_saved_rows(tmp_path, monkeypatch):
                     "| halfcheetah | 8 | 2 | vmap | GPU X | 256 | 1,024 | 20,000 | 625 |",
                     "| halfcheetah | 8 | 8 | devices | GPU X | 1,024 | 4,096 | not run: 1 device(s) visible | - |"]  # fmt: skip
     assert any("128 envs and batch 512 per shard" in ln for ln in lines)
+    (tmp_path / "b.json").write_text(json.dumps([{"env": "halfcheetah", "ours": {}, "brax": {}}]))  # a bench_sac.json
+    with pytest.raises(ValueError, match=r"b\.json: no rows with all of \['devices', 'ours'\]"):
+        bench_sac.main([*argv[:-1], str(tmp_path / "b.json")])
 
 
 def test_markdown_section_update(tmp_path):
