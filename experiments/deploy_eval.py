@@ -17,6 +17,7 @@ frozen.  Writes ``OUT/<agent>/<target_source>/eval.json`` (SPEC section 3) and t
 
 from __future__ import annotations
 
+import functools
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -58,11 +59,15 @@ def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple
     return meta_cfg, low_cfg, mods, steps
 
 
-def evaluator(meta_cfg, low_cfg, dcfg: DeployConfig, targets: np.ndarray | None) -> Callable[[Modules, jax.Array, str], tuple[dict, int]]:
+@functools.lru_cache(maxsize=16)
+def evaluator(
+    meta_cfg, low_cfg, dcfg: DeployConfig, targets: tuple[float, ...] | None
+) -> Callable[[Modules, jax.Array, str], tuple[dict, int]]:
     """``evaluate(mods, key, target_source)``: adaptation then evaluation for every seed
     (vmapped); records with a leading seed axis, and the adaptation's env steps.  One compiled
     program serves both target sources (a traced flag) and any modules (arguments, not
-    constants); ``dcfg.target_source`` is not read."""
+    constants); ``dcfg.target_source`` is not read.  Memoised by its (hashable) arguments, so a
+    second deployment with the same configs in a process reuses the compiled program."""
     prog = make_deploy(meta_cfg, low_cfg, dcfg)
     tasks_cfg = low_cfg.env.tasks
 
@@ -163,7 +168,7 @@ def deploy(dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, mo
     """Adapt and evaluate ``agent`` in each mode; ``OUT/<agent>/<mode>/eval.json`` and figures."""
     meta_cfg, low_cfg, mods, steps = load_modules(meta_dir, low_dir, agent)
     results = {}
-    evaluate = evaluator(meta_cfg, low_cfg, dcfg, targets)
+    evaluate = evaluator(meta_cfg, low_cfg, dcfg, None if targets is None else tuple(float(t) for t in targets))
     for mode in modes:
         out = Path(out_root) / agent / mode
         out.mkdir(parents=True, exist_ok=True)

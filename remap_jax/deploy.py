@@ -27,6 +27,7 @@ well the decoder reads contexts of a body that tracks its commands.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -145,7 +146,10 @@ def controller_x(low_cfg: LowLevelConfig, cfg: DeployConfig) -> str:
     return cfg.controller_x
 
 
+@functools.lru_cache(maxsize=16)
 def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig) -> DeployProgram:
+    """The closed loop of a body (module docstring).  One program per config triple (frozen,
+    hashable) in a process, as for :func:`remap_jax.lowlevel.make_low_level`."""
     validate(cfg)
     validate_deployable_meta(meta_cfg)
     x_mode = controller_x(low_cfg, cfg)
