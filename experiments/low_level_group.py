@@ -20,6 +20,18 @@ also after a stop by ``--max-wall-s``, each body's folder ``OUT/<agent>/`` as
 ``metrics.jsonl``, ``eval_commands.json``, ``reward_curve.png``, ``command_tracking.png``), so
 ``deploy_eval.py --low OUT/<agent>`` and ``low_level_train.py --continue-from OUT/<agent>`` take it.
 
+``--seeds N`` trains ``N`` learners per body in the same program (the members are bodies x
+seeds, named ``<agent>_s<k>``; each writes ``OUT/<agent>_s<k>/`` as above). Each body's member
+kept is the one with the best score on validation commands
+(:data:`remap_jax.lowlevel.VALIDATION_COMMANDS`, never the test ones): ``OUT/<agent>/`` is a copy
+of it, with ``selection.json`` (every member's validation report) and ``test_commands.json``
+(the kept member on :data:`remap_jax.lowlevel.TEST_COMMANDS`).
+
+``--export-every K`` also saves every member's controller (``OUT/<member>/controller/``: actor,
+critics, Adam moments, statistics, the curriculum's epoch and the counters; a few MB) every
+``K`` chunks, so a run stopped from outside (a GPU lease that ends) can go on elsewhere with
+``--continue-from OUT`` (every member found there; the replay is refilled from the current policy).
+
 ``--continue-from AGENT=DIR ...`` starts those bodies from saved controllers (``DIR`` as for
 ``low_level_train.py --continue-from``: their actor, critics, Adam moments and statistics, the
 curriculum at their epoch; the replay starts afresh), the others from scratch, when the run's
@@ -32,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -40,7 +53,7 @@ import jax
 import numpy as np
 from low_level_train import continued_env, finish, max_chunks, outcome  # experiments/ is on the path
 
-from remap_jax.checkpoint import Checkpointer
+from remap_jax.checkpoint import Checkpointer, write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import (
     BODIES,
@@ -57,12 +70,21 @@ from remap_jax.config import (
     validate,
 )
 from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
-from remap_jax.lowlevel import controller_record, load_controller
-from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, pad, unpad
+from remap_jax.lowlevel import (
+    CONTROLLER_DIR,
+    TEST_COMMANDS,
+    VALIDATION_COMMANDS,
+    controller_record,
+    evaluate_on_commands,
+    load_controller,
+    make_low_level_eval,
+    save_controller,
+)
+from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, member_names, pad, unpad
 from remap_jax.runlog import RunDir
 
 
-def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConfig:
+def group_config(preset: str, agents: Sequence[str], first, seeds: int = 1) -> LowLevelGroupConfig:
     """The bodies' presets with ``first``'s (the first agent's config after the overrides)
     shared fields; an override of any other field is refused by name."""
     base = low_level_preset(preset, agents[0])
@@ -71,23 +93,47 @@ def group_config(preset: str, agents: Sequence[str], first) -> LowLevelGroupConf
             raise ConfigError(
                 f.name, getattr(first, f.name), f"the preset's value: a group run overrides only {', '.join(LOW_LEVEL_BROADCAST)}"
             )
-    return validate(LowLevelGroupConfig(tuple(shared_low_level(preset, a, first) for a in agents)))
+    return validate(LowLevelGroupConfig(tuple(shared_low_level(preset, a, first) for a in agents), seeds))
+
+
+def continue_sources(items: Sequence[str], agents: Sequence[str], seeds: int) -> dict[str, str]:
+    """``{member: saved controller}`` from ``--continue-from`` items: ``NAME=DIR`` (``NAME`` a
+    member, or with one seed the body's name) or ``DIR``, a group's run dir, whose every member
+    folder with a controller is taken."""
+    names = member_names(agents, seeds)
+    out: dict[str, str] = {}
+    for item in items:
+        name, sep, directory = item.partition("=")
+        if sep:
+            if name not in names:
+                raise ConfigError("continue_from", item, f"NAME=DIR with NAME one of the members {list(names)}, or a group's run dir")
+            out[name] = directory
+            continue
+        found = {m: str(Path(item) / m) for m in names if (Path(item) / m / CONTROLLER_DIR).exists()}
+        if not found:
+            raise ConfigError(
+                "continue_from", item, f"NAME=DIR items, or a group's run dir holding <member>/{CONTROLLER_DIR}/ for {list(names)}"
+            )
+        out.update(found)
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--agents", nargs="+", required=True, choices=BODIES)
-        p.add_argument("--continue-from", nargs="*", default=[], metavar="AGENT=DIR", help="saved controllers to start bodies from")
+        p.add_argument("--seeds", type=int, default=1, help="learners per body, trained in the same program")
+        p.add_argument("--continue-from", nargs="*", default=[], metavar="NAME=DIR|DIR", help="saved controllers to start members from")
         p.add_argument("--paper-budget", action="store_true", help="each body's budget the paper's env steps for it")
+        p.add_argument("--export-every", type=int, default=0, help="save every member's controller every K chunks (0: at the end)")
 
     run, first, ns = parse(argv, "low_level_group.py", lambda ns: low_level_preset(ns.preset, ns.agents[0]), add)
-    group = group_config(run.preset, ns.agents, first)
+    if ns.export_every < 0:
+        raise ConfigError("export_every", ns.export_every, "0 (at the end only) or a number of chunks > 0")
+    group = group_config(run.preset, ns.agents, first, ns.seeds)
     if ns.paper_budget:
-        group = LowLevelGroupConfig(tuple(paper_budget(c) for c in group.bodies))
-    sources = dict(item.split("=", 1) for item in ns.continue_from if "=" in item)
-    if len(sources) != len(ns.continue_from) or set(sources) - set(ns.agents):
-        raise ConfigError("continue_from", ns.continue_from, f"AGENT=DIR items with AGENT one of --agents {ns.agents}")
-    return train(group, Path(run.out), run.seed, run.resume, run.max_wall_s, sources)
+        group = dataclasses.replace(group, bodies=tuple(paper_budget(c) for c in group.bodies))
+    sources = continue_sources(ns.continue_from, ns.agents, ns.seeds)
+    return train(group, Path(run.out), run.seed, run.resume, run.max_wall_s, sources, ns.export_every)
 
 
 def split_metrics(out: Path, agent: str) -> None:
@@ -104,35 +150,78 @@ def split_metrics(out: Path, agent: str) -> None:
 
 def train(
     group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
-    continue_dirs: dict[str, str] | None = None,
+    continue_dirs: dict[str, str] | None = None, export_every: int = 0,
 ) -> dict:  # fmt: skip
     """The whole program for a group config (``main`` parses the command line into it);
-    ``continue_dirs``: ``{agent: saved controller}`` to start those bodies from."""
-    return run(group, out, seed, resume, max_wall_s, continue_dirs)[0]
+    ``continue_dirs``: ``{member: saved controller}`` to start those members from."""
+    return run(group, out, seed, resume, max_wall_s, continue_dirs, export_every)[0]
 
 
-def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, b: int, directory: Path, record: dict) -> GroupState:
-    """``state`` with body ``b`` going on from the saved controller in ``directory`` (its
+def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, m: int, directory: Path, record: dict) -> GroupState:
+    """``state`` with member ``m`` going on from the saved controller in ``directory`` (its
     ``record``), as :func:`low_level_train.continue_from` does for a body trained alone."""
+    b, k = divmod(m, prog.seeds)
     agent = load_controller(directory, cfg, prog.obs_sizes[b], prog.act_sizes[b], CONTINUE_MAY_DIFFER)
-    env_state, episodes = continued_env(cfg, state.env_state[b], record)
+    own = jax.tree_util.tree_map(lambda x: x[k], state.env_state[b])
+    own, episodes = continued_env(cfg, own, record)
+    env_state = jax.tree_util.tree_map(lambda full, x: full.at[k].set(x), state.env_state[b], own)
     env_states = tuple(env_state if i == b else s for i, s in enumerate(state.env_state))
-    return pad(prog, state, b, agent)._replace(env_state=env_states, env_steps=state.env_steps.at[b].add(int(record["env_steps"])),
-                                               episodes=state.episodes.at[b].add(episodes))  # fmt: skip
+    return pad(prog, state, m, agent)._replace(env_state=env_states, env_steps=state.env_steps.at[m].add(int(record["env_steps"])),
+                                               episodes=state.episodes.at[m].add(episodes))  # fmt: skip
+
+
+def select_members(prog: GroupProgram, group: LowLevelGroupConfig, state: GroupState, out: Path, seed: int) -> dict:
+    """Each body's member with the best :func:`~remap_jax.lowlevel.command_report` score on the
+    validation commands, copied to ``out/<agent>/`` with ``selection.json`` and the kept
+    member's report on the test commands (``test_commands.json``)."""
+    names = member_names([c.env.name for c in group.bodies], prog.seeds)
+    steps, per = 400, 10
+    chosen = {}
+    for b, cfg in enumerate(group.bodies):
+        agent = cfg.env.name
+        n_envs = max(len(VALIDATION_COMMANDS), len(TEST_COMMANDS)) * per  # one compiled rollout for both command sets
+        ev = make_low_level_eval(cfg, n_envs, steps)
+        reports = {}
+        for k in range(prog.seeds):
+            m = b * prog.seeds + k
+            reports[names[m]] = evaluate_on_commands(ev, unpad(prog, state, m), _padded(VALIDATION_COMMANDS, n_envs, per), steps, per,
+                                                     key=jax.random.PRNGKey(seed + 101))[0]  # fmt: skip
+        best = min(reports, key=lambda n: reports[n]["score"])
+        m = names.index(best)
+        test, _ = evaluate_on_commands(ev, unpad(prog, state, m), TEST_COMMANDS, steps, per, key=jax.random.PRNGKey(seed + 202))
+        tmp = out / f".{agent}.selecting"
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.copytree(out / best, tmp)
+        write_json(tmp / "selection.json", {"kept": best, "by": "score on the validation commands", "validation": reports})
+        write_json(tmp / "test_commands.json", {"member": best, **test})
+        shutil.rmtree(out / agent, ignore_errors=True)  # the previous selection (derived from the members' folders)
+        tmp.rename(out / agent)
+        chosen[agent] = {"kept": best, "validation_score": reports[best]["score"], "test": test}
+    return chosen
+
+
+def _padded(commands, n_envs: int, per: int):
+    """``commands`` repeated to fill ``n_envs // per`` slots, so that every command set runs
+    with the same number of envs (one compiled rollout); a repeat is reported once (the
+    report is keyed by command)."""
+    slots = n_envs // per
+    return tuple(commands[i % len(commands)] for i in range(slots))
 
 
 def run(
     group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
-    continue_dirs: dict[str, str] | None = None,
+    continue_dirs: dict[str, str] | None = None, export_every: int = 0,
 ) -> tuple[dict, GroupState, GroupProgram]:  # fmt: skip
     """:func:`train`, also returning the final padded state and the program (for tests)."""
     cfgs = group.bodies
-    names = [c.env.name for c in cfgs]
+    agents = [c.env.name for c in cfgs]
+    names = member_names(agents, group.seeds)
+    member_cfg = [c for c in cfgs for _ in range(group.seeds)]
     first = cfgs[0]
     sources = {}
     for name, source in (continue_dirs or {}).items():
         directory, record = controller_record(source)
-        check_continuation(directory, record, cfgs[names.index(name)])  # refused before anything is written
+        check_continuation(directory, record, member_cfg[names.index(name)])  # refused before anything is written
         sources[name] = (directory, record)
     rd = RunDir(out, group, resume=resume)
     hp = SACHParams.default()
@@ -143,20 +232,29 @@ def run(
     state, start, wall_s = resume_state(ck, state, to_dict(group), resume)
     if start == 0:
         for name, (directory, record) in sources.items():
-            b = names.index(name)
-            state = continue_body(prog, cfgs[b], state, b, directory, record)
-            record_continuation(out / name, directory, record, cfgs[b])
+            m = names.index(name)
+            state = continue_body(prog, member_cfg[m], state, m, directory, record)
+            record_continuation(out / name, directory, record, member_cfg[m])
 
     def epochs(st) -> np.ndarray:
         return np.asarray(prog.epochs(st))
+
+    def export(st) -> None:
+        ep, steps = epochs(st), np.asarray(st.env_steps)
+        for m, name in enumerate(names):
+            b = m // group.seeds
+            save_controller(out / name / CONTROLLER_DIR, member_cfg[m], unpad(prog, st, m), env_steps=int(steps[m]), epochs=int(ep[m]),
+                            obs_size=prog.obs_sizes[b], act_size=prog.act_sizes[b])  # fmt: skip
 
     def chunk_fn(st, c):
         st, m = chunk(st, hp, first.chunk_steps)
         ep, steps, grads = epochs(st), np.asarray(st.env_steps), np.asarray(st.agent.grad_steps)
         row = {"env_steps": int(steps.sum())}
-        for b, name in enumerate(names):
-            row.update({f"{name}/env_steps": int(steps[b]), f"{name}/grad_steps": int(grads[b]), f"{name}/epoch": int(ep[b]),
-                        f"{name}/episodes": int(st.episodes[b]), **{f"{name}/{k}": float(v[b]) for k, v in m.items()}})  # fmt: skip
+        for i, name in enumerate(names):
+            row.update({f"{name}/env_steps": int(steps[i]), f"{name}/grad_steps": int(grads[i]), f"{name}/epoch": int(ep[i]),
+                        f"{name}/episodes": int(st.episodes[i]), **{f"{name}/{k}": float(v[i]) for k, v in m.items()}})  # fmt: skip
+        if export_every and (c + 1) % export_every == 0:
+            export(st)
         return st, row
 
     def over(st) -> bool:
@@ -173,13 +271,21 @@ def run(
     rd.close()
     ep = epochs(state)
     results = {}
-    for b, (name, cfg) in enumerate(zip(names, cfgs, strict=True)):
+    for m, name in enumerate(names):
+        b, cfg = m // group.seeds, member_cfg[m]
         split_metrics(out, name)
-        result = {"agent": name, **outcome(cfg, int(ep[b]), int(state.env_steps[b])), "trained_in_group": names}
+        result = {"agent": agents[b], "member": name, **outcome(cfg, int(ep[m]), int(state.env_steps[m])), "trained_in_group": names}
         if (origin := continuation(out / name)) is not None:
             result["continued_from"] = origin
-        results[name] = finish(prog.bodies[b], cfg, unpad(prog, state, b), out / name, result)
-    return {"finished": all(r["finished"] for r in results.values()), "bodies": results}, state, prog
+        # with several seeds only the kept member is evaluated on finish's commands (below)
+        results[name] = finish(prog.bodies[b], cfg, unpad(prog, state, m), out / name, result, evaluate=group.seeds == 1)
+    summary = {"finished": all(r["finished"] for r in results.values()), "bodies": results}
+    if group.seeds > 1:
+        summary["selected"] = select_members(prog, group, state, out, seed)
+        for b, (agent, cfg) in enumerate(zip(agents, cfgs, strict=True)):
+            m = names.index(summary["selected"][agent]["kept"])
+            summary["selected"][agent]["eval"] = finish(prog.bodies[b], cfg, unpad(prog, state, m), out / agent, results[names[m]])
+    return summary, state, prog
 
 
 if __name__ == "__main__":

@@ -7,7 +7,9 @@ so a sweep is a ``jax.vmap`` over it.
 
 ``validate(cfg)`` runs before anything is compiled and raises :class:`ConfigError`, which names
 the field, the value and what is allowed.  Presets: ``smoke`` (CPU, seconds, for CI), ``cpu``
-(a real but small run on 2 CPU cores) and ``paper`` (full scale, GPU).
+(a real but small run on 2 CPU cores), ``paper`` (full scale, GPU) and ``fast`` (the low-level
+controllers with a recipe for thousands of GPU envs, ``low_level_preset``; the other stages as
+``paper``).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ TASK_NAMES: tuple[str, ...] = (
     "velocity_forward",
     "velocity_backward",
 )
-PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper")
+PRESETS: tuple[str, ...] = ("smoke", "cpu", "paper", "fast")
 PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
 # the choices of the string fields: each once, as the field's type and as the tuple that
 # validation, the CLIs and the networks check against
@@ -43,6 +45,7 @@ EnvReward = Literal["task", "forward"]  # EnvConfig.reward
 PrefillPolicy = Literal["uniform", "initial"]  # SACConfig.prefill_policy
 Placement = Literal["devices", "vmap"]  # SACConfig.shard_placement
 StdHead = Literal["tanh_log_std", "softplus"]  # SACConfig.std_head (sac.networks.Actor)
+ComputeDtype = Literal["float32", "bfloat16"]  # SACConfig.compute_dtype (sac.networks.MLP)
 LowReward = Literal["squared", "absolute"]  # LowLevelConfig.reward
 XObservation = Literal["absolute", "hidden_on_velocity", "relative"]  # LowLevelConfig.x_observation
 TargetSource = Literal["task", "inferred"]  # DeployConfig.target_source
@@ -55,6 +58,7 @@ ENV_REWARDS: tuple[str, ...] = get_args(EnvReward)
 PREFILL_POLICIES: tuple[str, ...] = get_args(PrefillPolicy)
 PLACEMENTS: tuple[str, ...] = get_args(Placement)
 STD_HEADS: tuple[str, ...] = get_args(StdHead)
+COMPUTE_DTYPES: tuple[str, ...] = get_args(ComputeDtype)
 LOW_REWARDS: tuple[str, ...] = get_args(LowReward)
 X_OBSERVATIONS: tuple[str, ...] = get_args(XObservation)
 TARGET_SOURCES: tuple[str, ...] = get_args(TargetSource)
@@ -77,6 +81,7 @@ CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "sac.prefill_policy",
     "sac.grad_updates_per_step",
     "sac.update_unroll",
+    "sac.policy_delay",
     "sac.data_shards",
     "sac.shard_placement",
 )
@@ -200,6 +205,20 @@ class SACConfig:
     stacked_critics: bool = False  # the twin critics as one vmapped ensemble (batched matmuls; speed only, other parameter layout)
     # the actor's std from its raw output (sac.networks.Actor): "tanh_log_std" or brax's "softplus"
     std_head: StdHead = "tanh_log_std"
+    # --- the recipe options of massively parallel training (FastTD3 / FastSAC; docs/choices.md)
+    critic_hidden: tuple[int, ...] | None = None  # the critics' widths (None: `hidden`, the actor's)
+    critic_layer_norm: bool = False  # LayerNorm before each hidden ReLU of the critics
+    # > 0: distributional (C51) critics, a categorical distribution over `num_atoms` returns
+    # evenly spaced on [v_min, v_max] (sac.losses.categorical_critic_loss); 0: scalar Q
+    num_atoms: int = 0
+    v_min: float = -100.0
+    v_max: float = 100.0
+    # the actor and the temperature step on every policy_delay-th update only (TD3's delay),
+    # the critics on every one; grad_updates_per_step must be a multiple of it
+    policy_delay: int = 1
+    weight_decay: float = 0.0  # > 0: AdamW's decoupled weight decay for the actor and critics
+    fixed_alpha: bool = False  # the temperature stays at SACHParams.init_alpha (the authors': 0.2)
+    compute_dtype: ComputeDtype = "float32"  # the networks' matmuls (parameters stay float32)
 
 
 @struct.dataclass
@@ -366,9 +385,12 @@ class LowLevelConfig:
 class LowLevelGroupConfig:
     """Several bodies' controllers trained side by side in one jitted program
     (:mod:`remap_jax.lowlevel_group`): each body keeps its own env, reward and curriculum; the
-    SAC settings and the chunking must be the same for all, since their updates are one vmap."""
+    SAC settings and the chunking must be the same for all, since their updates are one vmap.
+    ``seeds`` independent learners per body (different initial parameters and env draws) train
+    in the same program: the group's members are bodies x seeds."""
 
     bodies: tuple[LowLevelConfig, ...] = ()
+    seeds: int = 1
 
 
 @dataclass(frozen=True)
@@ -494,6 +516,20 @@ def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
     _one_of(f"{prefix}.shard_placement", cfg.shard_placement, PLACEMENTS)
     _one_of(f"{prefix}.prefill_policy", cfg.prefill_policy, PREFILL_POLICIES)
     _one_of(f"{prefix}.std_head", cfg.std_head, STD_HEADS)
+    _one_of(f"{prefix}.compute_dtype", cfg.compute_dtype, COMPUTE_DTYPES)
+    if cfg.critic_hidden is not None and (not cfg.critic_hidden or any(not isinstance(h, int) or h <= 0 for h in cfg.critic_hidden)):
+        raise ConfigError(f"{prefix}.critic_hidden", cfg.critic_hidden, "None (the actor's widths) or a non-empty tuple of positive widths")
+    if not isinstance(cfg.num_atoms, int) or cfg.num_atoms < 0 or cfg.num_atoms == 1:
+        raise ConfigError(f"{prefix}.num_atoms", cfg.num_atoms, "0 (a scalar critic) or an integer >= 2 (C51 atoms)")
+    if cfg.num_atoms and not (math.isfinite(cfg.v_min) and math.isfinite(cfg.v_max) and cfg.v_min < cfg.v_max):
+        raise ConfigError(f"{prefix}.v_min/v_max", (cfg.v_min, cfg.v_max), "finite returns with v_min < v_max")
+    if not isinstance(cfg.policy_delay, int) or cfg.policy_delay < 1 or cfg.grad_updates_per_step % cfg.policy_delay:
+        raise ConfigError(
+            f"{prefix}.policy_delay",
+            cfg.policy_delay,
+            f"an integer >= 1 dividing {prefix}.grad_updates_per_step={cfg.grad_updates_per_step}",
+        )
+    _nonneg(f"{prefix}.weight_decay", cfg.weight_decay)
     for n in ("num_envs", "batch_size"):
         if getattr(cfg, n) % cfg.data_shards:
             raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), f"a multiple of {prefix}.data_shards={cfg.data_shards}")
@@ -614,6 +650,8 @@ def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") ->
     names = [b.env.name for b in cfg.bodies]
     if len(set(names)) != len(names):
         raise ConfigError(f"{prefix}.bodies", names, "each body once")
+    if not isinstance(cfg.seeds, int) or isinstance(cfg.seeds, bool) or cfg.seeds < 1:
+        raise ConfigError(f"{prefix}.seeds", cfg.seeds, "an integer >= 1")
     first = cfg.bodies[0]
     for i, b in enumerate(cfg.bodies):
         validate_low_level(b, f"{prefix}.bodies[{i}]")
@@ -727,6 +765,12 @@ _BODY_CURRICULA = {
     ),
 }
 _BODY_EPOCHS = {"halfcheetah": 300, "ant": 1500, "walker2d": 3000, "hopper": 3000}
+# the `fast` preset: finished episodes per curriculum epoch, so that with 1024 envs each body
+# reaches its last curriculum stage (HalfCheetah epoch 300, Hopper and Walker2d 700, Ant 1200)
+# after about 2,400 vectorized steps, some 40% of a 12-minute GPU run at an estimated 100 ms per
+# step of the four bodies x 2 seeds (episode lengths estimated from the paper-preset runs)
+_FAST_ROLLOUTS = {"halfcheetah": 8, "ant": 7, "walker2d": 14, "hopper": 14}
+FAST_ENV_STEPS = 10_240_000  # the `fast` preset's env-step budget per controller (10k steps of 1024 envs)
 CPU_LOW_LEVEL_ENV_STEPS = 300_000  # the `cpu` preset's env steps per body controller
 
 
@@ -761,6 +805,37 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
                 # 1.25x the updates/s of separate critics on an H100 (docs/benchmarks.md, "Stacked
                 # critics"); controllers saved before 2026-12-15 (checkpoints/halfcheetah) have
                 # separate critics, so going on from one needs --sac.no-stacked-critics
+                stacked_critics=True,
+            ),
+            curriculum=cur,
+            stagger_starts=True,
+            x_observation=PRESET_X_OBSERVATION,
+        )
+    if preset == "fast":
+        # thousands of envs, big batches, few updates per vectorized step (FastTD3 / FastSAC,
+        # docs/choices.md "The fast recipe"): on a GPU an MJX step of 1024 envs costs about what
+        # one of 128 does, and an update of batch 4096 about what one of 256 does, so the
+        # sequential updates, not the env steps, are what a GPU minute buys.  The env-step
+        # budget ends training; the curriculum runs its stages within its first third
+        return LowLevelConfig(
+            env=env_config(agent, horizon=max(cur.horizons)),
+            epochs=1_000_000,
+            rollouts_per_epoch=_FAST_ROLLOUTS[agent],
+            max_env_steps=FAST_ENV_STEPS,
+            chunk_steps=100,
+            checkpoint_every=1_000,
+            sac=SACConfig(
+                hidden=(256, 256, 256),
+                critic_hidden=(512, 512, 512),
+                critic_layer_norm=True,
+                num_envs=1024,
+                batch_size=4096,
+                replay_size=1_024_000,
+                prefill_steps=16,
+                grad_updates_per_step=16,
+                policy_delay=2,
+                normalize_observations=True,
+                flat_optimizer=True,
                 stacked_critics=True,
             ),
             curriculum=cur,
@@ -841,7 +916,7 @@ META_DPMM_PRIOR = {"a0": 10.0, "sF": 4.0}
 
 def meta_preset(preset: str) -> MetaConfig:
     _one_of("preset", preset, PRESETS)
-    if preset == "paper":
+    if preset in ("paper", "fast"):
         return MetaConfig(
             sac=SACConfig(
                 hidden=(256, 256),
@@ -889,7 +964,7 @@ def deploy_preset(preset: str) -> DeployConfig:
         )
     if preset == "cpu":
         return DeployConfig(episodes_per_task=10, high_level_steps=100, seeds=5, adaptation_episodes=10)
-    return DeployConfig()
+    return DeployConfig()  # paper and fast
 
 
 def get_preset(preset: str, agents: tuple[str, ...] = BODIES) -> PipelineConfig:
@@ -939,7 +1014,7 @@ def from_dict(cls: type, data: dict, base: Any = None) -> Any:
         default, v = getattr(base, f.name), data[f.name]
         if is_dataclass(default):
             values[f.name] = from_dict(type(default), v, default)
-        elif isinstance(default, tuple):
+        elif isinstance(default, tuple) or isinstance(v, list):  # JSON lists back to (hashable) tuples
             values[f.name] = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         else:
             values[f.name] = v

@@ -18,7 +18,9 @@ replay's next observation carries the command that was in force during the step;
 observation carries the command of the next step.
 
 :func:`evaluate_commands` runs a trained controller on explicit commands with switches and
-reports per-channel tracking errors (used by ``low_level_train.py``);
+reports per-channel tracking errors (used by ``low_level_train.py``); :func:`command_report`
+scores it per command, held or switching (:data:`TEST_COMMANDS`, :data:`VALIDATION_COMMANDS`;
+``eval_controller.py``, and the choice of a group's member on validation commands);
 :func:`save_controller` / :func:`load_controller` store what deployment needs;
 :func:`training_done` says when training ends (epochs or env-step budget).
 """
@@ -26,20 +28,23 @@ reports per-channel tracking errors (used by ``low_level_train.py``);
 from __future__ import annotations
 
 import functools
+import math
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from brax.envs.base import State, Wrapper
 
 from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import curriculum as C
 from remap_jax import parallel
-from remap_jax.checkpoint import find_record, restore_frozen, save_frozen
-from remap_jax.config import LowLevelConfig, SACHParams, validate
-from remap_jax.sac.agent import AgentState, make_agent
+from remap_jax.checkpoint import check_config, find_record, read_record, restore_frozen, save_frozen, write_json
+from remap_jax.config import TASK_NAMES, ConfigError, LowLevelConfig, SACHParams, to_dict, validate
+from remap_jax.sac.agent import AgentState, make_agent, optimizers
 from remap_jax.sac.train import SACProgram, make_train
 
 NUM_CHANNELS = T.NUM_TASKS
@@ -235,6 +240,115 @@ def evaluate_commands(prog: SACProgram, agent_state: AgentState, key: jax.Array,
     return out
 
 
+Command = tuple[str, float]  # (task name, target): a goal in m or a velocity in m/s
+
+# the fixed commands a controller is judged on (docs/results.md, "Fixed-command tracking"), and
+# validation commands apart from them, on which a group's member is chosen (never on the test ones)
+TEST_COMMANDS: tuple[Command, ...] = (
+    ("goal_forward", 3.0), ("goal_backward", -3.0), ("goal_forward", 7.0), ("goal_backward", -7.0),
+    ("velocity_forward", 1.0), ("velocity_backward", -1.0), ("velocity_forward", 2.0), ("velocity_backward", -2.0),
+    ("velocity_forward", 3.0), ("velocity_backward", -3.0),
+)  # fmt: skip
+VALIDATION_COMMANDS: tuple[Command, ...] = (
+    ("goal_forward", 2.0), ("goal_backward", -2.0), ("goal_forward", 5.0), ("goal_backward", -5.0),
+    ("velocity_forward", 1.5), ("velocity_backward", -1.5), ("velocity_forward", 2.5), ("velocity_backward", -2.5),
+)  # fmt: skip
+# the bar of the fixed-command test: mean |error| over the last 100 of 400 steps
+TOLERANCE = {"goal": 0.15, "velocity": 0.25}
+FINAL_STEPS = 100
+
+
+def parse_command(text: str) -> Command:
+    """``"goal_forward=3"`` -> ``("goal_forward", 3.0)``; the target must lie on the task's side."""
+    name, sep, value = text.partition("=")
+    if not sep or name not in TASK_NAMES:
+        raise ConfigError("commands", text, f"TASK=TARGET with TASK one of {TASK_NAMES}")
+    try:
+        target = float(value)
+    except ValueError:
+        raise ConfigError("commands", text, "TASK=TARGET with a numeric target") from None
+    forward = name.endswith("forward")
+    if not math.isfinite(target) or (forward and target <= 0) or (not forward and target >= 0):
+        raise ConfigError("commands", text, f"a finite target {'> 0' if forward else '< 0'} for {name}")
+    return name, target
+
+
+def command_schedule(commands: Sequence[Command], episodes: int, steps: int, switch_every: int = 0) -> CommandSchedule:
+    """Episodes ``e`` of command ``c`` (env ``c * episodes + e``): the command held for
+    ``steps`` steps, or with ``switch_every > 0`` cycling through ``commands`` from ``c`` on,
+    one every ``switch_every`` steps."""
+    n_c = len(commands)
+    ids = jnp.asarray([TASK_NAMES.index(n) for n, _ in commands], jnp.int32)
+    targets = jnp.asarray([t for _, t in commands], jnp.float32)
+    phases = 1 if switch_every <= 0 else math.ceil(steps / switch_every)
+    order = (jnp.repeat(jnp.arange(n_c), episodes)[:, None] + jnp.arange(phases)[None]) % n_c  # (envs, P)
+    starts = jnp.arange(phases, dtype=jnp.int32) * max(switch_every, 0)
+    return CommandSchedule(ids[order], targets[order], starts)
+
+
+def command_report(rollout: dict, commands: Sequence[Command], episodes: int, switch_every: int = 0) -> dict:
+    """Per-command scores of an :func:`evaluate_commands` rollout on :func:`command_schedule`:
+    the mean ``|Phi_u(s) - m|`` over the episode (held) or over the command's phases
+    (switching), over its last :data:`FINAL_STEPS` steps (of the episode, or of each phase),
+    and the fall rate (episodes that ended by termination), each over the command's episodes and
+    over the steps their body was up.  ``score``: the mean over commands of the final error in
+    units of :data:`TOLERANCE`, plus 10 x the mean fall rate (lower is better; what a group's
+    member is chosen by)."""
+    q, tgt, alive = (np.asarray(rollout[k], np.float64) for k in ("quantity", "target", "alive"))
+    err = np.abs(q - tgt)  # (steps, envs)
+    steps = err.shape[0]
+    phase_len = steps if switch_every <= 0 else switch_every
+    in_phase = np.arange(steps) % phase_len
+    final = in_phase >= max(phase_len - FINAL_STEPS, 0)
+    rows = {}
+    for c, (name, target) in enumerate(commands):
+        envs = slice(c * episodes, (c + 1) * episodes) if switch_every <= 0 else slice(None)
+        mine = np.isclose(tgt[:, envs], target) & (np.asarray(rollout["channel"])[:, envs] == TASK_NAMES.index(name))
+        w = alive[:, envs] * mine
+
+        def mean(mask, w=w, envs=envs):
+            total = np.sum(w * mask)
+            return float(np.sum(w * mask * err[:, envs]) / total) if total > 0 else None
+
+        fallen = 1.0 - alive[-1, envs]
+        kind = "velocity" if name.startswith("velocity") else "goal"
+        rows[f"{name}={target:g}"] = {"task": name, "target": target, "abs_error_mean": mean(np.ones((steps, 1))),
+                                      f"abs_error_last{FINAL_STEPS}": mean(final[:, None]), "fall_rate": float(np.mean(fallen)),
+                                      "tolerance": TOLERANCE[kind]}  # fmt: skip
+    finals = [r[f"abs_error_last{FINAL_STEPS}"] for r in rows.values()]
+    ok = [f / r["tolerance"] for f, r in zip(finals, rows.values(), strict=True) if f is not None]
+    falls = float(np.mean([r["fall_rate"] for r in rows.values()]))
+    score = float(np.mean(ok + [1e3] * (len(finals) - len(ok)))) + 10.0 * falls  # 1e3: no body up in the final steps
+    passed = all(f is not None and f <= r["tolerance"] for f, r in zip(finals, rows.values(), strict=True))
+    return {"commands": rows, "score": score, "fall_rate": falls, "within_tolerance": passed, "steps": steps, "episodes": episodes,
+            "switch_every": switch_every}  # fmt: skip
+
+
+def evaluate_on_commands(
+    prog: SACProgram, agent_state: AgentState, commands: Sequence[Command], steps: int, episodes: int = 4, switch_every: int = 0,
+    key: jax.Array | None = None,
+) -> tuple[dict, dict]:  # fmt: skip
+    """``(command_report, rollout)`` of the controller on ``commands`` (``episodes`` envs each;
+    ``prog`` must have been made for that many eval envs, :func:`make_low_level_eval`)."""
+    sched = command_schedule(commands, episodes, steps, switch_every)
+    key = jax.random.PRNGKey(11) if key is None else key
+    out = jax.jit(lambda s, k, sc: evaluate_commands(prog, s, k, sc, steps))(agent_state, key, sched)
+    out = jax.tree_util.tree_map(np.asarray, out)
+    return command_report(out, commands, episodes, switch_every), out
+
+
+def make_low_level_eval(cfg: LowLevelConfig, num_envs: int, steps: int) -> SACProgram:
+    """A program of ``cfg``'s controller whose evaluation stack holds ``num_envs`` envs and
+    whose episodes last at least ``steps`` steps (the env's horizon raised if needed: a
+    controller's networks do not depend on either)."""
+    import dataclasses
+
+    env = dataclasses.replace(cfg.env, horizon=max(cfg.env.horizon, steps))
+    sac = dataclasses.replace(cfg.sac, num_envs=num_envs, replay_size=max(cfg.sac.batch_size, num_envs) * 2, data_shards=1)
+    sac = dataclasses.replace(sac, replay_size=sac.replay_size - sac.replay_size % num_envs + num_envs)
+    return make_low_level(dataclasses.replace(cfg, env=env, sac=sac, max_env_steps=0))
+
+
 # a run dir saves its controller in CONTROLLER_DIR/, as params/ + CONTROLLER_RECORD
 CONTROLLER_DIR, CONTROLLER_RECORD, CONTROLLER_WHAT = "controller", "controller.json", "trained controller"
 
@@ -254,10 +368,60 @@ def controller_record(directory: str | Path) -> tuple[Path, dict]:
 def load_controller(
     directory: str | Path, cfg: LowLevelConfig, obs_size: int, act_size: int, may_differ: tuple[str, ...] = ()
 ) -> AgentState:
-    """The agent state saved by :func:`save_controller` for ``cfg`` (checked against it, but
-    for the fields in ``may_differ``)."""
+    """The agent state saved by :func:`save_controller` (or :func:`save_compact_controller`)
+    for ``cfg`` (checked against it, but for the fields in ``may_differ``)."""
 
     def template() -> AgentState:
         return make_agent(obs_size, act_size, cfg.sac).init(jax.random.PRNGKey(0), SACHParams.default())
 
+    if (Path(directory) / COMPACT_FILE).exists():
+        record = read_record(directory, CONTROLLER_RECORD, CONTROLLER_WHAT)
+        check_config(record["config"], to_dict(cfg), f"controller {directory}", type(cfg), may_differ)
+        with np.load(Path(directory) / COMPACT_FILE) as arrays:
+            return from_compact(dict(arrays), template(), cfg)
     return restore_frozen(directory, CONTROLLER_RECORD, template, cfg, CONTROLLER_WHAT, may_differ)
+
+
+# the compact form of a controller: its networks and statistics as one .npz (no optimiser state,
+# no target critics), small enough to bring back from a GPU machine and to commit
+COMPACT_FILE = "compact.npz"
+COMPACT_PARTS = ("actor_params", "critic_params", "obs_stats", "log_alpha", "grad_steps")
+
+
+def compact_arrays(state: AgentState, with_critic: bool = True) -> dict[str, np.ndarray]:
+    """``{tree path: array}`` of the learner's :data:`COMPACT_PARTS` (the critics left out
+    unless ``with_critic``: deployment needs only the actor and the statistics)."""
+    parts = {k: getattr(state, k) for k in COMPACT_PARTS if with_critic or k != "critic_params"}
+    return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(parts)}
+
+
+def from_compact(arrays: dict[str, np.ndarray], template: AgentState, cfg: LowLevelConfig) -> AgentState:
+    """A learner from :func:`compact_arrays`: the saved parts into ``template`` (parts not saved,
+    e.g. the critics, keep the template's), the targets equal to the critics, fresh Adam states.
+    A saved array of another shape than the template's is an error that names it."""
+    parts = {k: getattr(template, k) for k in COMPACT_PARTS}
+    flat, treedef = jax.tree_util.tree_flatten_with_path(parts)
+    leaves = []
+    for path, x in flat:
+        name = jax.tree_util.keystr(path)
+        if name in arrays and np.shape(arrays[name]) != np.shape(x):
+            raise ValueError(f"compact controller: {name} has shape {np.shape(arrays[name])}, the config's network needs {np.shape(x)}")
+        leaves.append(jnp.asarray(arrays[name], jnp.result_type(x)) if name in arrays else x)
+    parts = jax.tree_util.tree_unflatten(treedef, leaves)
+    o_a, o_c, o_al = optimizers(SACHParams.default(), cfg.sac.flat_optimizer, cfg.sac.weight_decay)
+    return template._replace(**parts, target_params=parts["critic_params"], actor_opt=o_a.init(parts["actor_params"]),
+                             critic_opt=o_c.init(parts["critic_params"]), alpha_opt=o_al.init(parts["log_alpha"]))  # fmt: skip
+
+
+def save_compact_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: AgentState, with_critic: bool = True, **meta) -> Path:
+    """The controller in its compact form: ``directory/compact.npz`` (:func:`compact_arrays`) and
+    ``controller.json`` (config and ``meta``, with ``compact: true``); :func:`load_controller`
+    reads it like a full one (Adam restarts, the targets start at the critics)."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{COMPACT_FILE}"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **compact_arrays(agent_state, with_critic))
+    tmp.replace(d / COMPACT_FILE)
+    write_json(d / CONTROLLER_RECORD, {"config": to_dict(cfg), "compact": True, "with_critic": with_critic, **meta})
+    return d

@@ -40,26 +40,27 @@ from remap_jax.sac.train import SACProgram, transition, update_scan
 
 
 class GroupState(NamedTuple):
-    agent: AgentState  # every leaf with a leading body axis, padded sizes
-    env_state: tuple  # one batched env state per body
-    buffer: replay.ReplayState  # leading body axis, padded rows
+    agent: AgentState  # every leaf with a leading member axis (bodies x seeds), padded sizes
+    env_state: tuple  # one env state per body, every leaf with a leading seed axis
+    buffer: replay.ReplayState  # leading member axis, padded rows
     key: jax.Array
-    env_steps: jax.Array  # (B,) int32, transitions simulated per body (prefill included)
-    episodes: jax.Array  # (B,) int32
-    budget: jax.Array  # (B,) int32, each body's env-step budget (0: none); data, not a constant
+    env_steps: jax.Array  # (M,) int32, transitions simulated per member (prefill included)
+    episodes: jax.Array  # (M,) int32
+    budget: jax.Array  # (M,) int32, each member's env-step budget (0: none); data, not a constant
 
 
 class GroupProgram(NamedTuple):
     init: Callable[[jax.Array, SACHParams, jax.Array], GroupState]  # (key, hp, budget)
     run_chunk: Callable[[GroupState, SACHParams, int], tuple[GroupState, dict]]
-    epochs: Callable[[GroupState], jax.Array]  # (B,) each body's curriculum epoch
-    done: Callable[[GroupState], jax.Array]  # (B,) bool, each body's training is over
+    epochs: Callable[[GroupState], jax.Array]  # (M,) each member's curriculum epoch
+    done: Callable[[GroupState], jax.Array]  # (M,) bool, each member's training is over
     bodies: tuple[SACProgram, ...]  # each body's own program (its stacks, its unpadded agent)
-    obs_sizes: tuple[int, ...]
+    obs_sizes: tuple[int, ...]  # per body
     act_sizes: tuple[int, ...]
     obs_size: int  # the padded sizes
     act_size: int
-    budget: np.ndarray  # (B,) int32, the bodies' ``max_env_steps``: ``init``'s usual ``budget``
+    budget: np.ndarray  # (M,) int32, the members' ``max_env_steps``: ``init``'s usual ``budget``
+    seeds: int  # members per body; member ``m`` is seed ``m % seeds`` of body ``m // seeds``
 
 
 def action_masks(act_sizes: Sequence[int]) -> jax.Array:
@@ -69,23 +70,31 @@ def action_masks(act_sizes: Sequence[int]) -> jax.Array:
 
 
 def _body(tree, b: int):
-    """Body ``b``'s slice of a tree stacked along a leading body axis."""
+    """Member ``b``'s slice of a tree stacked along a leading member axis."""
     return jax.tree_util.tree_map(lambda x: x[b], tree)
+
+
+def member_names(agents: Sequence[str], seeds: int) -> tuple[str, ...]:
+    """The members' names, body-major: the body's own name with one seed, ``<agent>_s<k>`` with several."""
+    return tuple(a if seeds == 1 else f"{a}_s{k}" for a in agents for k in range(seeds))
 
 
 @functools.lru_cache(maxsize=8)
 def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
-    """The program for ``group.bodies`` (see the module docstring); every body's config as for
-    :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared.  One program per config
-    in a process, as for :func:`remap_jax.lowlevel.make_low_level`."""
+    """The program for ``group.bodies`` x ``group.seeds`` (see the module docstring); every
+    body's config as for :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared.
+    A body's seeds step their envs as one ``vmap`` of its stack, every member's learner is a
+    slice of one ``vmap``.  One program per config in a process, as for
+    :func:`remap_jax.lowlevel.make_low_level`."""
     validate(group)
     cfgs: tuple[LowLevelConfig, ...] = group.bodies
-    sac = cfgs[0].sac
+    sac, n_seeds = cfgs[0].sac, group.seeds
     progs = tuple(make_low_level(c) for c in cfgs)
     obs_sizes = tuple(int(p.stack.observation_size) for p in progs)
     act_sizes = tuple(int(p.stack.unwrapped.action_size) for p in progs)
-    obs_max, act_max, n = max(obs_sizes), max(act_sizes), len(cfgs)
-    masks = action_masks(act_sizes)
+    obs_max, act_max, n = max(obs_sizes), max(act_sizes), len(cfgs) * n_seeds
+    masks = jnp.repeat(action_masks(act_sizes), n_seeds, axis=0)  # (M, act_max)
+    member_cfgs = tuple(c for c in cfgs for _ in range(n_seeds))
 
     def agent_for(mask: jax.Array | None):
         return make_agent(obs_max, act_max, sac, mask)
@@ -99,33 +108,42 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         t = transition(s, a, ns)
         return t._replace(obs=pad_obs(t.obs, b), next_obs=pad_obs(t.next_obs, b))
 
+    def seeds_of(tree, b: int):
+        """Body ``b``'s members' slice (leading seed axis) of a member-stacked tree."""
+        return jax.tree_util.tree_map(lambda x: x[b * n_seeds : (b + 1) * n_seeds], tree)
+
     def epochs(state: GroupState) -> jax.Array:
-        return jnp.stack([s.info["epoch"][0] for s in state.env_state])
+        return jnp.concatenate([s.info["epoch"][:, 0] for s in state.env_state])
 
     def done(state: GroupState) -> jax.Array:
         ep = epochs(state)
-        return jnp.stack([training_done(c, ep[b], state.env_steps[b], state.budget[b]) for b, c in enumerate(cfgs)])
+        return jnp.stack([training_done(c, ep[m], state.env_steps[m], state.budget[m]) for m, c in enumerate(member_cfgs)])
 
     def stacked(trees: Sequence):
-        return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+        return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *trees)
 
     def freeze(active: jax.Array, new, old):
         return jax.tree_util.tree_map(lambda a, o: jnp.where(active.reshape((-1,) + (1,) * (a.ndim - 1)), a, o), new, old)
 
     def env_step(state: GroupState, key: jax.Array, prefill: bool) -> tuple[GroupState, dict]:
         active = ~done(state)
-        keys = jax.random.split(key, n)
+        keys = jax.random.split(key, n).reshape(len(cfgs), n_seeds, -1)
         env_states, rows, stats, metrics = [], [], [], []
         for b, prog in enumerate(progs):
-            s, ag, agent_b = state.env_state[b], _body(state.agent, b), agent_for(masks[b])
+            s, ag, agent_b = state.env_state[b], seeds_of(state.agent, b), agent_for(masks[b * n_seeds])
+            on = active[b * n_seeds : (b + 1) * n_seeds]
             obs = pad_obs(s.obs, b)
-            a = (agent_b.act_prefill if prefill else agent_b.act)(ag, obs, keys[b])
-            ns = jax.lax.cond(active[b], lambda s=s, a=a, prog=prog, b=b: prog.stack.step(s, a[:, : act_sizes[b]]), lambda s=s: s)
+            a = jax.vmap(agent_b.act_prefill if prefill else agent_b.act)(ag, obs, keys[b])
+
+            def step(s, a, on, prog=prog, b=b):
+                return jax.lax.cond(on, lambda: prog.stack.step(s, a[:, : act_sizes[b]]), lambda: s)
+
+            ns = jax.vmap(step)(s, a, on)
             env_states.append(ns)
-            rows.append(padded_row(b, s, a, ns))
-            stats.append(agent_b.observe(ag, obs).obs_stats)
-            metrics.append({"reward": jnp.mean(ns.reward), "tracking_error": jnp.mean(ns.metrics["tracking_error"]),
-                            "episodes_done": jnp.sum(ns.done).astype(jnp.int32) * active[b]})  # fmt: skip
+            rows.append(jax.vmap(lambda s, a, ns, b=b: padded_row(b, s, a, ns))(s, a, ns))
+            stats.append(jax.vmap(agent_b.observe)(ag, obs).obs_stats)
+            metrics.append({"reward": jnp.mean(ns.reward, axis=-1), "tracking_error": jnp.mean(ns.metrics["tracking_error"], axis=-1),
+                            "episodes_done": jnp.sum(ns.done, axis=-1).astype(jnp.int32) * on})  # fmt: skip
         m = stacked(metrics)
         agent = state.agent._replace(obs_stats=freeze(active, stacked(stats), state.agent.obs_stats))
         buffer = jax.vmap(replay.add)(state.buffer, stacked(rows))
@@ -135,7 +153,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         return state, m
 
     def init(key: jax.Array, hp: SACHParams, budget: jax.Array) -> GroupState:
-        """The group's state after the prefill; ``budget``: ``(B,)`` env-step budgets, an
+        """The group's state after the prefill; ``budget``: ``(M,)`` env-step budgets, an
         argument (usually ``GroupProgram.budget``), so that runs of any budgets share one
         compiled program."""
         k_agent, k_env, k_pre, key = jax.random.split(key, 4)
@@ -143,10 +161,11 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         # brax keeps `std_eps` a Python float; stacked it is a weakly typed array, which a
         # checkpoint gives back strongly typed (another program to compile on --resume)
         agents = agents._replace(obs_stats=agents.obs_stats.replace(std_eps=jnp.asarray(agents.obs_stats.std_eps, jnp.float32)))
-        env_states = tuple(p.stack.reset(k) for p, k in zip(progs, jax.random.split(k_env, n), strict=True))
-        rows = padded_row(0, env_states[0], jnp.zeros((sac.num_envs, act_max)), env_states[0])
-        example = _body(rows, 0)
-        buffer = stacked([replay.init(example, sac.replay_size)] * n)
+        env_keys = jax.random.split(k_env, n).reshape(len(cfgs), n_seeds, -1)
+        env_states = tuple(jax.vmap(p.stack.reset)(k) for p, k in zip(progs, env_keys, strict=True))
+        first = _body(env_states[0], 0)
+        example = _body(padded_row(0, first, jnp.zeros((sac.num_envs, act_max)), first), 0)
+        buffer = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), replay.init(example, sac.replay_size))
         zeros = jnp.zeros(n, jnp.int32)
         state = GroupState(agents, env_states, buffer, key, zeros, zeros, jnp.asarray(budget, jnp.int32).reshape(n))
         state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(sac.prefill_steps, 1)))
@@ -160,8 +179,8 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         return freeze(~done(state), new, state.agent), m
 
     def run_chunk(state: GroupState, hp: SACHParams, n_steps: int) -> tuple[GroupState, dict]:
-        """``n_steps`` vectorized steps of every body, each followed by the bodies' updates;
-        the metrics are per body (leading axis), means over the chunk."""
+        """``n_steps`` vectorized steps of every member, each followed by the members' updates;
+        the metrics are per member (leading axis), means over the chunk."""
 
         def one(state, _):
             key, k_env, k_up = jax.random.split(state.key, 3)
@@ -172,9 +191,9 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         state, metrics = jax.lax.scan(one, state, None, length=n_steps)
         return state, jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), metrics)
 
-    budgets = np.asarray([c.max_env_steps for c in cfgs], np.int32)
+    budgets = np.asarray([c.max_env_steps for c in member_cfgs], np.int32)
     budgets.setflags(write=False)  # the program is shared by every caller with this config
-    return GroupProgram(init, run_chunk, epochs, done, progs, obs_sizes, act_sizes, obs_max, act_max, budgets)
+    return GroupProgram(init, run_chunk, epochs, done, progs, obs_sizes, act_sizes, obs_max, act_max, budgets, n_seeds)
 
 
 # --------------------------------------------------------------------------- padding
@@ -196,8 +215,9 @@ def _mlp_slices(mlp: dict, rows: np.ndarray | None, cols: np.ndarray | None) -> 
 def param_slicers(group: GroupProgram, b: int) -> tuple[Callable[[dict], dict], Callable[[dict], dict]]:
     """Functions from padded actor / critic parameters (or trees shaped like them: gradients,
     Adam moments) to body ``b``'s own: the actor's first layer keeps the body's observation
-    rows and its last layer the body's ``(mean, log_std)`` columns; the critics' first layer
-    keeps the body's ``(obs, action)`` rows."""
+    rows and its last layer the body's ``(mean, log_std)`` columns (of each distribution's
+    atoms too, for C51 critics the output is untouched); the critics' first layer keeps the
+    body's ``(obs, action)`` rows."""
     obs, act, obs_max, act_max = group.obs_sizes[b], group.act_sizes[b], group.obs_size, group.act_size
     keep_obs = np.arange(obs)
     keep_sa = np.r_[0:obs, obs_max : obs_max + act]
@@ -226,8 +246,9 @@ def _sliced_moments(opt, params, fn: Callable[[dict], dict]):
     return jax.tree_util.tree_map(fix, opt, is_leaf=lambda x: isinstance(x, optax.ScaleByAdamState))
 
 
-def _unpadded(group: GroupProgram, b: int, padded: AgentState) -> AgentState:
-    """Body ``b``'s padded learner (one body's slice of the group's) at the body's own sizes."""
+def _unpadded(group: GroupProgram, m: int, padded: AgentState) -> AgentState:
+    """Member ``m``'s padded learner (one member's slice of the group's) at its body's own sizes."""
+    b = m // group.seeds
     actor, critic = param_slicers(group, b)
     obs = group.obs_sizes[b]
     stats = padded.obs_stats
@@ -242,21 +263,22 @@ def _unpadded(group: GroupProgram, b: int, padded: AgentState) -> AgentState:
     )
 
 
-def _check_layout(group: GroupProgram, b: int, agent: AgentState) -> None:
+def _check_layout(group: GroupProgram, m: int, agent: AgentState) -> None:
+    b = m // group.seeds
     template = jax.eval_shape(lambda: group.bodies[b].agent.init(jax.random.PRNGKey(0), SACHParams.default()))
     want, got = jax.tree_util.tree_map(jnp.shape, template), jax.tree_util.tree_map(jnp.shape, agent)
     if jax.tree_util.tree_structure(template) != jax.tree_util.tree_structure(agent) or want != got:
         raise ValueError(
-            f"body {b} ({group.bodies[b].stack.unwrapped.__class__.__name__}): a learner of another layout than its own: {got} vs {want}"
+            f"member {m} ({group.bodies[b].stack.unwrapped.__class__.__name__}): a learner of another layout than its own: {got} vs {want}"
         )
 
 
-def unpad(group: GroupProgram, state: GroupState, b: int) -> AgentState:
-    """Body ``b``'s learner at its own observation and action sizes: the same actor, critics,
-    targets, temperature, observation statistics and Adam moments without the padding, so it
-    acts, is evaluated, saved and continued as a controller trained alone."""
-    out = _unpadded(group, b, _body(state.agent, b))
-    _check_layout(group, b, out)
+def unpad(group: GroupProgram, state: GroupState, m: int) -> AgentState:
+    """Member ``m``'s learner at its body's own observation and action sizes: the same actor,
+    critics, targets, temperature, observation statistics and Adam moments without the
+    padding, so it acts, is evaluated, saved and continued as a controller trained alone."""
+    out = _unpadded(group, m, _body(state.agent, m))
+    _check_layout(group, m, out)
     return out
 
 
@@ -265,7 +287,7 @@ def _is_float(x) -> bool:
 
 
 def pad(group: GroupProgram, state: GroupState, b: int, own: AgentState) -> GroupState:
-    """``state`` with body ``b``'s learner replaced by ``own`` (a learner at the body's own
+    """``state`` with member ``b``'s learner replaced by ``own`` (a learner at its body's own
     sizes, e.g. a saved controller), the inverse of :func:`unpad`: ``own``'s values go where
     :func:`unpad` reads them, and the padding keeps ``state``'s values (weights on inputs that
     are always zero, outputs that are masked, statistics of zeros).  The placement is the
