@@ -125,15 +125,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--continue-from", nargs="*", default=[], metavar="NAME=DIR|DIR", help="saved controllers to start members from")
         p.add_argument("--paper-budget", action="store_true", help="each body's budget the paper's env steps for it")
         p.add_argument("--export-every", type=int, default=0, help="save every member's controller every K chunks (0: at the end)")
+        p.add_argument("--eval-steps", type=int, default=400, help="steps of the validation and test command episodes")
+        p.add_argument("--eval-episodes", type=int, default=10, help="episodes per validation and test command")
 
     run, first, ns = parse(argv, "low_level_group.py", lambda ns: low_level_preset(ns.preset, ns.agents[0]), add)
     if ns.export_every < 0:
         raise ConfigError("export_every", ns.export_every, "0 (at the end only) or a number of chunks > 0")
+    for name in ("eval_steps", "eval_episodes"):
+        if getattr(ns, name) <= 0:
+            raise ConfigError(name, getattr(ns, name), "an integer > 0")
     group = group_config(run.preset, ns.agents, first, ns.seeds)
     if ns.paper_budget:
         group = dataclasses.replace(group, bodies=tuple(paper_budget(c) for c in group.bodies))
     sources = continue_sources(ns.continue_from, ns.agents, ns.seeds)
-    return train(group, Path(run.out), run.seed, run.resume, run.max_wall_s, sources, ns.export_every)
+    return train(group, Path(run.out), run.seed, run.resume, run.max_wall_s, sources, ns.export_every, (ns.eval_steps, ns.eval_episodes))
 
 
 def split_metrics(out: Path, agent: str) -> None:
@@ -150,11 +155,12 @@ def split_metrics(out: Path, agent: str) -> None:
 
 def train(
     group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
-    continue_dirs: dict[str, str] | None = None, export_every: int = 0,
+    continue_dirs: dict[str, str] | None = None, export_every: int = 0, selection: tuple[int, int] = (400, 10),
 ) -> dict:  # fmt: skip
     """The whole program for a group config (``main`` parses the command line into it);
-    ``continue_dirs``: ``{member: saved controller}`` to start those members from."""
-    return run(group, out, seed, resume, max_wall_s, continue_dirs, export_every)[0]
+    ``continue_dirs``: ``{member: saved controller}`` to start those members from;
+    ``selection``: the validation episodes' ``(steps, episodes per command)``."""
+    return run(group, out, seed, resume, max_wall_s, continue_dirs, export_every, selection)[0]
 
 
 def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, m: int, directory: Path, record: dict) -> GroupState:
@@ -170,12 +176,14 @@ def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, m:
                                                episodes=state.episodes.at[m].add(episodes))  # fmt: skip
 
 
-def select_members(prog: GroupProgram, group: LowLevelGroupConfig, state: GroupState, out: Path, seed: int) -> dict:
+def select_members(
+    prog: GroupProgram, group: LowLevelGroupConfig, state: GroupState, out: Path, seed: int, steps: int = 400, per: int = 10
+) -> dict:
     """Each body's member with the best :func:`~remap_jax.lowlevel.command_report` score on the
-    validation commands, copied to ``out/<agent>/`` with ``selection.json`` and the kept
-    member's report on the test commands (``test_commands.json``)."""
+    validation commands (``per`` episodes of ``steps`` steps each), copied to ``out/<agent>/``
+    with ``selection.json`` and the kept member's report on the test commands
+    (``test_commands.json``)."""
     names = member_names([c.env.name for c in group.bodies], prog.seeds)
-    steps, per = 400, 10
     chosen = {}
     for b, cfg in enumerate(group.bodies):
         agent = cfg.env.name
@@ -210,7 +218,7 @@ def _padded(commands, n_envs: int, per: int):
 
 def run(
     group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
-    continue_dirs: dict[str, str] | None = None, export_every: int = 0,
+    continue_dirs: dict[str, str] | None = None, export_every: int = 0, selection: tuple[int, int] = (400, 10),
 ) -> tuple[dict, GroupState, GroupProgram]:  # fmt: skip
     """:func:`train`, also returning the final padded state and the program (for tests)."""
     cfgs = group.bodies
@@ -281,10 +289,12 @@ def run(
         results[name] = finish(prog.bodies[b], cfg, unpad(prog, state, m), out / name, result, evaluate=group.seeds == 1)
     summary = {"finished": all(r["finished"] for r in results.values()), "bodies": results}
     if group.seeds > 1:
-        summary["selected"] = select_members(prog, group, state, out, seed)
+        summary["selected"] = select_members(prog, group, state, out, seed, *selection)
         for b, (agent, cfg) in enumerate(zip(agents, cfgs, strict=True)):
             m = names.index(summary["selected"][agent]["kept"])
-            summary["selected"][agent]["eval"] = finish(prog.bodies[b], cfg, unpad(prog, state, m), out / agent, results[names[m]])
+            summary["selected"][agent]["eval"] = finish(
+                prog.bodies[b], cfg, unpad(prog, state, m), out / agent, results[names[m]], steps=selection[0]
+            )
     return summary, state, prog
 
 
