@@ -22,12 +22,16 @@ from remap_jax.config import ConfigError, LowLevelConfig, from_dict
 from remap_jax.lowlevel import CONTROLLER_RECORD, controller_record, load_controller, save_compact_controller
 
 
-def main(argv: Sequence[str] | None = None) -> Path:
+def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="compact_controller.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--low", required=True, help="a saved controller/ or its run dir")
     p.add_argument("--out", required=True, help="a new folder for the compact controller")
     p.add_argument("--no-critic", action="store_true", help="leave the critics out (deployment needs only the actor)")
-    ns = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    ns = parse(argv)
     out = Path(ns.out)
     if (out / CONTROLLER_RECORD).exists():
         raise ConfigError("out", ns.out, f"a folder without a {CONTROLLER_RECORD} (nothing saved is overwritten)")

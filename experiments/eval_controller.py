@@ -31,11 +31,12 @@ from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard
 from remap_jax.config import ConfigError, LowLevelConfig, from_dict
 from remap_jax.lowlevel import TEST_COMMANDS, controller_record, evaluate_on_commands, load_controller, make_low_level_eval, parse_command
+from remap_jax.runlog import device_name
 
 RESULT = "eval_commands.json"
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
+def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="eval_controller.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--low", required=True, help="a saved controller/ or its run dir")
     p.add_argument("--out", required=True, help="folder for eval_commands.json and the plot")
@@ -44,7 +45,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--episodes", type=int, default=8, help="episodes per command")
     p.add_argument("--seed", type=int, default=0)
-    ns = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    ns = parse(argv)
     commands = TEST_COMMANDS if ns.commands is None else tuple(parse_command(c) for c in ns.commands)
     for name in ("steps", "episodes"):
         if getattr(ns, name) <= 0:
@@ -60,7 +65,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     prog = make_low_level_eval(cfg, len(commands) * ns.episodes, ns.steps)
     report, rollout = evaluate_on_commands(prog, agent, commands, ns.steps, ns.episodes, ns.switch_every, jax.random.PRNGKey(ns.seed))
     result = {"controller": str(directory), "agent": cfg.env.name, "env_steps": record.get("env_steps"), "epochs": record.get("epochs"),
-              "seed": ns.seed, "device": jax.devices()[0].device_kind, **report}  # fmt: skip
+              "seed": ns.seed, "device": device_name(), **report}  # fmt: skip
     write_json(out / RESULT, result)
     dt = float(prog.stack.unwrapped.dt)
     plots.command_tracking(

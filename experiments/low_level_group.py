@@ -182,7 +182,8 @@ def select_members(
     """Each body's member with the best :func:`~remap_jax.lowlevel.command_report` score on the
     validation commands (``per`` episodes of ``steps`` steps each), copied to ``out/<agent>/``
     with ``selection.json`` and the kept member's report on the test commands
-    (``test_commands.json``)."""
+    (``test_commands.json``: each command held, and under ``switching`` the commands cycling
+    every ``steps // 4`` steps; one compiled rollout per body for all three)."""
     names = member_names([c.env.name for c in group.bodies], prog.seeds)
     chosen = {}
     for b, cfg in enumerate(group.bodies):
@@ -196,7 +197,10 @@ def select_members(
                                                      key=jax.random.PRNGKey(seed + 101))[0]  # fmt: skip
         best = min(reports, key=lambda n: reports[n]["score"])
         m = names.index(best)
-        test, _ = evaluate_on_commands(ev, unpad(prog, state, m), TEST_COMMANDS, steps, per, key=jax.random.PRNGKey(seed + 202))
+        kept = unpad(prog, state, m)
+        test, _ = evaluate_on_commands(ev, kept, TEST_COMMANDS, steps, per, key=jax.random.PRNGKey(seed + 202))
+        switching, _ = evaluate_on_commands(ev, kept, TEST_COMMANDS, steps, per, max(steps // 4, 1), jax.random.PRNGKey(seed + 303))
+        test["switching"] = switching
         tmp = out / f".{agent}.selecting"
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(out / best, tmp)
@@ -282,19 +286,14 @@ def run(
     for m, name in enumerate(names):
         b, cfg = m // group.seeds, member_cfg[m]
         split_metrics(out, name)
-        result = {"agent": agents[b], "member": name, **outcome(cfg, int(ep[m]), int(state.env_steps[m])), "trained_in_group": names}
+        result = {"agent": agents[b], "member": name, **outcome(cfg, int(ep[m]), int(state.env_steps[m])), "trained_in_group": list(names)}
         if (origin := continuation(out / name)) is not None:
             result["continued_from"] = origin
-        # with several seeds only the kept member is evaluated on finish's commands (below)
+        # with several seeds the members are scored on command sets by select_members instead
         results[name] = finish(prog.bodies[b], cfg, unpad(prog, state, m), out / name, result, evaluate=group.seeds == 1)
     summary = {"finished": all(r["finished"] for r in results.values()), "bodies": results}
     if group.seeds > 1:
         summary["selected"] = select_members(prog, group, state, out, seed, *selection)
-        for b, (agent, cfg) in enumerate(zip(agents, cfgs, strict=True)):
-            m = names.index(summary["selected"][agent]["kept"])
-            summary["selected"][agent]["eval"] = finish(
-                prog.bodies[b], cfg, unpad(prog, state, m), out / agent, results[names[m]], steps=selection[0]
-            )
     return summary, state, prog
 
 

@@ -170,22 +170,19 @@ def train(
     return finish(prog, cfg, state.agent, out, result)
 
 
-def finish(
-    prog: SACProgram, cfg: LowLevelConfig, agent: AgentState, out: Path, result: dict, evaluate: bool = True, steps: int = 400
-) -> dict:
+def finish(prog: SACProgram, cfg: LowLevelConfig, agent: AgentState, out: Path, result: dict, evaluate: bool = True) -> dict:
     """A run's end, also after a stop by --max-wall-s (``result["finished"]`` false: a partly
     trained controller is inspectable and deployable): ``out/controller/`` first (a run killed
     during the evaluation still leaves it), then ``eval_commands.json`` (``result`` plus the
     fixed and switching commands' errors; ``evaluate=False``: ``result`` alone, e.g. for a
-    group's members before one is kept; ``steps``: the commands' episode length, at most the
-    horizon) and the plots from ``out/metrics.jsonl``."""
+    group's members before one is kept) and the plots from ``out/metrics.jsonl``."""
     save_controller(out / CONTROLLER_DIR, cfg, agent, env_steps=result["env_steps"], epochs=result["epochs_done"],
                     obs_size=int(prog.stack.observation_size), act_size=int(prog.stack.unwrapped.action_size))  # fmt: skip
     if not evaluate:
         write_json(out / "eval_commands.json", result)
         plots.training_curves(out / "metrics.jsonl", out / "reward_curve.png", ["reward", "tracking_error", "epoch"], title=cfg.env.name)
         return result
-    steps = min(cfg.env.horizon, steps)
+    steps = min(cfg.env.horizon, 400)
     ev = jax.jit(lambda s, k, sch: evaluate_commands(prog, s, k, sch, steps))
     fixed = ev(agent, jax.random.PRNGKey(7), fixed_schedule(cfg.sac.num_envs, steps))
     switching = ev(agent, jax.random.PRNGKey(8), switching_schedule(cfg.sac.num_envs, steps))

@@ -17,6 +17,10 @@ share one program, :func:`remap_jax.lowlevel.training_done`, checked after every
 (``lax.cond``) and its learner is frozen while the others go on.  :func:`unpad` gives a body's
 controller at its own sizes, the same functions (``tests/test_lowlevel_group.py``), which
 :func:`remap_jax.lowlevel.save_controller` saves as any other.
+
+With ``LowLevelGroupConfig.seeds = S`` every body has ``S`` independent learners (members
+``b * S + k``): the body's env stack steps its seeds as one ``vmap``, and the members' updates
+are the same one ``vmap`` over all bodies x seeds.
 """
 
 from __future__ import annotations
@@ -69,9 +73,9 @@ def action_masks(act_sizes: Sequence[int]) -> jax.Array:
     return jnp.asarray([[1.0] * a + [0.0] * (act_max - a) for a in act_sizes], jnp.float32)
 
 
-def _body(tree, b: int):
-    """Member ``b``'s slice of a tree stacked along a leading member axis."""
-    return jax.tree_util.tree_map(lambda x: x[b], tree)
+def _body(tree, m: int):
+    """Member ``m``'s slice of a tree stacked along a leading member axis."""
+    return jax.tree_util.tree_map(lambda x: x[m], tree)
 
 
 def member_names(agents: Sequence[str], seeds: int) -> tuple[str, ...]:
@@ -108,6 +112,15 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         t = transition(s, a, ns)
         return t._replace(obs=pad_obs(t.obs, b), next_obs=pad_obs(t.next_obs, b))
 
+    def per_seed(fn, *trees):
+        """``fn`` over each seed's slice of ``trees`` (leading seed axis): a ``vmap``, or with one
+        seed ``fn`` on the slice itself (its ``lax.cond``s stay branches, the program as it
+        was before seeds)."""
+        if n_seeds > 1:
+            return jax.vmap(fn)(*trees)
+        out = fn(*(jax.tree_util.tree_map(lambda x: x[0], t) for t in trees))
+        return jax.tree_util.tree_map(lambda x: x[None], out)
+
     def seeds_of(tree, b: int):
         """Body ``b``'s members' slice (leading seed axis) of a member-stacked tree."""
         return jax.tree_util.tree_map(lambda x: x[b * n_seeds : (b + 1) * n_seeds], tree)
@@ -133,15 +146,15 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
             s, ag, agent_b = state.env_state[b], seeds_of(state.agent, b), agent_for(masks[b * n_seeds])
             on = active[b * n_seeds : (b + 1) * n_seeds]
             obs = pad_obs(s.obs, b)
-            a = jax.vmap(agent_b.act_prefill if prefill else agent_b.act)(ag, obs, keys[b])
+            a = per_seed(agent_b.act_prefill if prefill else agent_b.act, ag, obs, keys[b])
 
             def step(s, a, on, prog=prog, b=b):
                 return jax.lax.cond(on, lambda: prog.stack.step(s, a[:, : act_sizes[b]]), lambda: s)
 
-            ns = jax.vmap(step)(s, a, on)
+            ns = per_seed(step, s, a, on)
             env_states.append(ns)
-            rows.append(jax.vmap(lambda s, a, ns, b=b: padded_row(b, s, a, ns))(s, a, ns))
-            stats.append(jax.vmap(agent_b.observe)(ag, obs).obs_stats)
+            rows.append(per_seed(lambda s, a, ns, b=b: padded_row(b, s, a, ns), s, a, ns))
+            stats.append(per_seed(agent_b.observe, ag, obs).obs_stats)
             metrics.append({"reward": jnp.mean(ns.reward, axis=-1), "tracking_error": jnp.mean(ns.metrics["tracking_error"], axis=-1),
                             "episodes_done": jnp.sum(ns.done, axis=-1).astype(jnp.int32) * on})  # fmt: skip
         m = stacked(metrics)
@@ -162,7 +175,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         # checkpoint gives back strongly typed (another program to compile on --resume)
         agents = agents._replace(obs_stats=agents.obs_stats.replace(std_eps=jnp.asarray(agents.obs_stats.std_eps, jnp.float32)))
         env_keys = jax.random.split(k_env, n).reshape(len(cfgs), n_seeds, -1)
-        env_states = tuple(jax.vmap(p.stack.reset)(k) for p, k in zip(progs, env_keys, strict=True))
+        env_states = tuple(per_seed(p.stack.reset, k) for p, k in zip(progs, env_keys, strict=True))
         first = _body(env_states[0], 0)
         example = _body(padded_row(0, first, jnp.zeros((sac.num_envs, act_max)), first), 0)
         buffer = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), replay.init(example, sac.replay_size))

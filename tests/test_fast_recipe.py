@@ -148,19 +148,41 @@ def test_detached_group_of_seeds_is_killed_goes_on_from_its_exports_and_keeps_a_
     assert set(sel["validation"][sel["kept"]]["commands"]) == {f"{n}={t:g}" for n, t in VALIDATION_COMMANDS}
     test = json.loads((second / "hopper" / "test_commands.json").read_text())
     assert test["member"] == sel["kept"] and set(test["commands"]) == {f"{n}={t:g}" for n, t in TEST_COMMANDS}
-    kept_eval = json.loads((second / "hopper" / "eval_commands.json").read_text())
-    assert kept_eval["member"] == sel["kept"] and "fixed_commands" in kept_eval
+    assert test["switching"]["switch_every"] == 30 // 4 and set(test["switching"]["commands"]) == set(test["commands"])
+    assert json.loads((second / "hopper" / "eval_commands.json").read_text())["member"] == sel["kept"]
 
     import eval_controller
 
     out = tmp_path / "eval"
-    argv = ["--low", str(second / "hopper"), "--out", str(out), "--commands", "goal_forward=2", "velocity_backward=-1", "--steps", "40",
-            "--episodes", "2"]  # fmt: skip
+    # 5 commands x 2 episodes and 30 steps: the selection's rollout shape, so its compiled program serves
+    cmds = ["goal_forward=2", "velocity_backward=-1", "goal_backward=-4", "velocity_forward=1.2", "goal_forward=6"]
+    argv = ["--low", str(second / "hopper"), "--out", str(out), "--commands", *cmds, "--steps", "30", "--episodes", "2"]
     result = eval_controller.main(argv)
     saved = json.loads((out / "eval_commands.json").read_text())
-    assert saved["commands"].keys() == {"goal_forward=2", "velocity_backward=-1"} == result["commands"].keys()
+    assert saved["commands"].keys() == set(cmds) == result["commands"].keys()
     assert saved["agent"] == "hopper" and (out / "command_tracking.png").stat().st_size > 0
     for row in saved["commands"].values():
         assert row["fall_rate"] == 1.0 or row["abs_error_mean"] >= 0.0
     with pytest.raises(ConfigError, match="overwritten"):
         eval_controller.main(argv)
+
+
+@pytest.mark.xdist_group("hopper")
+def test_bench_recipes_smoke_trains_each_recipe_for_its_seconds_and_scores_the_test_commands(tmp_path):
+    import bench_recipes
+
+    # the same recipe twice (each compiled program costs tens of seconds on the CI's CPU); the
+    # rows are per recipe in the order given
+    argv = ["--agents", "hopper", "--recipes", "smoke", "smoke", "--seconds", "8", "--evals", "2", "--eval-steps", "20",
+            "--eval-episodes", "1", "--chunk-steps", "5", "--no-docs", "--out", str(tmp_path)]  # fmt: skip
+    rows = bench_recipes.main(argv)
+    assert [(r["agent"], r["recipe"]) for r in rows] == [("hopper", "smoke"), ("hopper", "smoke")]
+    for r in rows:
+        assert r["seconds"] >= 8 and len(r["evals"]) == 2 and r["evals"][0]["s"] < r["evals"][1]["s"]
+        assert r["env_steps"] == r["curve"][-1]["env_steps"] > 0 and r["grad_steps"] > 0
+        assert set(r["evals"][-1]["commands"]) == {f"{n}={t:g}" for n, t in TEST_COMMANDS}
+        s = [c["s"] for c in r["curve"]]
+        assert s == sorted(s)
+    assert len(json.loads((tmp_path / "bench_recipes.json").read_text())) == 2
+    assert (tmp_path / "recipes_hopper.png").stat().st_size > 0
+    assert bench_recipes.table(rows).count("| hopper | smoke |") == 2

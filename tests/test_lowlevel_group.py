@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import distrax
 import jax
@@ -157,10 +158,17 @@ def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resu
     budgeted = make_low_level_group(LowLevelGroupConfig(tuple(dataclasses.replace(c, max_env_steps=budget) for c in group.bodies)))
     assert budgeted.budget.tolist() == [budget, budget] and prog.budget.tolist() == [0, 0]
     hp, key = SACHParams.default(), jax.random.PRNGKey(0)
+
+    # (private functions' numeric suffixes, e.g. `@_take_74`, are numbered in the order this
+    # process first traced them, so they are compared without it; a fresh process numbers both
+    # programs alike)
+    def text(lowered) -> str:
+        return re.sub(r"(@_?\w+?)_\d+\b", r"\1_N", lowered.as_text())
+
     lowered = [jax.jit(p.init).lower(key, hp, p.budget) for p in (prog, budgeted)]
-    assert lowered[0].as_text() == lowered[1].as_text()
+    assert text(lowered[0]) == text(lowered[1])
     st = jax.eval_shape(prog.init, key, hp, prog.budget)
-    chunks = [jax.jit(p.run_chunk, static_argnums=2).lower(st, hp, group.bodies[0].chunk_steps).as_text() for p in (prog, budgeted)]
+    chunks = [text(jax.jit(p.run_chunk, static_argnums=2).lower(st, hp, group.bodies[0].chunk_steps)) for p in (prog, budgeted)]
     assert chunks[0] == chunks[1]
     again_dir, again_rec = controller_record(out2 / "hopper")  # saved with the run's budget (every body's)
     assert again_rec["config"]["max_env_steps"] == budget
