@@ -6,6 +6,18 @@ stride predictor (paper section `metareuse`, the protocol of its Experiments sec
         --targets 5 -5 2 -2          # one explicit target per task instead of sampled ones
     python experiments/deploy_eval.py --agent halfcheetah --meta checkpoints/meta --low checkpoints/halfcheetah \\
         --out runs/deploy_oracle --channel-source oracle   # diagnostic: the true task as the channel
+    python experiments/deploy_eval.py --agent halfcheetah --meta checkpoints/meta --low checkpoints/halfcheetah \\
+        --out runs/deploy_authors --protocol authors --targets paper   # the authors' script on the paper's 12 targets
+    python experiments/deploy_eval.py --agent halfcheetah --meta checkpoints/meta --low checkpoints/halfcheetah \\
+        --out runs/deploy_route --protocol authors --leaks route_goal   # one of its departures alone
+
+``--protocol`` (``paper_text``, the default; ``authors``; ``strict``: the inferred target only)
+and ``--leaks`` (with ``authors``: which of its departures, default all) are
+:class:`remap_jax.config.DeployConfig`'s ``protocol`` and ``leaks`` (docs/choices.md,
+"Deployment protocols").  ``--targets`` gives the evaluation targets: ``4 k`` numbers, ``k``
+per task in the task order (goal forward, goal backward, velocity forward, velocity backward),
+taken in turn by a task's episodes, or ``paper`` for the paper's figure's 12
+(:data:`remap_jax.deploy.PAPER_TARGETS`).
 
 For each ``target_source`` (``--modes``, both by default) and each of ``deploy.seeds`` seeds
 (vmapped): the stride predictor adapts on ``adaptation_episodes`` episodes per task (targets
@@ -32,6 +44,8 @@ from remap_jax.checkpoint import write_json
 from remap_jax.cli import main_guard, parse
 from remap_jax.config import (
     BODIES,
+    LEAKS,
+    PROTOCOLS,
     TARGET_SOURCES,
     TASK_NAMES,
     ConfigError,
@@ -40,11 +54,39 @@ from remap_jax.config import (
     MetaConfig,
     deploy_preset,
     from_dict,
+    protocol_config,
 )
-from remap_jax.deploy import Modules, controller_x, episode_tasks, make_deploy, summarize
+from remap_jax.deploy import (
+    PAPER_TARGETS,
+    Modules,
+    controller_x,
+    episode_tasks,
+    leak_switches,
+    make_deploy,
+    program_config,
+    summarize,
+    target_table,
+)
 from remap_jax.lowlevel import controller_record, load_controller
 from remap_jax.meta import load_module, module_record
 from remap_jax.runlog import device_name
+
+
+def parse_targets(values: Sequence[str] | None) -> tuple[tuple[float, ...], ...] | None:
+    """``--targets``: ``paper``, or ``4 k`` numbers (``k`` per task, task-major); ``None`` for
+    targets sampled from the task ranges."""
+    if values is None:
+        return None
+    if list(values) == ["paper"]:
+        return PAPER_TARGETS
+    try:
+        nums = [float(v) for v in values]
+    except ValueError:
+        raise ConfigError("targets", tuple(values), "'paper' or numbers") from None
+    if len(nums) % 4:
+        raise ConfigError("targets", tuple(values), "4 k numbers: k per task (goal fwd, goal bwd, vel fwd, vel bwd)")
+    k = len(nums) // 4
+    return tuple(tuple(nums[i * k : (i + 1) * k]) for i in range(4))
 
 
 def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple[MetaConfig, LowLevelConfig, Modules, dict]:
@@ -59,37 +101,68 @@ def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple
     return meta_cfg, low_cfg, mods, steps
 
 
+def evaluator(meta_cfg, low_cfg, dcfg: DeployConfig, given: bool) -> Callable[..., tuple[dict, int]]:
+    """``evaluate(mods, key, target_source, targets=None)``: adaptation then evaluation for
+    every seed (vmapped) under ``dcfg``'s protocol; records with a leading seed axis, and the
+    adaptation's env steps.  ``targets`` (with ``given``): the ``(4, episodes_per_task)``
+    evaluation targets (:func:`target_table`), else sampled.  With the "finetune_decoder" leak
+    the evaluation runs with the decoder the adaptation fine-tuned (the module passed in is not
+    changed).  One compiled program (:func:`_evaluator`) serves both target sources, every
+    protocol (traced flags), any modules and any given targets (arguments, not constants)."""
+    run = _evaluator(meta_cfg, low_cfg, program_config(dcfg), given)
+    switches = leak_switches(dcfg.leaks)
+
+    def evaluate(mods: Modules, key: jax.Array, target_source: str, targets: jax.Array | None = None) -> tuple[dict, int]:
+        return run(mods, key, target_source, targets, switches)
+
+    return evaluate
+
+
 @functools.lru_cache(maxsize=16)
-def evaluator(
-    meta_cfg, low_cfg, dcfg: DeployConfig, targets: tuple[float, ...] | None
-) -> Callable[[Modules, jax.Array, str], tuple[dict, int]]:
-    """``evaluate(mods, key, target_source)``: adaptation then evaluation for every seed
-    (vmapped); records with a leading seed axis, and the adaptation's env steps.  One compiled
-    program serves both target sources (a traced flag) and any modules (arguments, not
-    constants); ``dcfg.target_source`` is not read.  Memoised by its (hashable) arguments, so a
-    second deployment with the same configs in a process reuses the compiled program."""
+def _evaluator(meta_cfg, low_cfg, dcfg: DeployConfig, given: bool) -> Callable[..., tuple[dict, int]]:
+    """:func:`evaluator`'s program, ``evaluate(mods, key, target_source, targets, switches)``;
+    memoised by its (hashable) arguments, so a second deployment with the same configs in a
+    process reuses the compiled program."""
     prog = make_deploy(meta_cfg, low_cfg, dcfg)
     tasks_cfg = low_cfg.env.tasks
 
-    def one_seed(mods, k, inferred):
+    def one_seed(mods, k, inferred, tgt, switches):
         k_init, k_ad_t, k_ad, k_ev_t, k_ev = jax.random.split(k, 5)
         st, buf = prog.init_stride(k_init)
         adapt_steps = jnp.int32(0)
         for r in range(dcfg.adaptation_rounds):
             task = episode_tasks(jax.random.fold_in(k_ad_t, r), tasks_cfg, dcfg.adaptation_episodes)
-            st, buf, _, n = prog.run(mods, st, buf, jax.random.fold_in(k_ad, r), task, True, inferred)
-            adapt_steps = adapt_steps + n
-        tgt = None if targets is None else jnp.broadcast_to(jnp.asarray(targets, jnp.float32)[:, None], (4, dcfg.episodes_per_task))
-        _, _, rec, _ = prog.run(mods, st, buf, k_ev, episode_tasks(k_ev_t, tasks_cfg, dcfg.episodes_per_task, tgt), False, inferred)
-        return rec, adapt_steps
+            res = prog.run(mods, st, buf, jax.random.fold_in(k_ad, r), task, True, inferred, switches)
+            st, buf, adapt_steps = res.stride, res.buffer, adapt_steps + res.env_steps
+            mods = mods._replace(meta=mods.meta._replace(vae_params=res.vae_params))
+        res = prog.run(mods, st, buf, k_ev, episode_tasks(k_ev_t, tasks_cfg, dcfg.episodes_per_task, tgt), False, inferred, switches)
+        return res.records, adapt_steps
 
-    run = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, None)))
+    run = jax.jit(jax.vmap(one_seed, in_axes=(None, 0, None, None, None)))
 
-    def evaluate(mods: Modules, key: jax.Array, target_source: str) -> tuple[dict, int]:
-        rec, steps = run(mods, jax.random.split(key, dcfg.seeds), jnp.asarray(target_source == "inferred"))
+    def evaluate(mods: Modules, key: jax.Array, target_source: str, targets: jax.Array | None, switches: jax.Array) -> tuple[dict, int]:
+        if (targets is not None) != given:
+            raise ValueError(f"this evaluator was built for {'given' if given else 'sampled'} targets")
+        rec, steps = run(mods, jax.random.split(key, dcfg.seeds), jnp.asarray(target_source == "inferred"), targets, switches)
         return jax.tree_util.tree_map(np.asarray, rec), int(np.sum(steps))
 
     return evaluate
+
+
+def protocol_record(dcfg: DeployConfig) -> dict:
+    """What ``eval.json`` says of the protocol: its name and every switch."""
+    return {"protocol": dcfg.protocol, "leaks": list(dcfg.leaks), "decoder_finetuned": "finetune_decoder" in dcfg.leaks,
+            "finetune_lr": dcfg.finetune_lr, "task_switch_threshold": dcfg.task_switch_threshold,
+            "lock_start_step": dcfg.lock_start_step, "lock_ratio": dcfg.lock_ratio}  # fmt: skip
+
+
+def protocol_modes(dcfg: DeployConfig, modes: Sequence[str] | None) -> tuple[str, ...]:
+    """The target sources to run: ``modes`` (default both; ``strict`` allows only ``inferred``)."""
+    if dcfg.protocol == "strict":
+        if modes is not None and tuple(modes) != ("inferred",):
+            raise ConfigError("modes", tuple(modes), "('inferred',) for protocol 'strict' (no true target)")
+        return ("inferred",)
+    return TARGET_SOURCES if modes is None else tuple(modes)
 
 
 def figures(rec: dict, out: Path, title: str) -> dict:
@@ -157,30 +230,47 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--agent", required=True, choices=BODIES)
         p.add_argument("--meta", required=True, help="meta_train run dir (or its meta_module/)")
         p.add_argument("--low", required=True, help="low_level_train run dir (or its controller/)")
-        p.add_argument("--modes", nargs="+", default=list(TARGET_SOURCES), choices=TARGET_SOURCES)
-        p.add_argument("--targets", nargs=4, type=float, default=None, help="one target per task (goal fwd, goal bwd, vel fwd, vel bwd)")
+        p.add_argument("--modes", nargs="+", default=None, choices=TARGET_SOURCES, help="target sources (default: both; strict: inferred)")
+        p.add_argument("--targets", nargs="+", default=None, help="'paper' (its 12 targets) or 4 k numbers, k per task (default: sampled)")
+        p.add_argument("--protocol", default=None, choices=PROTOCOLS, help="deployment protocol (default: the config's, paper_text)")
+        p.add_argument("--leaks", nargs="+", default=None, choices=LEAKS, help="with --protocol authors: which departures (default: all)")
 
-    run, dcfg, ns = parse(argv, "deploy_eval.py", lambda ns: deploy_preset(ns.preset), add)
-    return deploy(dcfg, ns.agent, ns.meta, ns.low, Path(run.out), tuple(ns.modes), ns.targets, run.seed)
+    def config(ns) -> DeployConfig:
+        base = deploy_preset(ns.preset)
+        if ns.leaks is not None and ns.protocol is None:
+            raise ConfigError("leaks", tuple(ns.leaks), "with --protocol authors")
+        return base if ns.protocol is None else protocol_config(base, ns.protocol, ns.leaks)
+
+    run, dcfg, ns = parse(argv, "deploy_eval.py", config, add)
+    targets = parse_targets(ns.targets)
+    return deploy(dcfg, ns.agent, ns.meta, ns.low, Path(run.out), ns.modes, targets, run.seed)
 
 
-def deploy(dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, modes=TARGET_SOURCES, targets=None, seed: int = 0) -> dict:
-    """Adapt and evaluate ``agent`` in each mode; ``OUT/<agent>/<mode>/eval.json`` and figures."""
+def deploy(dcfg: DeployConfig, agent: str, meta_dir, low_dir, out_root: Path, modes=None, targets=None, seed: int = 0) -> dict:
+    """Adapt and evaluate ``agent`` in each mode (default: :func:`protocol_modes`);
+    ``OUT/<agent>/<mode>/eval.json`` and figures.  ``targets``: per task a tuple of evaluation
+    targets (:func:`parse_targets`), or None (sampled).  A mode whose ``eval.json`` exists is
+    refused before anything runs (nothing is overwritten)."""
+    modes = protocol_modes(dcfg, modes)
+    taken = [str(Path(out_root) / agent / m / "eval.json") for m in modes if (Path(out_root) / agent / m / "eval.json").exists()]
+    if taken:
+        raise ConfigError("out", str(out_root), f"a folder without a deployment of {agent} ({taken[0]} would be overwritten)")
     meta_cfg, low_cfg, mods, steps = load_modules(meta_dir, low_dir, agent)
     results = {}
-    evaluate = evaluator(meta_cfg, low_cfg, dcfg, None if targets is None else tuple(float(t) for t in targets))
+    evaluate = evaluator(meta_cfg, low_cfg, dcfg, targets is not None)
+    table = None if targets is None else target_table(targets, dcfg.episodes_per_task)
     for mode in modes:
         out = Path(out_root) / agent / mode
         out.mkdir(parents=True, exist_ok=True)
-        rec, adapt_steps = evaluate(mods, jax.random.PRNGKey(seed), mode)
+        rec, adapt_steps = evaluate(mods, jax.random.PRNGKey(seed), mode, table)
         summary = summarize(rec)
-        r2 = figures(rec, out, f"{agent} ({mode})")
+        r2 = figures(rec, out, f"{agent} ({mode}, {dcfg.protocol})")
         ev = {"agent": agent, "target_source": mode, "seeds": dcfg.seeds, "episodes_per_task": dcfg.episodes_per_task,
               "horizon": dcfg.high_level_steps, **summary,
               "env_steps": {**steps, "deploy_adaptation": adapt_steps},
               "mean_stride": float(rec["stride"].mean()), "encoding_regression_r2": r2, "device": device_name(),
-              "targets_given": targets is not None, "channel_source": dcfg.channel_source,
-              "controller_x": controller_x(low_cfg, dcfg)}  # fmt: skip
+              "targets_given": targets is not None, "targets": None if targets is None else [list(t) for t in targets],
+              "channel_source": dcfg.channel_source, "controller_x": controller_x(low_cfg, dcfg), **protocol_record(dcfg)}  # fmt: skip
         write_json(out / "eval.json", ev)
         results[mode] = ev
         print(f"{agent} {mode}: goal mse mean {ev['goal_mse_mean']:.3g} final {ev['goal_mse_final']:.3g}; vel mse mean "

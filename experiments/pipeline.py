@@ -56,12 +56,12 @@ from remap_jax.config import (
     get_preset,
     pipeline_low_level,
 )
+from remap_jax.deploy import PAPER_HALFCHEETAH
 from remap_jax.lowlevel import CONTROLLER_DIR, controller_record
 from remap_jax.meta import MODULE_DIR, module_record
 from remap_jax.runlog import RunDir, device_name, markdown_table
 
 CHECKPOINTS = Path(__file__).resolve().parent.parent / "checkpoints"
-PAPER_HALFCHEETAH = {"goal_mse_mean": 2.16, "goal_mse_final": 0.005, "vel_mse_mean": 0.34, "vel_mse_first10": 1.58, "vel_mse_final": 0.157}
 
 
 def random_rollout(name: str, num_envs: int, steps: int, seed: int = 0) -> dict:

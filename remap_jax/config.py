@@ -51,6 +51,9 @@ XObservation = Literal["absolute", "hidden_on_velocity", "relative"]  # LowLevel
 TargetSource = Literal["task", "inferred"]  # DeployConfig.target_source
 ChannelSource = Literal["model", "oracle"]  # DeployConfig.channel_source
 ControllerX = Literal["hidden_on_velocity"]  # DeployConfig.controller_x (None: as trained)
+Protocol = Literal["paper_text", "authors", "strict"]  # DeployConfig.protocol
+# the authors' deployment script's departures from the paper's text (DeployConfig.leaks)
+Leak = Literal["finetune_decoder", "route_goal", "hysteresis", "goal_lock", "stochastic_controller"]
 PolicyInput = Literal["latent", "latent_head", "oracle"]  # MetaConfig.policy_input
 DYNAMICS: tuple[str, ...] = get_args(Dynamics)
 ABSTRACT_STATES: tuple[str, ...] = get_args(AbstractState)
@@ -64,6 +67,8 @@ X_OBSERVATIONS: tuple[str, ...] = get_args(XObservation)
 TARGET_SOURCES: tuple[str, ...] = get_args(TargetSource)
 CHANNEL_SOURCES: tuple[str, ...] = get_args(ChannelSource)
 CONTROLLER_XS: tuple[str, ...] = get_args(ControllerX)
+PROTOCOLS: tuple[str, ...] = get_args(Protocol)
+LEAKS: tuple[str, ...] = get_args(Leak)
 POLICY_INPUTS: tuple[str, ...] = get_args(PolicyInput)
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
@@ -419,6 +424,23 @@ class DeployConfig:
     # the controller's view of x (LowLevelConfig.x_observation): None as it was trained, or
     # "hidden_on_velocity", which an "absolute" controller also takes (its goal channels see x as trained)
     controller_x: ControllerX | None = None
+    # the deployment protocol (docs/choices.md, "Deployment protocols"; :func:`protocol_config`):
+    # ``paper_text`` deploys as the paper's text says (frozen modules, the decoder's argmax as the
+    # channel, the task's target as m*); ``authors`` adds ``leaks``, the departures of the
+    # authors' deployment script, each switchable on its own; ``strict`` uses no true task
+    # anywhere (``target_source="inferred"``, the model's channel, no leaks)
+    protocol: Protocol = "paper_text"
+    leaks: tuple[Leak, ...] = ()
+    # "finetune_decoder": Adam on the decoder's task head (its three layers), cross-entropy
+    # against the true task at every decision of the adaptation episodes
+    finetune_lr: float = 3e-4
+    # "hysteresis": the channel moves to a newly decoded task only after it was decoded at this
+    # many decisions in a row
+    task_switch_threshold: int = 3
+    # "goal_lock": from this high-level step on, an episode whose most executed task is a goal
+    # task with at least lock_ratio of the decisions executes that task to its end
+    lock_start_step: int = 55
+    lock_ratio: float = 0.6  # the authors' LOCK_RATIO: the goal task's share of the decisions so far
 
 
 @dataclass(frozen=True)
@@ -678,6 +700,31 @@ def validate_deploy(cfg: DeployConfig, prefix: str = "deploy") -> None:
     _positive(f"{prefix}.velocity_limit", cfg.velocity_limit)
     if cfg.stride_replay < cfg.stride_batch:
         raise ConfigError(f"{prefix}.stride_replay", cfg.stride_replay, f">= {prefix}.stride_batch={cfg.stride_batch}")
+    _one_of(f"{prefix}.protocol", cfg.protocol, PROTOCOLS)
+    for i, leak in enumerate(cfg.leaks):
+        _one_of(f"{prefix}.leaks[{i}]", leak, LEAKS)
+    if len(set(cfg.leaks)) != len(cfg.leaks):
+        raise ConfigError(f"{prefix}.leaks", cfg.leaks, "each leak at most once")
+    if cfg.leaks and cfg.protocol != "authors":
+        raise ConfigError(f"{prefix}.leaks", cfg.leaks, f"() for protocol {cfg.protocol!r} (leaks belong to 'authors')")
+    if cfg.protocol == "strict" and (cfg.target_source, cfg.channel_source) != ("inferred", "model"):
+        raise ConfigError(f"{prefix}.protocol", cfg.protocol, "target_source='inferred' and channel_source='model' (no true task anywhere)")
+    _positive(f"{prefix}.finetune_lr", cfg.finetune_lr)
+    _positive_ints(prefix, cfg, ("task_switch_threshold",))
+    _nonneg(f"{prefix}.lock_start_step", cfg.lock_start_step)
+    if not (isinstance(cfg.lock_ratio, (int, float)) and 0.0 < cfg.lock_ratio <= 1.0):
+        raise ConfigError(f"{prefix}.lock_ratio", cfg.lock_ratio, "a share in (0, 1]")
+
+
+def protocol_config(cfg: DeployConfig, protocol: str, leaks: Sequence[str] | None = None) -> DeployConfig:
+    """``cfg`` under a deployment protocol: ``authors`` with ``leaks`` (default: all of
+    :data:`LEAKS`), ``strict`` with the inferred target, ``paper_text`` as it is; validated."""
+    _one_of("protocol", protocol, PROTOCOLS)
+    if leaks is not None and protocol != "authors":
+        raise ConfigError("leaks", tuple(leaks), f"only with protocol 'authors', not {protocol!r}")
+    chosen = tuple(LEAKS if leaks is None else leaks) if protocol == "authors" else ()
+    extra = {"target_source": "inferred", "channel_source": "model"} if protocol == "strict" else {}
+    return validate(dataclasses.replace(cfg, protocol=protocol, leaks=chosen, **extra))
 
 
 def validate_deployable_meta(cfg: MetaConfig, prefix: str = "meta") -> None:

@@ -22,17 +22,42 @@ it from the context (:func:`infer_target`).  Falls freeze the body at its last s
 tracking errors of the controller can be told from task-inference errors; the decoder's
 argmax is still computed and scored (``decoded``, ``task_accuracy``), so the same run says how
 well the decoder reads contexts of a body that tracks its commands.
+
+Deployment protocols (``DeployConfig.protocol``, docs/choices.md "Deployment protocols"):
+``paper_text`` is the above; ``strict`` the same with the inferred target (no true task
+anywhere); ``authors`` switches on ``DeployConfig.leaks``, the departures of the authors'
+deployment script (``evaluation/multi_task_inference_high_level_cross_agent_deployment.py``):
+
+* ``finetune_decoder``: during adaptation the decoder's task head (all but its first layer,
+  :data:`FINETUNED_LAYERS`) takes one Adam step per decision round on the cross-entropy of its
+  logits against the *true* task (the episodes deciding in that round are the batch); the
+  evaluation episodes run with that decoder (:attr:`RunResult.vae_params`).  The frozen module
+  is never changed (it is an argument);
+* ``hysteresis``: the executed task moves to a newly decoded one only after
+  ``task_switch_threshold`` decisions in a row decoded it (:func:`hysteresis_step`);
+* ``goal_lock``: from high-level step ``lock_start_step`` on, once the most executed task so far
+  is a goal task with a share >= ``lock_ratio``, it is executed to the episode's end
+  (:func:`goal_lock_step`);
+* ``route_goal``: an executed goal task puts its command into the *true* task's channel
+  (even when that is a velocity task, as the authors' script does);
+* ``stochastic_controller``: the controller samples its action instead of taking the mean.
+
+The leaks are data, not program: ``run``'s ``switches`` (:func:`leak_switches`, one traced bool
+per :data:`remap_jax.config.LEAKS`; default ``cfg.leaks``), so one compiled program serves
+every protocol (``experiments/deploy_protocols.py`` compiles once per target kind).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 import envs
 from envs import tasks as T
@@ -40,6 +65,7 @@ from envs.wrappers import select
 from remap_jax import replay
 from remap_jax import vae as V
 from remap_jax.config import (
+    LEAKS,
     TASK_NAMES,
     ConfigError,
     DeployConfig,
@@ -57,6 +83,60 @@ from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
 
 STRIDE_OBS = 6  # g (4), Phi_u(s), m_t - Phi_u(s)
+# the decoder's task-head layers that "finetune_decoder" trains (the authors unfreeze all but
+# the first layer of theirs: fc1, fc2, last_fc)
+FINETUNED_LAYERS = ("task_1", "task_out")
+
+
+def hysteresis_step(pred, executed, candidate, count, threshold: int, first):
+    """The authors' task hysteresis (``TASK_SWITCH_THRESHOLD``), one decision: at the first
+    decision the prediction is executed; a prediction equal to the executed task clears the
+    candidate; another counts up if it repeats the candidate (else becomes the candidate with
+    count 1) and is executed once its count reaches ``threshold``.  Returns ``(executed,
+    candidate, count)``; ``candidate = -1`` is none."""
+    same = pred == executed
+    count = jnp.where(same, 0, jnp.where(pred == candidate, count + 1, 1))
+    candidate = jnp.where(same, -1, pred)
+    switch = ~same & (count >= threshold)
+    executed = jnp.where(first, pred, jnp.where(switch, pred, executed))
+    clear = first | switch
+    return executed, jnp.where(clear, -1, candidate), jnp.where(clear, 0, count)
+
+
+def goal_lock_step(executed, counts, locked, hl, start: int, ratio: float):
+    """The authors' goal lock (``LOCK_START_STEP``, ``LOCK_RATIO``), one decision: ``counts``
+    (``(n, 4)``, the executed tasks so far) gets ``executed``; from high-level step ``start`` on
+    an unlocked episode whose most executed task is a goal task with share >= ``ratio`` locks
+    onto it; a locked episode executes its lock.  Returns ``(executed, counts, locked)``;
+    ``locked = -1`` is none."""
+    counts = counts + jax.nn.one_hot(executed, 4, dtype=counts.dtype)
+    dominant = jnp.argmax(counts, -1).astype(jnp.int32)
+    share = jnp.max(counts, -1) / jnp.maximum(jnp.sum(counts, -1), 1.0)
+    lock_now = (locked < 0) & (hl >= start) & ~T.IS_VELOCITY[dominant] & (share >= ratio)
+    locked = jnp.where(lock_now, dominant, locked)
+    return jnp.where(locked >= 0, locked, executed), counts, locked
+
+
+def leak_switches(leaks) -> jax.Array:
+    """The traced switches of ``leaks`` (names of :data:`remap_jax.config.LEAKS`): one bool each,
+    in that order."""
+    return jnp.asarray([name in leaks for name in LEAKS])
+
+
+def program_config(cfg: DeployConfig) -> DeployConfig:
+    """What of a deploy config the compiled program depends on: the protocol's fields that are
+    data (``protocol``, ``leaks``; ``target_source`` is a traced flag too) set to the defaults,
+    so that configs differing only there share one program."""
+    return dataclasses.replace(cfg, protocol="paper_text", leaks=(), target_source="task")
+
+
+def finetune_labels(vae_params) -> dict:
+    """``optax.multi_transform`` labels: ``train`` for :data:`FINETUNED_LAYERS` of the decoder's
+    task head, ``freeze`` for every other leaf."""
+    flat = jax.tree_util.tree_flatten_with_path(vae_params)[0]
+    train = {path for path, _ in flat if any(getattr(k, "key", None) in FINETUNED_LAYERS for k in path)}
+    labels = [("train" if path in train else "freeze") for path, _ in flat]
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(vae_params), labels)
 
 
 def residual_magnitude(m_prev: jax.Array, m_star: jax.Array, a_high: jax.Array, is_velocity: jax.Array, v_lim: float) -> jax.Array:
@@ -95,7 +175,14 @@ class Carry(NamedTuple):
     ctx: jax.Array
     mask: jax.Array
     m: jax.Array
-    u: jax.Array
+    u: jax.Array  # the command's channel
+    executed: jax.Array  # the executed task (the decoded one after hysteresis and lock)
+    candidate: jax.Array  # hysteresis: the task waiting to be executed (-1: none)
+    count: jax.Array  # hysteresis: decisions in a row that decoded the candidate
+    task_counts: jax.Array  # goal lock: (n, 4) executed tasks so far
+    locked: jax.Array  # goal lock: the locked task (-1: none)
+    vae_params: dict  # the decoder fine-tuned by "finetune_decoder" (else the frozen module's)
+    vae_opt: optax.OptState
     k_left: jax.Array
     hl: jax.Array
     sbar0: jax.Array
@@ -110,11 +197,22 @@ class Carry(NamedTuple):
     env_steps: jax.Array
 
 
+class RunResult(NamedTuple):
+    stride: AgentState
+    buffer: replay.ReplayState
+    records: dict
+    env_steps: jax.Array
+    # the meta module's VAE parameters after the run: with "finetune_decoder" and adaptation,
+    # the fine-tuned decoder (the next run's to use); otherwise the module's own
+    vae_params: dict
+
+
 class DeployProgram(NamedTuple):
     init_stride: object
-    # run(modules, stride_state, buffer, key, tasks, adapt, inferred=None) -> (stride_state, buffer, records, env_steps);
+    # run(modules, stride_state, buffer, key, tasks, adapt, inferred=None, switches=None) -> RunResult;
     # ``inferred`` (a traced bool; None: ``cfg.target_source == "inferred"``) picks the target
-    # source at run time, so both modes are one compiled program
+    # source at run time, so both modes are one compiled program; ``switches`` (traced,
+    # :func:`leak_switches`; None: ``cfg.leaks``) the leaks, so every protocol is one too
     run: object
 
 
@@ -132,6 +230,20 @@ def episode_tasks(key: jax.Array, tasks: TaskConfig, per_task: int, targets: jax
     if targets is None:
         targets = jax.vmap(lambda k, i: T.sample_target(k, i, tasks))(jax.random.split(key, ids.shape[0]), ids)
     return T.Task(ids, jnp.asarray(targets, jnp.float32).reshape(-1))
+
+
+# the targets of the paper's per-step MSE figure (the authors' evaluation log: one episode
+# each), per task in TASK_NAMES order
+PAPER_TARGETS = ((3.14, 5.10, 9.02), (-3.14, -5.10, -9.02), (1.45, 1.75, 2.35), (-1.45, -1.75, -2.35))
+# the paper's HalfCheetah deployment numbers (its per-step MSE figure; the eval.json keys)
+PAPER_HALFCHEETAH = {"goal_mse_mean": 2.16, "goal_mse_final": 0.005, "vel_mse_mean": 0.34, "vel_mse_first10": 1.58, "vel_mse_final": 0.157}
+
+
+def target_table(targets: Sequence[Sequence[float]], per_task: int) -> jax.Array:
+    """``(4, per_task)`` evaluation targets (:func:`episode_tasks`'s ``targets``): each task's
+    given ones taken in turn by its episodes."""
+    t = np.asarray(targets, np.float32)
+    return jnp.asarray(t[:, np.arange(per_task) % t.shape[1]])
 
 
 def controller_x(low_cfg: LowLevelConfig, cfg: DeployConfig) -> str:
@@ -165,23 +277,37 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
     H = meta_cfg.context_len
     v_lim = cfg.velocity_limit
     example = L.Transition(jnp.zeros(STRIDE_OBS), jnp.zeros(1), jnp.zeros(()), jnp.zeros(STRIDE_OBS), jnp.zeros(()), jnp.zeros(()))
+    leak_index = {name: i for i, name in enumerate(LEAKS)}
+
+    def decoder_opt(vae_params):
+        return optax.multi_transform({"train": optax.adam(cfg.finetune_lr), "freeze": optax.set_to_zero()}, finetune_labels(vae_params))
 
     def init_stride(key: jax.Array) -> tuple[AgentState, replay.ReplayState]:
         return stride.init(key, s_hp), replay.init(example, cfg.stride_replay)
 
-    def run(mods: Modules, st: AgentState, buf: replay.ReplayState, key: jax.Array, task: T.Task, adapt: bool, inferred=None):
+    def run(mods: Modules, st: AgentState, buf: replay.ReplayState, key: jax.Array, task: T.Task, adapt: bool, inferred=None,
+            switches=None):  # fmt: skip
         n = task.task_id.shape[0]
         inferred = jnp.asarray(cfg.target_source == "inferred" if inferred is None else inferred)
+        switches = leak_switches(cfg.leaks) if switches is None else jnp.asarray(switches)
+
+        def on(name: str) -> jax.Array:
+            return switches[leak_index[name]]
+
         stack = envs.wrap(body, n, horizon=max_low + 1, auto_reset=False)
         k_reset, key = jax.random.split(key)
         s0 = stack.reset_with_task(k_reset, task)
         rec = {"sq_error": jnp.zeros((n, HL)), "z": jnp.zeros((n, HL, meta_cfg.latent_dim)),
                "stride": jnp.zeros((n, HL), jnp.int32), "x": jnp.zeros((n, HL)), "vx": jnp.zeros((n, HL)), "command": jnp.zeros((n, HL)),
                "channel": jnp.zeros((n, HL), jnp.int32), "decoded": jnp.zeros((n, HL), jnp.int32),
+               "executed": jnp.zeros((n, HL), jnp.int32),
                "fall_step": jnp.full((n,), -1, jnp.int32)}  # fmt: skip
-        zf, zi = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32)
-        c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, zi, zi, jnp.zeros((n, 2)),
-                   jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key, jnp.int32(0), jnp.int32(0))  # fmt: skip
+        zf, zi, none = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32), jnp.full((n,), -1, jnp.int32)
+        tx = decoder_opt(mods.meta.vae_params)
+        c0 = Carry(s0, jnp.zeros((n, H, 5)), jnp.zeros((n, H)), zf, zi, zi, none, zi, jnp.zeros((n, 4)), none,
+                   mods.meta.vae_params, tx.init(mods.meta.vae_params) if adapt else optax.EmptyState(),
+                   zi, zi, jnp.zeros((n, 2)), jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key,
+                   jnp.int32(0), jnp.int32(0))  # fmt: skip
         true_id, true_target = task.task_id, task.target
 
         def write(table, hl, mask, v):
@@ -193,40 +319,73 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             x, vx = stack.abstract_state(s)
             return jnp.stack([x, vx], -1)
 
+        def finetune_step(c: Carry, z, a_high, sbar, need) -> Carry:
+            """One Adam step of the decoder's task head on the cross-entropy of its logits against
+            the true task, over the episodes deciding now ("finetune_decoder")."""
+
+            def loss(p):
+                logits = vae.apply(p, jax.lax.stop_gradient(z), a_high, sbar, method=V.VAE.decode)[2]
+                ce = -jnp.take_along_axis(jax.nn.log_softmax(logits), true_id[:, None], -1)[:, 0]
+                return jnp.sum(ce * need) / jnp.maximum(jnp.sum(need), 1)
+
+            grads = jax.grad(loss)(c.vae_params)
+            updates, opt = tx.update(grads, c.vae_opt, c.vae_params)
+            new = (optax.apply_updates(c.vae_params, updates), opt)
+            params, opt = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.any(need), a, b), new, (c.vae_params, c.vae_opt))
+            return c._replace(vae_params=params, vae_opt=opt)
+
         def decide(c: Carry, k_act) -> Carry:
             sbar = abstract(c.s)
-            z = vae.apply(mods.meta.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
-            seen = jnp.concatenate([policy_state(sbar, meta_cfg), policy_latent(vae, mods.meta.vae_params, z, meta_cfg)], -1)
+            z = vae.apply(c.vae_params, c.ctx, c.mask, method=V.VAE.encode)[0]
+            seen = jnp.concatenate([policy_state(sbar, meta_cfg), policy_latent(vae, c.vae_params, z, meta_cfg)], -1)
             a_high = policy.act_deterministic(mods.meta.policy, seen)
-            logits = vae.apply(mods.meta.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
+            logits = vae.apply(c.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
             decoded = jnp.argmax(logits, -1).astype(jnp.int32)
-            u = decoded if cfg.channel_source == "model" else true_id
+            need = (c.k_left == 0) & (c.hl < HL)
+            held = hysteresis_step(decoded, c.executed, c.candidate, c.count, cfg.task_switch_threshold, c.hl == 0)
+            executed, candidate, count = jax.tree_util.tree_map(
+                lambda h, o: jnp.where(on("hysteresis"), h, o), held, (decoded, c.candidate, c.count)
+            )
+            lock = goal_lock_step(executed, c.task_counts, c.locked, c.hl, cfg.lock_start_step, cfg.lock_ratio)
+            executed, counts, locked = jax.tree_util.tree_map(
+                lambda h, o: jnp.where(on("goal_lock"), h, o), lock, (executed, c.task_counts, c.locked)
+            )
+            u = executed if cfg.channel_source == "model" else true_id
+            goal_executed = ~T.IS_VELOCITY[u]  # the magnitude is a position (no velocity clip) when the executed task is a goal
+            u = jnp.where(on("route_goal") & goal_executed, true_id, u)
             q_u = stack.task_quantity(c.s, u)
             m_prev = jnp.where((c.hl == 0) | (u != c.u), q_u, c.m)
             m_star = jnp.where(inferred, infer_target(c.ctx, c.mask, u, q_u), true_target)
-            m = residual_magnitude(m_prev, m_star, a_high[:, 0], T.IS_VELOCITY[u], v_lim)
+            m = residual_magnitude(m_prev, m_star, a_high[:, 0], ~goal_executed, v_lim)
             g = smai(u, m)
             p_obs = jnp.concatenate([g, q_u[:, None], (m - q_u)[:, None]], -1)
             p_act = stride.act(c.stride, p_obs, k_act) if adapt else stride.act_deterministic(c.stride, p_obs)
             k = stride_of(p_act, K)
-            need = (c.k_left == 0) & (c.hl < HL)
-            new = (m, u, k, sbar, p_obs, p_act)
-            old = (c.m, c.u, c.k_left, c.sbar0, c.p_obs, c.p_act)
-            m, u, k, sbar, p_obs, p_act = select(need, new, old)
+            new = (m, u, k, sbar, p_obs, p_act, executed, candidate, count, counts, locked)
+            old = (c.m, c.u, c.k_left, c.sbar0, c.p_obs, c.p_act, c.executed, c.candidate, c.count, c.task_counts, c.locked)
+            m, u, k, sbar, p_obs, p_act, executed, candidate, count, counts, locked = select(need, new, old)
             # the decoder's reading is scored in both channel sources (with "oracle" it is not acted on)
             rec = {
                 **c.records,
                 "z": write(c.records["z"], c.hl, need, z),
                 "decoded": write(c.records["decoded"], c.hl, need, decoded),
+                "executed": write(c.records["executed"], c.hl, need, executed),
             }
-            return c._replace(m=m, u=u, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec)
+            c = c._replace(m=m, u=u, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec, executed=executed,
+                           candidate=candidate, count=count, task_counts=counts, locked=locked)  # fmt: skip
+            if not adapt:
+                return c
+            return jax.lax.cond(on("finetune_decoder"), lambda c: finetune_step(c, z, a_high, sbar, need & (c.alive > 0)), lambda c: c, c)
 
         def body_fn(c: Carry) -> Carry:
-            key, k_act, k_upd = jax.random.split(c.key, 3)
+            key, k_act, k_upd, k_ctl = jax.random.split(c.key, 4)
             c = decide(c._replace(key=key), k_act)
             running = c.hl < HL
             obs = controller_obs(x_mode, c.s.obs, c.u, c.m)  # (s, g = smai(u, m)), x as x_mode says
-            ns = stack.step(c.s, controller.act_deterministic(mods.controller, obs))
+            action = jnp.where(
+                on("stochastic_controller"), controller.act(mods.controller, obs, k_ctl), controller.act_deterministic(mods.controller, obs)
+            )
+            ns = stack.step(c.s, action)
             move = running & (c.alive > 0)
             s = select(move, ns, c.s)
             fell = move & (ns.done > 0) & (ns.info["truncation"] == 0)
@@ -264,7 +423,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                               buffer=buf, t=c.t + 1, env_steps=c.env_steps + jnp.sum(move).astype(jnp.int32))  # fmt: skip
 
         c = jax.lax.while_loop(lambda c: jnp.any(c.hl < HL) & (c.t < max_low), body_fn, c0)
-        return c.stride, c.buffer, {**c.records, "task_id": true_id, "target": true_target}, c.env_steps
+        return RunResult(c.stride, c.buffer, {**c.records, "task_id": true_id, "target": true_target}, c.env_steps, c.vae_params)
 
     return DeployProgram(init_stride, run)
 

@@ -1,5 +1,7 @@
 """Deployment: the residual update, the inferred target, stride mapping, eval.json metrics
-against numpy, and that only the stride predictor learns (on the cheap simplified body)."""
+against numpy, that only the stride predictor learns (on the cheap simplified body), and the
+deployment protocols (``DeployConfig.protocol`` / ``leaks``): each switch changes what it names
+and nothing else, by hand and on random modules with the simplified agent as the body."""
 
 import dataclasses
 
@@ -11,8 +13,29 @@ import pytest
 from envs import tasks as T
 from remap_jax import dpmm
 from remap_jax import vae as V
-from remap_jax.config import DeployConfig, LowLevelConfig, SACHParams, env_config, meta_preset
-from remap_jax.deploy import Modules, episode_tasks, infer_target, make_deploy, residual_magnitude, stride_of, summarize
+from remap_jax.config import (
+    LEAKS,
+    ConfigError,
+    DeployConfig,
+    LowLevelConfig,
+    SACHParams,
+    env_config,
+    meta_preset,
+    protocol_config,
+    validate,
+)
+from remap_jax.deploy import (
+    FINETUNED_LAYERS,
+    Modules,
+    episode_tasks,
+    goal_lock_step,
+    hysteresis_step,
+    infer_target,
+    make_deploy,
+    residual_magnitude,
+    stride_of,
+    summarize,
+)
 from remap_jax.meta import MetaModule
 from remap_jax.sac.agent import make_agent
 
@@ -92,8 +115,11 @@ def test_only_the_stride_predictor_changes_during_adaptation():
     before = jax.tree_util.tree_map(np.array, mods)
     st0, buf0 = prog.init_stride(jax.random.PRNGKey(2))
     task = episode_tasks(jax.random.PRNGKey(3), low_cfg.env.tasks, dcfg.adaptation_episodes)
-    st, buf, rec, steps = jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(4), task, True))(mods, st0, buf0)
+    st, buf, rec, steps, vae_params = jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(4), task, True))(mods, st0, buf0)
     for a, b in zip(jax.tree_util.tree_leaves(before), jax.tree_util.tree_leaves(mods), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    # paper_text: the decoder the run hands on is the module's, every leaf
+    for a, b in zip(jax.tree_util.tree_leaves(before.meta.vae_params), jax.tree_util.tree_leaves(vae_params), strict=True):
         np.testing.assert_array_equal(a, np.asarray(b))
     changed = [
         not np.array_equal(a, b)
@@ -108,7 +134,7 @@ def test_only_the_stride_predictor_changes_during_adaptation():
     # the simplified agent cannot fall: no episode has a fall step
     np.testing.assert_array_equal(rec["fall_step"], -1)
     # evaluation: the predictor is frozen
-    st_eval, _, _, _ = jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(5), task, False))(mods, st, buf)
+    st_eval, *_ = jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(5), task, False))(mods, st, buf)
     for a, b in zip(jax.tree_util.tree_leaves(st), jax.tree_util.tree_leaves(st_eval), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
@@ -166,3 +192,167 @@ def test_controller_x_in_deployment_follows_training_or_hides_x_on_velocity():
     assert controller_x(absolute, DeployConfig(controller_x="hidden_on_velocity")) == "hidden_on_velocity"
     with pytest.raises(ConfigError, match=r"deploy\.controller_x"):  # its goal channels were trained on x - m
         controller_x(relative, DeployConfig(controller_x="hidden_on_velocity"))
+
+
+SMALL = DeployConfig(episodes_per_task=2, high_level_steps=6, max_stride=3, seeds=1, adaptation_episodes=2, stride_batch=4,
+                     stride_hidden=(8,))  # fmt: skip
+
+
+def test_hysteresis_by_hand():
+    """The authors' rule on one episode's decoded tasks: the first is executed at once; a new
+    task needs 3 decisions in a row; a return to the executed task clears the candidate."""
+    decoded = [2, 0, 0, 2, 0, 0, 0, 1, 1, 3, 3, 3]
+    expect = [2, 2, 2, 2, 2, 2, 0, 0, 0, 0, 0, 3]
+    ex, cand, cnt = jnp.int32(0), jnp.int32(-1), jnp.int32(0)
+    got = []
+    for i, d in enumerate(decoded):
+        ex, cand, cnt = hysteresis_step(jnp.int32(d), ex, cand, cnt, 3, jnp.asarray(i == 0))
+        got.append(int(ex))
+    assert got == expect
+    # threshold 1: the decoded task is executed at once
+    ex, _, _ = hysteresis_step(jnp.int32(3), jnp.int32(1), jnp.int32(-1), jnp.int32(0), 1, jnp.asarray(False))
+    assert int(ex) == 3
+
+
+def test_goal_lock_by_hand():
+    """From step 3 on, the most executed task locks if it is a goal task with share >= 0.6;
+    velocity tasks never lock; a lock holds whatever is decoded after it."""
+    counts, locked = jnp.zeros((2, 4)), jnp.full((2,), -1, jnp.int32)
+    seq = [[0, 2], [0, 2], [1, 3], [0, 2], [3, 2], [2, 0]]
+    out = []
+    for hl, ex in enumerate(seq):
+        e, counts, locked = goal_lock_step(jnp.asarray(ex, jnp.int32), counts, locked, jnp.int32(hl), 3, 0.6)
+        out.append(np.asarray(e).tolist())
+    # episode 0: at hl 3 counts {0: 3, 1: 1}: share 0.75 -> locked on 0 from then on;
+    # episode 1: velocity forward dominates -> never locked, executes what it is given
+    assert out == [[0, 2], [0, 2], [1, 3], [0, 2], [0, 2], [0, 0]]
+    np.testing.assert_array_equal(locked, [0, -1])
+    # a share below the ratio does not lock: 2 of 4 goal forward
+    c = jnp.asarray([[1.0, 2.0, 0.0, 0.0]])
+    e, _, lk = goal_lock_step(jnp.asarray([0], jnp.int32), c, jnp.asarray([-1], jnp.int32), jnp.int32(10), 3, 0.6)
+    assert int(lk[0]) == -1 and int(e[0]) == 0
+
+
+def test_protocols_validate_and_name_their_switches():
+    assert protocol_config(DeployConfig(), "authors").leaks == LEAKS
+    assert protocol_config(DeployConfig(), "authors", ["route_goal"]).leaks == ("route_goal",)
+    strict = protocol_config(DeployConfig(), "strict")
+    assert (strict.target_source, strict.channel_source, strict.leaks) == ("inferred", "model", ())
+    with pytest.raises(ConfigError, match="leaks"):
+        protocol_config(DeployConfig(), "paper_text", ["route_goal"])
+    with pytest.raises(ConfigError, match=r"leaks\[0\]"):
+        protocol_config(DeployConfig(), "authors", ["peek"])
+    with pytest.raises(ConfigError, match="at most once"):
+        protocol_config(DeployConfig(), "authors", ["route_goal", "route_goal"])
+    with pytest.raises(ConfigError, match="protocol"):
+        validate(DeployConfig(protocol="strict"))  # the true target as m* is not strict
+    with pytest.raises(ConfigError, match="lock_ratio"):
+        validate(DeployConfig(lock_ratio=1.5))
+
+
+def _run(dcfg, mods, meta_cfg, low_cfg, adapt, key=4):
+    prog = make_deploy(meta_cfg, low_cfg, dcfg)
+    st, buf = prog.init_stride(jax.random.PRNGKey(2))
+    task = episode_tasks(jax.random.PRNGKey(3), low_cfg.env.tasks, dcfg.episodes_per_task)
+    return jax.jit(lambda m, s, b: prog.run(m, s, b, jax.random.PRNGKey(key), task, adapt))(mods, st, buf), task
+
+
+def _leaves(tree):
+    return jax.tree_util.tree_flatten_with_path(tree)[0]
+
+
+def test_finetune_decoder_changes_only_the_task_head_and_only_while_adapting():
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    before = jax.tree_util.tree_map(np.array, mods.meta.vae_params)
+    cfg = protocol_config(SMALL, "authors", ["finetune_decoder"])
+    res, _ = _run(cfg, mods, meta_cfg, low_cfg, adapt=True)
+    changed = {jax.tree_util.keystr(p) for (p, a), (_, b) in zip(_leaves(before), _leaves(res.vae_params), strict=True)
+               if not np.array_equal(a, np.asarray(b))}  # fmt: skip
+    trained = {jax.tree_util.keystr(p) for p, _ in _leaves(before) if any(getattr(k, "key", None) in FINETUNED_LAYERS for k in p)}
+    assert len(trained) == 2 * len(FINETUNED_LAYERS)  # kernel and bias of each
+    assert changed == trained
+    # the module passed in is untouched
+    for (_, a), (_, b) in zip(_leaves(before), _leaves(mods.meta.vae_params), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+    # without adaptation (evaluation) nothing changes, fine-tuning on or not
+    res_eval, _ = _run(cfg, mods, meta_cfg, low_cfg, adapt=False)
+    for (_, a), (_, b) in zip(_leaves(before), _leaves(res_eval.vae_params), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b))
+
+
+def test_finetuned_decoder_learns_the_true_task():
+    """The fine-tuned task head reads the true tasks better: evaluation episodes decode them
+    more often with the decoder an adaptation fine-tuned (32 episodes of 50 decisions) than with
+    the module's random one (0.36 against 0.66 when written)."""
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    cfg = dataclasses.replace(protocol_config(SMALL, "authors", ["finetune_decoder"]), finetune_lr=3e-3, high_level_steps=50,
+                              episodes_per_task=8)  # fmt: skip
+    res, task = _run(cfg, mods, meta_cfg, low_cfg, adapt=True)
+    tuned = mods._replace(meta=mods.meta._replace(vae_params=res.vae_params))
+
+    def accuracy(m):
+        r, _ = _run(cfg, m, meta_cfg, low_cfg, adapt=False, key=7)
+        return float(np.mean(np.asarray(r.records["decoded"]) == np.asarray(task.task_id)[:, None]))
+
+    before, after = accuracy(mods), accuracy(tuned)
+    assert after > before + 0.2, (before, after)
+
+
+def test_route_goal_sends_executed_goal_tasks_to_the_true_channel():
+    """With ``route_goal`` the channel is the true task wherever the executed task is a goal
+    task, else the executed task; without it the channel is the executed (= decoded) task."""
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    plain, _ = _run(SMALL, mods, meta_cfg, low_cfg, adapt=False)
+    routed, task = _run(protocol_config(SMALL, "authors", ["route_goal"]), mods, meta_cfg, low_cfg, adapt=False)
+    r0, r1 = jax.tree_util.tree_map(np.asarray, plain.records), jax.tree_util.tree_map(np.asarray, routed.records)
+    np.testing.assert_array_equal(r0["channel"], r0["decoded"])
+    np.testing.assert_array_equal(r0["executed"], r0["decoded"])
+    true = np.broadcast_to(np.asarray(task.task_id)[:, None], r1["executed"].shape)
+    goal = ~np.asarray(T.IS_VELOCITY)[r1["executed"]]
+    np.testing.assert_array_equal(r1["channel"], np.where(goal, true, r1["executed"]))
+    # random modules decode some goal tasks of velocity episodes and the reverse: the case is exercised
+    assert goal.any() and (~goal).any()
+
+
+def test_stochastic_controller_samples_and_the_mean_is_reproducible():
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    det = [np.asarray(_run(SMALL, mods, meta_cfg, low_cfg, adapt=False, key=k)[0].records["x"]) for k in (4, 9)]
+    np.testing.assert_array_equal(det[0][:, 0], det[1][:, 0])  # the first stride: same state, same mean action
+    cfg = protocol_config(SMALL, "authors", ["stochastic_controller"])
+    sto = np.asarray(_run(cfg, mods, meta_cfg, low_cfg, adapt=False, key=4)[0].records["x"])
+    assert not np.allclose(sto[:, 0], det[0][:, 0])
+
+
+def test_hysteresis_and_lock_in_the_loop_follow_the_rules_on_the_decoded_tasks():
+    """In the closed loop the executed tasks are the hand rules applied to the decoded ones."""
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    cfg = dataclasses.replace(protocol_config(SMALL, "authors", ["hysteresis", "goal_lock"]), lock_start_step=2, high_level_steps=8)
+    res, _ = _run(cfg, mods, meta_cfg, low_cfg, adapt=False)
+    dec, ex = np.asarray(res.records["decoded"]), np.asarray(res.records["executed"])
+    n, hl = dec.shape
+    e, cand, cnt = jnp.zeros((n,), jnp.int32), jnp.full((n,), -1, jnp.int32), jnp.zeros((n,), jnp.int32)
+    counts, locked = jnp.zeros((n, 4)), jnp.full((n,), -1, jnp.int32)
+    for t in range(hl):
+        e, cand, cnt = hysteresis_step(jnp.asarray(dec[:, t]), e, cand, cnt, cfg.task_switch_threshold, jnp.asarray(t == 0))
+        e_locked, counts, locked = goal_lock_step(e, counts, locked, jnp.int32(t), cfg.lock_start_step, cfg.lock_ratio)
+        np.testing.assert_array_equal(ex[:, t], e_locked)
+        e = e_locked
+
+
+def test_leaks_as_data_equal_leaks_as_config():
+    """A protocol's leaks given as ``run``'s traced switches to the program of the default
+    config give the records (and the fine-tuned decoder) of the program built with the leaks."""
+    from remap_jax.deploy import leak_switches, program_config
+
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    cfg = protocol_config(SMALL, "authors", ["finetune_decoder", "hysteresis", "route_goal"])
+    assert program_config(cfg) == program_config(protocol_config(SMALL, "strict")) == program_config(SMALL)
+    task = episode_tasks(jax.random.PRNGKey(3), low_cfg.env.tasks, SMALL.episodes_per_task)
+    out = []
+    for c, sw in ((cfg, None), (program_config(cfg), leak_switches(cfg.leaks))):
+        prog = make_deploy(meta_cfg, low_cfg, c)
+        st, buf = prog.init_stride(jax.random.PRNGKey(2))
+        out.append(jax.jit(lambda m, s, b, prog=prog, sw=sw: prog.run(m, s, b, jax.random.PRNGKey(4), task, True, None, sw))(mods, st, buf))
+    for a, b in zip(jax.tree_util.tree_leaves((out[0].records, out[0].vae_params)), jax.tree_util.tree_leaves((out[1].records, out[1].vae_params)),
+                    strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

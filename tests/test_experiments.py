@@ -44,9 +44,10 @@ def test_pipeline_stage_records_a_given_module_in_a_fresh_folder(tmp_path):
 
 @pytest.mark.mjx
 @pytest.mark.xdist_group("halfcheetah")
-def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
+def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys, monkeypatch):
     """Every stage on the smoke preset (meta, low-level, deploy in both target modes, report);
-    a second run skips them all and changes nothing."""
+    a second run skips them all and changes nothing; then a row of deploy_protocols.py on the
+    pipeline's modules (the authors' protocol on the paper's targets)."""
     out = tmp_path / "pipe"
     argv = ["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah", "--train", "all"]
     # out of time before the first training stage: the report says so and nothing else ran
@@ -98,6 +99,37 @@ def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys):
     pipeline.main(argv)
     assert capsys.readouterr().out.count("done already, skipped") >= 4
     assert {p: p.stat().st_mtime_ns for p in out.rglob("DONE.json")} == stamps
+
+    # the pipeline's modules deployed with the authors' protocol on the paper's 12 targets, as a
+    # row of deploy_protocols.py; its eval.json names the protocol and every switch
+    import deploy_eval
+    import deploy_protocols
+
+    from remap_jax.config import LEAKS, TASK_NAMES, ConfigError
+    from remap_jax.deploy import PAPER_TARGETS
+
+    mods = ["--agent", "halfcheetah", "--meta", str(out / "meta" / "run"), "--low", str(out / "low_level" / "halfcheetah" / "run")]
+    argv = ["--preset", "smoke", *mods, "--out", str(tmp_path / "prot"), "--rows", "authors, paper's targets", "--no-docs"]
+    res = deploy_protocols.main(argv)
+    ev = json.loads((tmp_path / "prot" / "authors_paper_s_targets" / "halfcheetah" / "task" / "eval.json").read_text())
+    assert ev == json.loads(json.dumps(res["authors, paper's targets"]))
+    assert ev["protocol"] == "authors" and ev["leaks"] == list(LEAKS) and ev["decoder_finetuned"] and ev["lock_start_step"] == 55
+    # 2 episodes per task at the smoke preset: each task's first two of the paper's targets
+    assert [ev["per_task"][n]["targets"] for n in TASK_NAMES] == [[pytest.approx(v) for v in t[:2]] for t in PAPER_TARGETS]
+    md = (tmp_path / "prot" / "halfcheetah" / "protocols.md").read_text()
+    assert "| paper (its figure) | 2.16 |" in md and "| authors, paper's targets |" in md
+    # a second run reads the finished row instead of deploying again
+    monkeypatch.setattr(deploy_protocols, "deploy", lambda *a, **k: pytest.fail("a finished row was deployed again"))
+    assert deploy_protocols.main(argv)["authors, paper's targets"]["goal_mse_mean"] == ev["goal_mse_mean"]
+    # deploy_eval refuses to overwrite a deployment, and "strict" with the true target, before anything runs
+    again = ["--preset", "smoke", *mods, "--out", str(tmp_path / "prot" / "authors_paper_s_targets"), "--protocol", "authors"]
+    with pytest.raises(ConfigError, match="overwritten"):
+        deploy_eval.main([*again, "--modes", "task"])
+    with pytest.raises(ConfigError, match="strict"):
+        deploy_eval.main(["--preset", "smoke", *mods, "--out", str(tmp_path / "strict"), "--protocol", "strict", "--modes", "task"])
+    with pytest.raises(ConfigError, match="leaks"):
+        deploy_eval.main(["--preset", "smoke", *mods, "--out", str(tmp_path / "leak"), "--leaks", "route_goal"])
+    assert not (tmp_path / "strict").exists() and not (tmp_path / "leak").exists()
 
 
 def test_pipeline_group_stage_wiring(tmp_path, monkeypatch):

@@ -1,0 +1,119 @@
+"""Deployment protocols side by side on one body: what the paper's numbers rest on.
+
+    python experiments/deploy_protocols.py --agent halfcheetah --meta checkpoints/meta --low checkpoints/halfcheetah \\
+        --preset cpu --out runs/protocols
+
+Runs :func:`deploy_eval.deploy` once per row, each into ``OUT/<agent>/<row>/`` (its
+``eval.json`` and figures), then writes ``OUT/<agent>/protocols.json`` and the table
+``OUT/<agent>/protocols.md`` (and, unless ``--no-docs``, into ``docs/results.md``):
+
+* the paper's own numbers (HalfCheetah only);
+* ``paper_text``, ``authors`` (all of its leaks) and ``strict`` (the inferred target), each on
+  the paper's 12 targets (:data:`remap_jax.deploy.PAPER_TARGETS`) and on targets sampled from
+  the task ranges;
+* the per-point ablation: ``authors`` with one leak at a time, on sampled targets.
+
+Every row uses the preset's deploy config (seeds, episodes, adaptation) and the same seed;
+the scalars are means over the seeds with their spread (std over seeds).  ``--rows`` picks a
+subset (names as in the table); a row whose ``eval.json`` exists is read, not rerun, so an
+interrupted comparison goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from deploy_eval import deploy
+
+from remap_jax.checkpoint import write_json
+from remap_jax.cli import main_guard, parse
+from remap_jax.config import BODIES, LEAKS, ConfigError, DeployConfig, deploy_preset, protocol_config
+from remap_jax.deploy import PAPER_HALFCHEETAH, PAPER_TARGETS
+from remap_jax.runlog import markdown_table, update_markdown_section
+
+DOCS = Path(__file__).resolve().parent.parent / "docs" / "results.md"
+METRICS = ("goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final", "task_accuracy", "fall_rate")
+
+
+def rows_of(base: DeployConfig) -> dict[str, tuple[DeployConfig, bool]]:
+    """Row name -> (its deploy config, on the paper's targets)."""
+    rows: dict[str, tuple[DeployConfig, bool]] = {}
+    for protocol in ("paper_text", "authors", "strict"):
+        cfg = protocol_config(base, protocol)
+        rows[f"{protocol}, paper's targets"] = (cfg, True)
+        rows[f"{protocol}, sampled"] = (cfg, False)
+    for leak in LEAKS:
+        rows[f"authors: {leak} only, sampled"] = (protocol_config(base, "authors", [leak]), False)
+    return rows
+
+
+def slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_").replace("__", "_")
+
+
+def table(agent: str, results: dict[str, dict]) -> str:
+    """The markdown table of the rows (mean +- std over seeds)."""
+
+    def cell(ev, k):
+        return f"{ev[k]:.3g} +- {ev[k + '_std']:.2g}"
+
+    t = []
+    if agent == "halfcheetah":
+        t.append({"row": "paper (its figure)", **{k: f"{PAPER_HALFCHEETAH[k]:g}" if k in PAPER_HALFCHEETAH else "" for k in METRICS}})
+    for name, ev in results.items():
+        t.append({"row": name, **{k: cell(ev, k) for k in METRICS}})
+    header = {"row": "", **{k: k.replace("_", " ") for k in METRICS}}
+    return markdown_table([{header[k]: r[k] for k in header} for r in t], list(header.values()))
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    def add(p):
+        p.add_argument("--agent", required=True, choices=BODIES)
+        p.add_argument("--meta", required=True, help="meta_train run dir (or its meta_module/)")
+        p.add_argument("--low", required=True, help="the body's controller run dir (or its controller/)")
+        p.add_argument("--rows", nargs="+", default=None, help="a subset of the rows, by name")
+        p.add_argument("--no-docs", action="store_true")
+
+    run, base, ns = parse(argv, "deploy_protocols.py", lambda ns: deploy_preset(ns.preset), add)
+    rows = rows_of(base)
+    if ns.rows is not None:
+        unknown = [r for r in ns.rows if r not in rows]
+        if unknown:
+            raise ConfigError("rows", tuple(unknown), f"names among {list(rows)}")
+        rows = {r: rows[r] for r in ns.rows}
+    out = Path(run.out) / ns.agent
+    results = {}
+    for name, (cfg, paper_targets) in rows.items():
+        mode = "inferred" if cfg.protocol == "strict" else "task"
+        done = Path(run.out) / slug(name) / ns.agent / mode / "eval.json"
+        if done.exists():
+            results[name] = json.loads(done.read_text())
+            continue
+        print(f"== {name}", flush=True)
+        res = deploy(
+            cfg, ns.agent, ns.meta, ns.low, Path(run.out) / slug(name), (mode,), PAPER_TARGETS if paper_targets else None, run.seed
+        )
+        results[name] = res[mode]
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "protocols.json", {"agent": ns.agent, "preset": run.preset, "seed": run.seed, "meta": ns.meta, "low": ns.low,
+                                        "rows": {n: {k: results[n][k] for k in (*METRICS, *(m + "_std" for m in METRICS))}
+                                                 | {"protocol": results[n]["protocol"], "leaks": results[n]["leaks"],
+                                                    "targets_given": results[n]["targets_given"]} for n in results}})  # fmt: skip
+    first = next(iter(results.values()))
+    caption = (f"`experiments/deploy_protocols.py --agent {ns.agent} --preset {run.preset}` on {first['device']}: "
+               f"{first['seeds']} seeds x {first['episodes_per_task']} episodes per task, {first['horizon']} high-level steps, "
+               f"seed {run.seed}; mean +- std over seeds.\n\n")  # fmt: skip
+    md = caption + table(ns.agent, results)
+    (out / "protocols.md").write_text(md + "\n")
+    if not ns.no_docs:
+        update_markdown_section(DOCS, f"Deployment protocols, {ns.agent}, `{run.preset}` deploy preset", md)
+    print(md)
+    return results
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)
