@@ -61,12 +61,36 @@ def parse(
     return run, cfg, ns
 
 
+DEBUG_ENV = "REMAP_JAX_DEBUG"  # set to 1: errors a user can cause come with their traceback
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The errors a user's input or files cause (a config, a run folder, a checkpoint, a run
+    that diverged): :func:`main_guard` reports them in one line."""
+    from remap_jax.checkpoint import CheckpointError
+    from remap_jax.driver import DivergedError
+    from remap_jax.runlog import RunDirError
+
+    return (ConfigError, RunDirError, CheckpointError, DivergedError)
+
+
+def error_line(e: BaseException, limit: int = 400) -> str:
+    """``error: <first line of the message>``, cut at ``limit`` characters (a corrupt checkpoint's
+    message may carry a whole TensorStore spec)."""
+    first = (str(e).strip().splitlines() or [type(e).__name__])[0]
+    return f"error: {first if len(first) <= limit else first[:limit] + ' ...'}"
+
+
 def main_guard(main: Callable[[Sequence[str] | None], Any]) -> None:
-    """Run ``main`` and turn config errors into a one-line message and exit code 2."""
+    """Run ``main``; an error a user can cause (:func:`user_errors`) becomes one line on stderr
+    and exit code 2 (with ``REMAP_JAX_DEBUG=1`` it is raised with its traceback)."""
+    import os
     import sys
 
     try:
         main(None)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except user_errors() as e:
+        if os.environ.get(DEBUG_ENV, "") not in ("", "0"):
+            raise
+        print(f"{error_line(e)}  ({DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
         raise SystemExit(2) from e

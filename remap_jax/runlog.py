@@ -93,6 +93,8 @@ class RunDir:
         cfg_file = self.path / "config.json"
         if cfg_file.exists() and not resume:
             raise RunDirError(f"{self.path} already holds a run (config.json); pass --resume to continue it or choose another --out")
+        if resume and not cfg_file.exists():
+            raise RunDirError(f"--resume: {self.path} holds no run (no config.json); check the path, or leave out --resume to start one")
         self.path.mkdir(parents=True, exist_ok=True)
         self.config = to_dict(config)
         if resume and cfg_file.exists():

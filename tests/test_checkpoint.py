@@ -224,3 +224,41 @@ def test_a_field_missing_from_a_nested_saved_config_takes_its_parent_fields_defa
     del old["sac"]["prefill_policy"]
     assert from_dict(MetaConfig, old) == meta_preset("smoke")
     assert from_dict(MetaConfig, old).sac.prefill_policy == "initial"
+
+
+def test_errors_a_user_causes_are_one_line_and_exit_code_2(tmp_path, capsys, monkeypatch):
+    """main_guard: a config, run-folder, checkpoint or divergence error is one line on stderr
+    and rc 2; REMAP_JAX_DEBUG=1 raises it with its traceback; other errors pass through.  A
+    --resume into a folder without a run is refused before the folder is made."""
+    from remap_jax.checkpoint import CheckpointCorruptError
+    from remap_jax.cli import DEBUG_ENV, main_guard
+    from remap_jax.config import ConfigError
+    from remap_jax.driver import DivergedError
+    from remap_jax.runlog import RunDir, RunDirError
+
+    monkeypatch.delenv(DEBUG_ENV, raising=False)
+    long_spec = "x" * 5000
+    cases = [ConfigError("sac.gamma", 1.5, "a number in [0, 1)"), RunDirError("runs/a already holds a run"),
+             CheckpointCorruptError(f"checkpoint step 8 in runs/a is corrupt: {long_spec}\nmore lines"),
+             DivergedError("train: critic_loss is nan at step 40")]  # fmt: skip
+    for err in cases:
+
+        def main(argv, err=err):
+            raise err
+
+        with pytest.raises(SystemExit) as exit_:
+            main_guard(main)
+        assert exit_.value.code == 2
+        line = capsys.readouterr().err
+        assert line.count("\n") == 1 and line.startswith("error: ") and str(err).splitlines()[0][:100] in line
+        assert len(line) < 500 and DEBUG_ENV in line
+    monkeypatch.setenv(DEBUG_ENV, "1")
+    with pytest.raises(DivergedError):
+        main_guard(lambda argv: (_ for _ in ()).throw(cases[-1]))
+    monkeypatch.delenv(DEBUG_ENV)
+    with pytest.raises(KeyError):  # a bug is not a user's error: its traceback stays
+        main_guard(lambda argv: {}["missing"])
+
+    with pytest.raises(RunDirError, match="holds no run"):
+        RunDir(tmp_path / "typo", {"a": 1}, resume=True, tensorboard=False)
+    assert not (tmp_path / "typo").exists()
