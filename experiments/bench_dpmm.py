@@ -31,7 +31,7 @@ from sklearn.mixture import BayesianGaussianMixture
 
 from remap_jax import dpmm
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import DPMMConfig, DPMMHParams
 from remap_jax.runlog import device_name, markdown_table, update_markdown_section
 
@@ -158,7 +158,7 @@ def write_docs(rows: list[dict], preset: str) -> str:
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     def add(p):
         p.add_argument("--k-max", type=int, default=16)
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/benchmarks.md")
         p.add_argument("--sklearn-max-n", type=int, default=None, help="run scikit-learn only up to this N")
         p.add_argument("--max-n", type=int, default=None, help="skip the preset's mixtures with more points")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_dpmm.json")
@@ -182,7 +182,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         print(line, flush=True)
         write_json(out / "bench_dpmm.json", rows)
     print(markdown_table(rows, COLUMNS))
-    if not ns.no_docs:
+    if ns.docs:
         write_docs(rows, run.preset)
     return rows
 

@@ -24,7 +24,7 @@ import envs
 from envs.simplified import PointState, point_step
 from envs.wrappers import random_action_scan
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import ALL_ENVS, ConfigError
 from remap_jax.runlog import device_name, markdown_table, time_calls, update_markdown_section
 
@@ -96,7 +96,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--steps", type=int, default=None)
         p.add_argument("--repeats", type=int, default=3)
         p.add_argument("--variants", nargs="+", default=list(VARIANTS[:3]), choices=VARIANTS, help="what to time (bench_env)")
-        p.add_argument("--no-docs", action="store_true", help="do not update docs/benchmarks.md")
+        add_docs_flags(p, "docs/benchmarks.md")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_envs.json (e.g. one from a GPU)")
 
     run, _, ns = parse(argv, "bench_envs.py", None, add)
@@ -123,7 +123,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             flush=True,
         )
         write_json(out / "bench_envs.json", rows)
-    if not ns.no_docs:
+    if ns.docs:
         write_docs(rows, run.preset)
     return rows
 

@@ -9,7 +9,7 @@ env steps/s and gradient updates/s; for the bodies one after another: the sum of
 seconds; for the group: its seconds per chunk of every body's ``--steps``, so the speed-up is
 the sum over the group's time at equal env steps and equal updates per body.  The settings
 are each body's preset (the SAC settings are the same for all).  Rows go to
-``OUT/bench_group.json``; the table to ``docs/benchmarks.md`` (``--no-docs`` to skip).
+``OUT/bench_group.json``; the table to ``docs/benchmarks.md`` (with ``--docs``).
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import jax
 import numpy as np
 
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import BODIES, ConfigError, SACHParams, low_level_group_preset
 from remap_jax.lowlevel import make_low_level
 from remap_jax.lowlevel_group import make_low_level_group
@@ -62,7 +62,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--agents", nargs="+", default=list(BODIES), choices=BODIES)
         p.add_argument("--steps", type=int, default=20, help="vectorized env steps per timed chunk")
         p.add_argument("--repeats", type=int, default=3)
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/benchmarks.md")
         p.add_argument("--docs-from", default=None, help="only write the docs table from a saved bench_group.json")
 
     run, _, ns = parse(argv, "bench_group.py", None, add)
@@ -108,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     write_json(out / "bench_group.json", rows)
     body = table(rows)
     print(body)
-    if not ns.no_docs:
+    if ns.docs:
         update_markdown_section(DOCS, f"bench_group_{run.preset} {dev}", body, title="Benchmarks")
     return rows
 

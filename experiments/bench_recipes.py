@@ -12,7 +12,7 @@ name works).  Rows (per body and recipe: env steps, gradient updates, the last t
 tracking error, each evaluation's mean final error over the test commands, its fall rate and
 the seconds it came at) go to ``OUT/bench_recipes.json``, one plot per body to
 ``OUT/recipes_<agent>.png`` (tracking error against seconds, a line per recipe, the fixed-command
-errors as points), the table to ``docs/benchmarks.md`` (``--no-docs`` to skip). The evaluations'
+errors as points), the table to ``docs/benchmarks.md`` (with ``--docs``). The evaluations'
 own seconds are not counted as training seconds.
 """
 
@@ -29,7 +29,7 @@ import matplotlib
 import numpy as np
 
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import BODIES, PRESETS, ConfigError, SACHParams, low_level_preset
 from remap_jax.lowlevel import FINAL_STEPS, TEST_COMMANDS, evaluate_on_commands, make_low_level, make_low_level_eval
 from remap_jax.runlog import device_name, markdown_table, update_markdown_section
@@ -110,7 +110,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--eval-steps", type=int, default=400)
         p.add_argument("--eval-episodes", type=int, default=4)
         p.add_argument("--chunk-steps", type=int, default=None, help="vectorized steps between logs (default: the preset's)")
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/benchmarks.md")
 
     run, _, ns = parse(argv, "bench_recipes.py", None, add)
     if ns.seconds <= 0 or ns.evals < 1 or ns.eval_steps < 1 or ns.eval_episodes < 1:
@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         plot(agent, results, out)
     body = table(rows)
     print(body)
-    if not ns.no_docs:
+    if ns.docs:
         update_markdown_section(DOCS, f"bench_recipes {dev}", body, title="Benchmarks")
     return rows
 

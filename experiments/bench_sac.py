@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import BODIES, PLACEMENTS, PREFILL_POLICIES, STD_HEADS, SACConfig, SACHParams, env_config
 from remap_jax.runlog import device_name, markdown_table, update_markdown_section
 from remap_jax.sac.train import make_train
@@ -187,7 +187,7 @@ def scaling(ns, s: dict, run, out: Path) -> list[dict]:
                 print(json.dumps(row), flush=True)
                 rows.append(row)
                 write_json(out / "bench_sac_scaling.json", rows)
-    if not ns.no_docs:
+    if ns.docs:
         print(write_scaling_docs(rows, run.preset))
     return rows
 
@@ -214,7 +214,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--env-steps", type=int, default=None)
         p.add_argument("--evals", type=int, default=None, help="evaluations per run (default: the preset's)")
         p.add_argument("--no-brax", action="store_true", help="our trainer only")
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/benchmarks.md")
         p.add_argument(
             "--docs-from",
             nargs="+",
@@ -276,7 +276,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
                 print(json.dumps({"env": name, "updates": u, "brax": row["brax"]}), flush=True)
             rows.append(row)
             write_json(out / "bench_sac.json", rows)
-    if not ns.no_docs and not ns.no_brax:
+    if ns.docs and not ns.no_brax:
         print(write_docs(rows, run.preset))
     return rows
 

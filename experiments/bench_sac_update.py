@@ -32,7 +32,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 
 FLAG_SETS = {
     "default": "",
@@ -141,7 +141,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--flag-sets", nargs="+", default=list(FLAG_SETS), choices=list(FLAG_SETS))
         p.add_argument("--unrolls", nargs="+", type=int, default=[1, 8])
         p.add_argument("--repeats", type=int, default=5)
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/benchmarks.md")
         p.add_argument("--stacked-only", action="store_true", help="only flat Adam with and without stacked critics (a table of its own)")
         p.add_argument("--child", default=None, help=argparse.SUPPRESS)
 
@@ -165,7 +165,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         rows += json.loads(part.read_text())
         part.unlink()
         (out / "bench_sac_update.json").write_text(json.dumps(rows, indent=1))
-    if rows and not ns.no_docs:
+    if rows and ns.docs:
         # the --stacked-only tables are kept per device (the full table keeps its older, device-less key)
         section = f"bench_sac_update_{ns.preset}" + (f"_stacked {rows[0]['device']}" if ns.stacked_only else "")
         print(write_docs(rows, ns.preset, section))

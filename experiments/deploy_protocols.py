@@ -5,7 +5,7 @@
 
 Runs :func:`deploy_eval.deploy` once per row, each into ``OUT/<agent>/<row>/`` (its
 ``eval.json`` and figures), then writes ``OUT/<agent>/protocols.json`` and the table
-``OUT/<agent>/protocols.md`` (and, unless ``--no-docs``, into ``docs/results.md``):
+``OUT/<agent>/protocols.md`` (and, with ``--docs``, into ``docs/results.md``):
 
 * the paper's own numbers (HalfCheetah only);
 * ``paper_text``, ``authors`` (all of its leaks) and ``strict`` (the inferred target), each on
@@ -29,7 +29,7 @@ from pathlib import Path
 from deploy_eval import deploy
 
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import BODIES, LEAKS, ConfigError, DeployConfig, deploy_preset, protocol_config
 from remap_jax.deploy import PAPER_HALFCHEETAH, PAPER_TARGETS
 from remap_jax.runlog import markdown_table, update_markdown_section
@@ -75,7 +75,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--meta", required=True, help="meta_train run dir (or its meta_module/)")
         p.add_argument("--low", required=True, help="the body's controller run dir (or its controller/)")
         p.add_argument("--rows", nargs="+", default=None, help="a subset of the rows, by name")
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/results.md")
 
     run, base, ns = parse(argv, "deploy_protocols.py", lambda ns: deploy_preset(ns.preset), add)
     rows = rows_of(base)
@@ -108,7 +108,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
                f"seed {run.seed}; mean +- std over seeds.\n\n")  # fmt: skip
     md = caption + table(ns.agent, results)
     (out / "protocols.md").write_text(md + "\n")
-    if not ns.no_docs:
+    if ns.docs:
         update_markdown_section(DOCS, f"Deployment protocols, {ns.agent}, `{run.preset}` deploy preset", md)
     print(md)
     return results

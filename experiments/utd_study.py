@@ -13,7 +13,7 @@ already finished there is read, not run again (a stopped one resumes); a run tha
 update-to-data ratio is ``U / N`` and the transitions sampled per env step ``U * B / N``.  The
 table (training tracking error and reward averaged over three equal windows of env steps, the
 fixed-command errors of ``eval_commands.json``, wall time, and the mean over seeds per setting)
-goes to ``OUT/utd_study.json`` and, unless ``--no-docs``, to ``docs/results.md`` (section
+goes to ``OUT/utd_study.json`` and, with ``--docs``, to ``docs/results.md`` (section
 ``utd_study_{agent}_{platform}``).  Settings are
 shapes of the jitted program (static config), so they run one after another, not vmapped.
 """
@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from remap_jax.checkpoint import write_json
-from remap_jax.cli import main_guard, parse
+from remap_jax.cli import add_docs_flags, main_guard, parse
 from remap_jax.config import BODIES, TASK_NAMES, ConfigError, LowLevelConfig, low_level_preset, validate
 from remap_jax.driver import DivergedError
 from remap_jax.plots import read_metrics
@@ -137,7 +137,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--agent", required=True, choices=BODIES)
         p.add_argument("--settings", nargs="+", default=["1:256", "4:256", "16:256", "4:1024"], help="UPDATES:BATCH per run")
         p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-        p.add_argument("--no-docs", action="store_true")
+        add_docs_flags(p, "docs/results.md")
 
     run, base, ns = parse(argv, "utd_study.py", lambda ns: low_level_preset(ns.preset, ns.agent), add)
     settings = [parse_setting(s) for s in ns.settings]
@@ -160,7 +160,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
                 rows.append({"updates": u, "batch": b, "seed": seed, "diverged": str(e)})
             print(json.dumps(rows[-1]), flush=True)
             write_json(out / "utd_study.json", rows)
-    if not ns.no_docs:
+    if ns.docs:
         body = write_docs(rows, base, run.preset)
         platforms = "_".join(sorted({r["platform"] for r in rows if "platform" in r})) or "none"
         update_markdown_section(DOCS, f"utd_study_{base.env.name}_{platforms}", body)

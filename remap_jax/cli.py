@@ -61,6 +61,13 @@ def parse(
     return run, cfg, ns
 
 
+def add_docs_flags(p: argparse.ArgumentParser, doc: str = "docs/benchmarks.md") -> None:
+    """``--docs``: write the script's table into the tracked ``doc`` (only when asked, so a trial
+    run leaves the docs as they are); ``--no-docs``, the default, kept for older commands."""
+    p.add_argument("--docs", action="store_true", help=f"write the table into {doc}")
+    p.add_argument("--no-docs", action="store_true", help=f"leave {doc} as it is (the default)")
+
+
 DEBUG_ENV = "REMAP_JAX_DEBUG"  # set to 1: errors a user can cause come with their traceback
 
 

@@ -63,3 +63,25 @@ def test_documented_command_parses(where, script, args, monkeypatch):
             mod.main(shlex.split(args))
         except SystemExit as e:  # argparse / tyro reject the flags
             raise AssertionError(f"{where}: `python experiments/{script}.py {args}` does not parse") from e
+
+
+DOC_WRITERS = {"bench_dpmm": "", "bench_envs": "", "bench_group": "", "bench_recipes": "", "bench_sac": "", "bench_sac_update": "",
+               "utd_study": "--agent hopper", "deploy_protocols": "--agent hopper --meta m --low l"}  # fmt: skip
+
+
+@pytest.mark.parametrize("script", sorted(DOC_WRITERS))
+def test_scripts_write_the_tracked_docs_only_with_docs(script, monkeypatch):
+    """Every script that can write a table into docs/ does so only when given ``--docs``
+    (``--no-docs``, the default, still parses)."""
+    mod = importlib.import_module(script)
+    real, seen = mod.parse, []
+
+    def parse_then_stop(*a, **kw):
+        seen.append(real(*a, **kw)[2])
+        raise _Parsed
+
+    monkeypatch.setattr(mod, "parse", parse_then_stop)
+    for extra, wanted in (("", False), ("--no-docs", False), ("--docs", True)):
+        with pytest.raises(_Parsed):
+            mod.main(shlex.split(f"--out o {DOC_WRITERS[script]} {extra}"))
+        assert seen[-1].docs is wanted
