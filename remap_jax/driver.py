@@ -98,7 +98,8 @@ def run_chunks(
     to ``rd.log`` with the wall time; the state is checkpointed every ``checkpoint_every``
     chunks, at the end, and before ``max_wall_s`` (this process's seconds) runs out.  The logged
     wall time goes on from ``wall_s`` (a resumed run's :attr:`Resumed.wall_s`; 0 for a fresh
-    run or one that goes on from a saved module), so it counts the whole run.  A non-finite
+    run or one that goes on from a saved module), so it counts the whole run; rows logged after
+    ``start`` by a killed run are dropped first (:meth:`RunDir.cut_after`).  A non-finite
     value under ``finite_keys`` raises :class:`DivergedError` without checkpointing the bad
     state.  ``extra(state)`` adds values (e.g. env steps) to the checkpoint's metadata;
     ``stop(state)`` ends the run early (after a checkpoint), e.g. once a curriculum has run its
@@ -107,6 +108,7 @@ def run_chunks(
     t0 = time.perf_counter() - wall_s
     limit = None if max_wall_s is None else time.perf_counter() + max_wall_s
     done = start
+    rd.cut_after(start * steps_per_chunk)  # a resumed run logs each step once
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"), TimeElapsedColumn(),
                TimeRemainingColumn())  # fmt: skip
     with Progress(*columns) as progress:

@@ -130,6 +130,24 @@ class RunDir:
                     self._tb.add_scalar(k, v, int(step))
             self._tb.flush()
 
+    def cut_after(self, step: int) -> int:
+        """Drop the rows after ``step`` (those a killed run logged after its last checkpoint, which
+        its resume logs again): ``metrics.jsonl`` is rewritten without them and TensorBoard hides
+        them (``purge_step``).  Returns how many rows were dropped."""
+        path = self.path / "metrics.jsonl"
+        self._metrics.close()
+        lines = [line for line in path.read_text().splitlines() if line.strip()]
+        kept = [line for line in lines if json.loads(line).get("step", 0) <= step]
+        if len(kept) < len(lines):
+            path.write_text("".join(line + "\n" for line in kept))
+            if self._tb is not None:
+                from tensorboardX import SummaryWriter
+
+                self._tb.close()
+                self._tb = SummaryWriter(str(self.path / "tb"), purge_step=int(step) + 1)
+        self._metrics = open(path, "a")  # noqa: SIM115 (kept open for the run)
+        return len(lines) - len(kept)
+
     def close(self) -> None:
         self._metrics.close()
         if self._tb is not None:

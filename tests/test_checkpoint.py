@@ -262,3 +262,27 @@ def test_errors_a_user_causes_are_one_line_and_exit_code_2(tmp_path, capsys, mon
     with pytest.raises(RunDirError, match="holds no run"):
         RunDir(tmp_path / "typo", {"a": 1}, resume=True, tensorboard=False)
     assert not (tmp_path / "typo").exists()
+
+
+def test_a_resumed_run_logs_each_step_once(tmp_path):
+    """A run killed after its checkpoint at step 4 had logged steps 2..8; resumed from step 4 its
+    metrics.jsonl holds 2, 4 (the first run's) and 6, 8 (the resume's), each once (TensorBoard
+    hides the dropped steps by its writer's ``purge_step``)."""
+    import json
+
+    from remap_jax.driver import run_chunks
+    from remap_jax.runlog import RunDir
+
+    with RunDir(tmp_path / "run", {"a": 1}) as rd:
+        for s in (2, 4, 6, 8):
+            rd.log(s, loss=-1.0)
+
+    def chunk(state, c):
+        return state, {"loss": float(c)}
+
+    with RunDir(tmp_path / "run", {"a": 1}, resume=True) as rd:
+        run_chunks(_state(), chunk, n_chunks=4, start=2, rd=rd, ck=Checkpointer(tmp_path / "ck"), config={"a": 1}, steps_per_chunk=2)
+        assert rd.cut_after(100) == 0  # nothing after the end
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [(r["step"], r["loss"]) for r in rows] == [(2, -1.0), (4, -1.0), (6, 2.0), (8, 3.0)]
+    assert any((tmp_path / "run" / "tb").iterdir())  # TensorBoard went on (its writer reopened with purge_step=5)
