@@ -63,6 +63,18 @@ def config_diff(saved: Any, now: Any, prefix: str = "") -> list[tuple[str, Any, 
     return [] if saved == now else [(prefix, saved, now)]
 
 
+def diff_text(diffs: list[tuple[str, Any, Any]], most: int = 10, width: int = 60) -> str:
+    """``field: saved a, now b; ...`` for the first ``most`` of :func:`config_diff`'s entries,
+    each value cut at ``width`` characters."""
+
+    def short(v: Any) -> str:
+        r = repr(v)
+        return r if len(r) <= width else r[: width - 3] + "..."
+
+    text = "; ".join(f"{k}: saved {short(a)}, now {short(b)}" for k, a, b in diffs[:most])
+    return text + (f"; and {len(diffs) - most} more" if len(diffs) > most else "")
+
+
 def check_config(saved: dict, expect: dict, where: str, config_type: type | None = None, may_differ: tuple[str, ...] = ()) -> None:
     """Raise :class:`ConfigMismatchError` (naming ``where`` and up to ten differing fields)
     unless the ``saved`` config equals ``expect`` after JSON conversion.  With ``config_type``
@@ -76,8 +88,7 @@ def check_config(saved: dict, expect: dict, where: str, config_type: type | None
             raise ConfigMismatchError(f"{where} was made with another config: {e}") from e
     diffs = [d for d in config_diff(json_ready(saved), json_ready(expect)) if not _within(d[0], may_differ)]
     if diffs:
-        text = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in diffs[:10])
-        raise ConfigMismatchError(f"{where} was made with another config: {text}")
+        raise ConfigMismatchError(f"{where} was made with another config: {diff_text(diffs)}")
 
 
 def _within(path: str, fields: tuple[str, ...]) -> bool:

@@ -100,7 +100,10 @@ class RunDir:
         if resume and cfg_file.exists():
             saved = json.loads(cfg_file.read_text()).get("config")
             if saved is not None and saved != json_ready(self.config):
-                raise RunDirError(f"--resume with a config that differs from {cfg_file}; use the same preset and overrides")
+                from remap_jax.checkpoint import config_diff, diff_text
+
+                text = diff_text(config_diff(saved, json_ready(self.config)))
+                raise RunDirError(f"--resume with a config that differs from {cfg_file} ({text}); use the same preset and overrides")
         else:
             write_json(
                 cfg_file,

@@ -200,7 +200,7 @@ def test_pipeline_refuses_other_config_in_same_dir(tmp_path):
     out = tmp_path / "pipe"
     out.mkdir()
     (out / "config.json").write_text(json.dumps({"config": {"preset": "paper"}}))
-    with pytest.raises(RunDirError, match="differs"):
+    with pytest.raises(RunDirError, match=r"differs .*preset: saved 'paper', now 'smoke'"):
         pipeline.main(["--preset", "smoke", "--out", str(out), "--agents", "halfcheetah"])
     # the old record is untouched
     assert json.loads((out / "config.json").read_text()) == {"config": {"preset": "paper"}}
