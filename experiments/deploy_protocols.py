@@ -11,7 +11,10 @@ Runs :func:`deploy_eval.deploy` once per row, each into ``OUT/<agent>/<row>/`` (
 * ``paper_text``, ``authors`` (all of its leaks) and ``strict`` (the inferred target), each on
   the paper's 12 targets (:data:`remap_jax.deploy.PAPER_TARGETS`) and on targets sampled from
   the task ranges;
-* the per-point ablation: ``authors`` with one leak at a time, on sampled targets.
+* the per-point ablation: ``authors`` with one leak at a time, on the paper's targets.
+
+The protocols are data of one compiled program (:func:`remap_jax.deploy.leak_switches`), so
+the rows compile twice in all: once for the paper's targets, once for sampled ones.
 
 Every row uses the preset's deploy config (seeds, episodes, adaptation) and the same seed;
 the scalars are means over the seeds with their spread (std over seeds).  ``--rows`` picks a
@@ -40,14 +43,11 @@ METRICS = ("goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10",
 
 def rows_of(base: DeployConfig) -> dict[str, tuple[DeployConfig, bool]]:
     """Row name -> (its deploy config, on the paper's targets)."""
-    rows: dict[str, tuple[DeployConfig, bool]] = {}
-    for protocol in ("paper_text", "authors", "strict"):
-        cfg = protocol_config(base, protocol)
-        rows[f"{protocol}, paper's targets"] = (cfg, True)
-        rows[f"{protocol}, sampled"] = (cfg, False)
-    for leak in LEAKS:
-        rows[f"authors: {leak} only, sampled"] = (protocol_config(base, "authors", [leak]), False)
-    return rows
+    protocols = ("paper_text", "authors", "strict")
+    # the rows on the paper's targets first: one compiled program serves them all
+    rows = {f"{p}, paper's targets": (protocol_config(base, p), True) for p in protocols}
+    rows |= {f"authors: {leak} only, paper's targets": (protocol_config(base, "authors", [leak]), True) for leak in LEAKS}
+    return rows | {f"{p}, sampled": (protocol_config(base, p), False) for p in protocols}
 
 
 def slug(name: str) -> str:
