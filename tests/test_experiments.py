@@ -361,12 +361,14 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     )
     # ... with more epochs than one chunk can run and an env-step budget of its prefill and one
     # chunk: training-schedule fields may change (and are recorded), the body may not; the
-    # budget ends the run (between chunks) before the epochs do
+    # budget ends the run (between chunks) before the epochs do; the reward's term weights may
+    # change too (a reshaped reward), its form may not
     budget = nxt["env_steps"] + 4 * 10
+    schedule = ["--epochs", "1000", "--max-env-steps", str(budget), "--healthy-bonus", "2"]
     more = low_level_train.main(
-        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(out), "--epochs", "1000", "--max-env-steps", str(budget)]
-    )  # a run dir is found to hold its controller/
-    assert more["continued_from"]["changed"] == {"epochs": [2, 1000], "max_env_steps": [0, budget]}
+        [*argv[:-1], str(tmp_path / "more"), "--continue-from", str(out), *schedule]
+    )  # a run dir holds its controller/
+    assert more["continued_from"]["changed"] == {"epochs": [2, 1000], "max_env_steps": [0, budget], "healthy_bonus": [10.0, 2.0]}
     assert more["continued_from"]["from"] == str(out / "controller")
     assert more["finished"] and more["budget_reached"] and more["env_steps"] == budget and meta["epochs"] <= more["epochs_done"] < 1000
     assert len((tmp_path / "more" / "metrics.jsonl").read_text().splitlines()) == 1
@@ -374,6 +376,8 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     with pytest.raises(ConfigMismatchError, match=r"sac\.hidden"):
         low_level_train.main([*argv[:-1], str(tmp_path / "wider"), "--continue-from", str(first_ctl), "--sac.hidden", "64", "64"])
     assert not (tmp_path / "wider").exists()  # refused before the run dir is made
+    with pytest.raises(ConfigMismatchError, match=r"reward"):
+        low_level_train.main([*argv[:-1], str(tmp_path / "reshaped"), "--continue-from", str(first_ctl), "--reward", "relative"])
     with pytest.raises(CheckpointNotFoundError, match=r"controller\.json"):
         low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
 

@@ -218,16 +218,16 @@ def test_bench_group_smoke_times_each_body_alone_and_the_group(tmp_path):
 
 
 def test_group_broadcasts_the_reward_and_budget_fields_to_every_body_and_refuses_the_rest():
-    """``low_level_group.py --reward relative --healthy-bonus 5``: every body takes them (each
+    """``low_level_group.py --reward squared --healthy-bonus 5``: every body takes them (each
     preset gives all bodies the same values of the broadcast fields, so nothing body-specific
     is lost); a per-body field such as ``epochs`` is refused by name."""
     for preset in PRESETS:
         for name in LOW_LEVEL_BROADCAST:
             assert len({repr(getattr(low_level_preset(preset, b), name)) for b in BODIES}) == 1, (preset, name)
-    first = dataclasses.replace(low_level_preset("fast", "hopper"), reward="relative", healthy_bonus=5.0)
+    first = dataclasses.replace(low_level_preset("fast", "hopper"), reward="squared", healthy_bonus=5.0)
     group = group_run.group_config("fast", ["hopper", "ant", "walker2d"], first, seeds=2)
-    assert [(b.env.name, b.reward, b.healthy_bonus) for b in group.bodies] == [("hopper", "relative", 5.0), ("ant", "relative", 5.0),
-                                                                               ("walker2d", "relative", 5.0)]  # fmt: skip
+    assert [(b.env.name, b.reward, b.healthy_bonus) for b in group.bodies] == [("hopper", "squared", 5.0), ("ant", "squared", 5.0),
+                                                                               ("walker2d", "squared", 5.0)]  # fmt: skip
     assert group.bodies[1].rollouts_per_epoch == low_level_preset("fast", "ant").rollouts_per_epoch  # its own curriculum pace
     with pytest.raises(ConfigError, match=r"epochs.*overrides only"):
         group_run.group_config("fast", ["hopper", "ant"], dataclasses.replace(first, epochs=7))

@@ -16,7 +16,10 @@ PRESET_DOCS: dict[str, str] = {
 }
 # what ``--continue-from`` (a training program going on from a saved module) may change: how
 # long and how the module goes on training, never what it is (body, observation, networks,
-# reward, curriculum); the run records the changes in ``continued_from.json``
+# the reward's form, curriculum); the run records the changes in ``continued_from.json``.  The
+# weights of the reward's extra terms may change, so that a controller can go on under a
+# reshaped reward (e.g. one that learned to stand under a healthy bonus that outweighs its
+# tracking term, docs/results.md "the relative reward"); its critics then relearn the scale
 CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "epochs",
     "max_env_steps",
@@ -33,4 +36,6 @@ CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "sac.policy_delay",
     "sac.data_shards",
     "sac.shard_placement",
+    "healthy_bonus",
+    "action_cost",
 )
