@@ -1,6 +1,8 @@
 """Smoke runs of the experiment entry points, in-process (SPEC section 8)."""
 
+import dataclasses
 import json
+import math
 import re
 import shutil
 from pathlib import Path
@@ -11,7 +13,7 @@ import pipeline
 import pytest
 
 from remap_jax.checkpoint import CheckpointNotFoundError, ConfigMismatchError
-from remap_jax.config import PRESET_X_OBSERVATION, ConfigError
+from remap_jax.config import PRESET_X_OBSERVATION, ConfigError, low_level_preset
 from remap_jax.report import markdown_table, update_markdown_section
 from remap_jax.runlog import RunDirError
 from remap_jax.runs import low_level_group as group_run
@@ -326,7 +328,6 @@ def test_sweep_isolates_a_nan_member(tmp_path, monkeypatch):
 def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     import low_level_train
 
-    from remap_jax.config import low_level_preset
     from remap_jax.lowlevel import load_controller
 
     out = tmp_path / "low"
@@ -380,6 +381,22 @@ def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
         low_level_train.main([*argv[:-1], str(tmp_path / "reshaped"), "--continue-from", str(first_ctl), "--reward", "relative"])
     with pytest.raises(CheckpointNotFoundError, match=r"controller\.json"):
         low_level_train.main([*argv[:-1], str(tmp_path / "none"), "--continue-from", str(tmp_path / "missing")])
+
+
+def test_max_chunks_counts_what_is_left_of_the_budget():
+    """The chunk count of a low-level run (its loop bound and progress total) by hand: 4 envs x
+    10 steps a chunk and a budget of 1,000 env steps give ceil(1000 / 40) + 1 = 26 chunks from
+    scratch; a continued run whose saved controller brought 900 steps has ceil(100 / 40) + 1 =
+    4 left, counted after the chunks already run when it resumes at chunk 5; a spent budget
+    leaves the one spare chunk."""
+    cfg = low_level_preset("smoke", "hopper")
+    cfg = dataclasses.replace(cfg, epochs=10**6, max_env_steps=1000, chunk_steps=10, sac=dataclasses.replace(cfg.sac, num_envs=4))
+    assert low_run.max_chunks(cfg) == 26
+    assert low_run.max_chunks(cfg, env_steps=900) == 4
+    assert low_run.max_chunks(cfg, env_steps=900, start=5) == 9
+    assert low_run.max_chunks(cfg, env_steps=1200, start=3) == 4
+    no_budget = dataclasses.replace(cfg, max_env_steps=0, epochs=2, rollouts_per_epoch=3)  # (2 * 3 + 4) episodes of the longest horizon
+    assert low_run.max_chunks(no_budget, env_steps=10**6) == math.ceil(10 * max(cfg.curriculum.horizons) / 40) + 1
 
 
 def test_paper_budget_flags_give_each_body_the_paper_env_steps(tmp_path, monkeypatch):
@@ -545,8 +562,6 @@ def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path, monkeypatc
     """A finished run is read, not trained again; the windows and the mean over seeds are the
     hand-computed ones; a malformed setting is a clear error."""
     import utd_study
-
-    from remap_jax.config import low_level_preset
 
     errors = {"goal_forward": 1.0, "goal_backward": 2.0, "velocity_forward": 3.0, "velocity_backward": 4.0}
     for seed, scale in ((0, 1.0), (1, 3.0)):

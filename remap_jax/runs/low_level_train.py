@@ -54,13 +54,15 @@ def switching_schedule(num_envs: int, steps: int) -> CommandSchedule:
     return CommandSchedule(ch.astype(jnp.int32), targets[ch], (jnp.arange(4) * (steps // 4)).astype(jnp.int32))
 
 
-def max_chunks(cfg: LowLevelConfig) -> int:
-    """Chunks the training needs at most: those of the curriculum (no episode ends early; one
-    episode per env in flight when the last epoch completes) or of the env-step budget."""
+def max_chunks(cfg: LowLevelConfig, env_steps: int = 0, start: int = 0) -> int:
+    """Chunks the training needs at most, counting the ``start`` chunks already run: those of
+    the curriculum (no episode ends early; one episode per env in flight when the last epoch
+    completes) or of what is left of the env-step budget after ``env_steps`` (a resumed run's,
+    or a continued one's, which count the saved controller's steps)."""
     steps = (cfg.epochs * cfg.rollouts_per_epoch + cfg.sac.num_envs) * max(cfg.curriculum.horizons)
     if cfg.max_env_steps:
-        steps = min(steps, cfg.max_env_steps)
-    return max(1, math.ceil(steps / (cfg.sac.num_envs * cfg.chunk_steps)) + 1)
+        steps = min(steps, max(cfg.max_env_steps - env_steps, 0))
+    return start + max(1, math.ceil(steps / (cfg.sac.num_envs * cfg.chunk_steps)) + 1)
 
 
 def outcome(cfg: LowLevelConfig, epoch: int, env_steps: int) -> dict:
@@ -126,7 +128,8 @@ def train(
 
     if not over(state):
         state, _ = run_chunks(
-            state, chunk_fn, n_chunks=max_chunks(cfg), start=start // cfg.chunk_steps, steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
+            state, chunk_fn, n_chunks=max_chunks(cfg, int(state.env_steps), start // cfg.chunk_steps), start=start // cfg.chunk_steps,
+            steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
             config=to_dict(cfg), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
             finite_keys=("critic_loss",), extra=lambda st: {"env_steps": int(st.env_steps), "epoch": epoch_of(st)},
             stop=over,
