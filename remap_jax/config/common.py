@@ -18,8 +18,7 @@ PRESET_DOCS: dict[str, str] = {
 # long and how the module goes on training, never what it is (body, observation, networks,
 # the reward's form, curriculum); the run records the changes in ``continued_from.json``.  The
 # weights of the reward's extra terms may change, so that a controller can go on under a
-# reshaped reward (e.g. one that learned to stand under a healthy bonus that outweighs its
-# tracking term, docs/results.md "the relative reward"); its critics then relearn the scale
+# reshaped reward (its critics then relearn the scale)
 CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "epochs",
     "max_env_steps",

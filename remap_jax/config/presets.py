@@ -123,10 +123,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             curriculum=cur,
             stagger_starts=True,
             x_observation=PRESET_X_OBSERVATION,
-            # the authors' form: under the squared one the bodies that can fall learned to fall
-            # at once on far goals, and HalfCheetah stayed 1.5-1.9 m off every goal; under this
-            # one it tracks every fixed command within 0.11 (docs/results.md, "relative reward")
-            reward="relative",
+            reward="relative",  # the authors' form, measured against squared: docs/choices.md "Reward default"
         )
     # small runs: short horizons, scaled schedules
     scale = 0.01 if preset == "smoke" else 0.1
