@@ -214,10 +214,10 @@ def run(
         return bool(np.all(np.asarray(prog.done(st))))
 
     if not over(state):
-        steps_now = np.asarray(state.env_steps)
-        n_chunks = max(max_chunks(c, int(steps_now[m]), start // first.chunk_steps) for m, c in enumerate(member_cfg))
+        first_chunk, steps_now = start // first.chunk_steps, np.asarray(state.env_steps)
+        n_chunks = max(max_chunks(c, int(steps_now[m]), first_chunk) for m, c in enumerate(member_cfg))
         state, _ = run_chunks(
-            state, chunk_fn, n_chunks=n_chunks, start=start // first.chunk_steps, steps_per_chunk=first.chunk_steps,
+            state, chunk_fn, n_chunks=n_chunks, start=first_chunk, steps_per_chunk=first.chunk_steps,
             rd=rd, ck=ck, config=to_dict(group), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=first.checkpoint_every,
             desc=f"low-level {'+'.join(names)}", finite_keys=tuple(f"{n}/critic_loss" for n in names),
             extra=lambda st: {"env_steps": [int(x) for x in st.env_steps], "epochs": [int(x) for x in epochs(st)]},

@@ -127,9 +127,10 @@ def train(
         return bool(training_done(cfg, epoch_of(st), int(st.env_steps)))
 
     if not over(state):
+        first_chunk = start // cfg.chunk_steps
         state, _ = run_chunks(
-            state, chunk_fn, n_chunks=max_chunks(cfg, int(state.env_steps), start // cfg.chunk_steps), start=start // cfg.chunk_steps,
-            steps_per_chunk=cfg.chunk_steps, rd=rd, ck=ck,
+            state, chunk_fn, n_chunks=max_chunks(cfg, int(state.env_steps), first_chunk), start=first_chunk, steps_per_chunk=cfg.chunk_steps,
+            rd=rd, ck=ck,
             config=to_dict(cfg), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=cfg.checkpoint_every, desc=f"low-level {cfg.env.name}",
             finite_keys=("critic_loss",), extra=lambda st: {"env_steps": int(st.env_steps), "epoch": epoch_of(st)},
             stop=over,
