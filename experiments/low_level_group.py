@@ -32,6 +32,14 @@ critics, Adam moments, statistics, the curriculum's epoch and the counters; a fe
 ``K`` chunks, so a run stopped from outside (a GPU lease that ends) can go on elsewhere with
 ``--continue-from OUT`` (every member found there; the replay is refilled from the current policy).
 
+``--hp NAME=V ...`` sets SAC hyperparameters (``gamma``, ``lr_critic``, ...) for every member;
+``--seed-hp NAME=V0,V1,...`` gives each body's seed ``k`` the ``k``-th value, a sweep in one
+program (one value per seed), and the kept member is then the best setting on validation.
+Each member's values are in ``OUT/<member>/hparams.json`` (all in ``OUT/hparams.json``;
+``--resume`` refuses others):
+
+    python experiments/low_level_group.py --agents hopper walker2d --preset fast --seeds 2 --seed-hp gamma=0.99,0.995 --out runs/gamma
+
 ``--continue-from AGENT=DIR ...`` starts those bodies from saved controllers (``DIR`` as for
 ``low_level_train.py --continue-from``: their actor, critics, Adam moments and statistics, the
 curriculum at their epoch; the replay starts afresh), the others from scratch, when the run's
@@ -48,8 +56,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 # only the command line's modules here (no JAX): --help answers before JAX loads
-from remap_jax.cli import main_guard, parse, print_summary
-from remap_jax.config import BODIES, ConfigError, low_level_preset, paper_budget
+from remap_jax.cli import main_guard, parse, parse_grid, parse_hparams, print_summary
+from remap_jax.config import BODIES, SAC_HP_NAMES, ConfigError, low_level_preset, paper_budget
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -61,6 +69,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
         p.add_argument("--export-every", type=int, default=0, help="save every member's controller every K chunks (0: at the end)")
         p.add_argument("--eval-steps", type=int, default=400, help="steps of the validation and test command episodes")
         p.add_argument("--eval-episodes", type=int, default=10, help="episodes per validation and test command")
+        p.add_argument(
+            "--hp", nargs="*", default=[], metavar="NAME=V", help=f"SAC hyperparameters of every member, NAME one of {SAC_HP_NAMES}"
+        )
+        p.add_argument("--seed-hp", nargs="*", default=[], metavar="NAME=V0,V1,...",
+                       help="one value per seed (as many as --seeds): each body's seed k trains with the k-th, a sweep in one program")  # fmt: skip
 
     run, first, ns = parse(argv, "low_level_group.py", lambda ns: low_level_preset(ns.preset, ns.agents[0]), add, checkpoints=True)
     if ns.export_every < 0:
@@ -68,14 +81,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     for name in ("eval_steps", "eval_episodes"):
         if getattr(ns, name) <= 0:
             raise ConfigError(name, getattr(ns, name), "an integer > 0")
-    from remap_jax.runs.low_level_group import continue_sources, group_config, train  # after the command line: JAX loads here
+    shared, per_seed = parse_hparams(ns.hp, SAC_HP_NAMES), parse_grid(ns.seed_hp, SAC_HP_NAMES, "seed_hp")
+    from remap_jax.lowlevel_group import member_hparams  # after the command line: JAX loads here
+    from remap_jax.runs.low_level_group import continue_sources, group_config, train
 
+    hp = member_hparams(len(ns.agents), ns.seeds, shared, per_seed)  # refused before anything is built
     group = group_config(run.preset, ns.agents, first, ns.seeds)
     if ns.paper_budget:
         group = dataclasses.replace(group, bodies=tuple(paper_budget(c) for c in group.bodies))
     sources = continue_sources(ns.continue_from, ns.agents, ns.seeds)
     result = train(group, Path(run.out), run.seed, run.resume, run.max_wall_s, sources, ns.export_every, (ns.eval_steps, ns.eval_episodes),
-                   run.resume_step)  # fmt: skip
+                   run.resume_step, hp)  # fmt: skip
     print_summary("low_level_group.py", result, run.out)
     return result
 

@@ -11,8 +11,9 @@ inside the jitted step (``jnp.where``, never Python) it
   ``|Phi_u(s) - m|`` is under ``perf_switch_threshold``;
 * gives new episodes the horizon ``H(e)`` and, from ``E_rand`` on, a widened start ``p_rand``;
 * pays ``-(Phi_u(s) - m)^2`` (or ``-|Phi_u(s) - m|``, or the authors' ``-|Phi_u(s) - m| / span``:
-  :func:`command_span`) ``- action_cost |a|^2``, plus
-  ``healthy_bonus`` per step alive for bodies that can fall (eq. `low_level_reward`).
+  :func:`command_span`) ``- action_cost |a|^2``, plus the near-target bonuses
+  (:func:`near_bonus`) and ``healthy_bonus`` per step alive for bodies that can fall
+  (eq. `low_level_reward`).
 
 The epoch is ``episodes finished // rollouts_per_epoch``, counted by the wrapper itself.  The
 replay's next observation carries the command that was in force during the step; the new
@@ -90,13 +91,22 @@ def training_done(cfg: LowLevelConfig, epoch, env_steps, budget=None):
     return (epoch >= cfg.epochs) | budget_spent(cfg.max_env_steps if budget is None else budget, env_steps)
 
 
-def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool, span=1.0) -> jax.Array:
+def near_bonus(tiers: tuple[tuple[float, float], ...], err: jax.Array) -> jax.Array:
+    """The near-target bonus of ``err = Phi_u(s) - m``: the sum of the bonuses of the
+    ``(radius, bonus)`` tiers with ``|err| < radius`` (``LowLevelConfig.goal_near_bonus``)."""
+    return sum((b * (jnp.abs(err) < r) for r, b in tiers), jnp.zeros_like(err))
+
+
+def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool, span=1.0, is_velocity=False) -> jax.Array:
     """Eq. `low_level_reward` (``squared``), the absolute error, or the authors' relative error
     ``|Phi_u(s) - m| / span`` (``span``: :func:`command_span` of the command in force), minus the
-    action cost, plus the healthy bonus for bodies that can fall."""
+    action cost, plus the near-target bonus of the command's channel (``is_velocity``) and the
+    healthy bonus for bodies that can fall."""
     err = quantity - magnitude
     track = {"squared": lambda: -(err**2), "absolute": lambda: -jnp.abs(err), "relative": lambda: -jnp.abs(err) / span}[cfg.reward]()
     r = track - cfg.action_cost * jnp.sum(jnp.square(action), axis=-1)
+    if cfg.goal_near_bonus or cfg.velocity_near_bonus:
+        r = r + jnp.where(is_velocity, near_bonus(cfg.velocity_near_bonus, err), near_bonus(cfg.goal_near_bonus, err))
     if can_fall:
         r = r + cfg.healthy_bonus * (1.0 - terminated)
     return r.astype(jnp.float32)
@@ -178,7 +188,7 @@ class SMAIWrapper(Wrapper):
         ns = self.env.step(state.replace(obs=state.info["body_obs"]), action)
         q = ns.metrics["task_quantity"]  # of the finished step, under the old command
         terminated = ns.done * (1.0 - ns.info["truncation"])
-        reward = tracking_reward(self.cfg, q, m_old, action, terminated, self.can_fall, state.info["command_span"])
+        reward = tracking_reward(self.cfg, q, m_old, action, terminated, self.can_fall, state.info["command_span"], T.IS_VELOCITY[id_old])
         done = ns.done > 0
         finished = jnp.sum(ns.done).astype(jnp.int32)
         if self.training:  # the curriculum's epoch counts the episodes of every data shard

@@ -20,13 +20,15 @@ controller at its own sizes, the same functions (``tests/test_lowlevel_group.py`
 
 With ``LowLevelGroupConfig.seeds = S`` every body has ``S`` independent learners (members
 ``b * S + k``): the body's env stack steps its seeds as one ``vmap``, and the members' updates
-are the same one ``vmap`` over all bodies x seeds.
+are the same one ``vmap`` over all bodies x seeds.  The SAC hyperparameters may differ per
+member (:func:`member_hparams`): a sweep across the seeds in the same program.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import NamedTuple
 
 import jax
@@ -36,7 +38,7 @@ import numpy as np
 import optax
 
 from remap_jax import replay
-from remap_jax.config import LowLevelConfig, LowLevelGroupConfig, validate
+from remap_jax.config import ConfigError, LowLevelConfig, LowLevelGroupConfig, validate
 from remap_jax.hparams import SACHParams
 from remap_jax.lowlevel import make_low_level, training_done
 from remap_jax.sac import losses as L
@@ -82,6 +84,23 @@ def _body(tree, m: int):
 def member_names(agents: Sequence[str], seeds: int) -> tuple[str, ...]:
     """The members' names, body-major: the body's own name with one seed, ``<agent>_s<k>`` with several."""
     return tuple(a if seeds == 1 else f"{a}_s{k}" for a in agents for k in range(seeds))
+
+
+def member_hparams(n_bodies: int, seeds: int, shared: Mapping[str, float] | None = None,
+                   per_seed: Mapping[str, Sequence[float]] | None = None) -> SACHParams:  # fmt: skip
+    """The SAC hyperparameters of a group's ``n_bodies x seeds`` members, one value per member
+    (leaves ``(M,)``, members body-major as :func:`member_names`): the defaults, ``shared``'s
+    values for every member, and ``per_seed[name][k]`` for each body's seed ``k`` (a sweep
+    across the seeds, one compiled program: ``low_level_group.py --seed-hp gamma=0.99,0.995``)."""
+    base = SACHParams.default(**(shared or {}))
+    out = {f.name: np.full(n_bodies * seeds, float(getattr(base, f.name)), np.float32) for f in dataclasses.fields(base)}
+    for name, values in (per_seed or {}).items():
+        if len(values) != seeds or name in (shared or {}):
+            raise ConfigError(
+                "seed_hp", f"{name}={','.join(f'{v:g}' for v in values)}", f"one value per seed ({seeds}), a name not also shared"
+            )
+        out[name] = np.tile(np.asarray(values, np.float32), n_bodies)
+    return SACHParams(**{k: jnp.asarray(v) for k, v in out.items()})
 
 
 @functools.lru_cache(maxsize=8)
@@ -166,12 +185,17 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
                                episodes=state.episodes + m["episodes_done"])  # fmt: skip
         return state, m
 
+    def per_member(hp: SACHParams) -> SACHParams:
+        """``hp`` with a leading member axis: scalars are every member's, ``(M,)`` leaves one
+        value per member (:func:`member_hparams`)."""
+        return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (n,)), hp)
+
     def init(key: jax.Array, hp: SACHParams, budget: jax.Array) -> GroupState:
         """The group's state after the prefill; ``budget``: ``(M,)`` env-step budgets, an
         argument (usually ``GroupProgram.budget``), so that runs of any budgets share one
-        compiled program."""
+        compiled program; ``hp``: every member's, or one per member (:func:`member_hparams`)."""
         k_agent, k_env, k_pre, key = jax.random.split(key, 4)
-        agents = jax.vmap(lambda k: agent_for(None).init(k, hp))(jax.random.split(k_agent, n))
+        agents = jax.vmap(lambda k, h: agent_for(None).init(k, h))(jax.random.split(k_agent, n), per_member(hp))
         # brax keeps `std_eps` a Python float; stacked it is a weakly typed array, which a
         # checkpoint gives back strongly typed (another program to compile on --resume)
         agents = agents._replace(obs_stats=agents.obs_stats.replace(std_eps=jnp.asarray(agents.obs_stats.std_eps, jnp.float32)))
@@ -186,10 +210,10 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         return state
 
     def update(state: GroupState, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
-        def one(ag, buf, mask, k):
-            return update_scan(agent_for(mask), sac, ag, buf, hp, k)
+        def one(ag, buf, mask, k, h):
+            return update_scan(agent_for(mask), sac, ag, buf, h, k)
 
-        new, m = jax.vmap(one)(state.agent, state.buffer, masks, jax.random.split(key, n))
+        new, m = jax.vmap(one)(state.agent, state.buffer, masks, jax.random.split(key, n), per_member(hp))
         return freeze(~done(state), new, state.agent), m
 
     def run_chunk(state: GroupState, hp: SACHParams, n_steps: int) -> tuple[GroupState, dict]:

@@ -10,8 +10,8 @@ import pytest
 import envs
 from envs import tasks as T
 from remap_jax import curriculum as C
-from remap_jax.config import CurriculumConfig, LowLevelConfig, env_config
-from remap_jax.lowlevel import SMAIWrapper, command_span, smai, tracking_reward
+from remap_jax.config import ConfigError, CurriculumConfig, LowLevelConfig, env_config, validate
+from remap_jax.lowlevel import SMAIWrapper, command_span, near_bonus, smai, tracking_reward
 
 # Walker2d's schedule from the authors' code (SPEC section 7)
 WALKER = CurriculumConfig(horizons=(300, 500, 700), horizon_epochs=(350, 700), vel_half_until=200, switches=(0, 2, 4),
@@ -48,6 +48,18 @@ def test_smai_signal_and_reward_by_hand():
     # relative (the authors'): -|q - m| / span, span 2 -> -0.75
     r = tracking_reward(dataclasses.replace(cfg, reward="relative"), jnp.array([1.5]), jnp.array([3.0]), a, jnp.array([0.0]), True, 2.0)
     np.testing.assert_allclose(r, [-0.75 - 0.125 + 1.0], rtol=1e-6)
+    # near-target tiers by channel: goal ((1, 0.5), (0.4, 0.7)), velocity ((0.4, 0.35), (0.22, 0.45))
+    near = dataclasses.replace(cfg, reward="absolute", action_cost=0.0, goal_near_bonus=((1.0, 0.5), (0.4, 0.7)),
+                               velocity_near_bonus=((0.4, 0.35), (0.22, 0.45)))  # fmt: skip
+    q, m = jnp.array([2.7, 2.7, 2.3, 2.3, 1.5, 1.5]), jnp.full(6, 3.0)  # |err| 0.3, 0.3, 0.7, 0.7, 1.5, 1.5
+    vel = jnp.array([False, True, False, True, False, True])
+    r = tracking_reward(near, q, m, jnp.zeros((6, 2)), jnp.zeros(6), True, 1.0, vel)
+    np.testing.assert_allclose(r, [-0.3 + 1.2 + 1, -0.3 + 0.35 + 1, -0.7 + 0.5 + 1, -0.7 + 1, -1.5 + 1, -1.5 + 1], rtol=1e-6)
+    np.testing.assert_array_equal(near_bonus((), jnp.array([0.0, 5.0])), [0.0, 0.0])
+    with pytest.raises(ConfigError, match="goal_near_bonus"):
+        validate(dataclasses.replace(cfg, goal_near_bonus=((0.0, 1.0),)))
+    with pytest.raises(ConfigError, match="velocity_near_bonus"):
+        validate(dataclasses.replace(cfg, velocity_near_bonus=((0.3, -1.0),)))
     # span: |m| on velocity channels, the distance still to go on goal channels, at least 0.5
     task = T.Task(jnp.array([2, 3, 3, 0, 1, 0]), jnp.array([2.0, -2.5, -0.2, 5.0, -3.0, 1.0]))
     span = command_span(cfg, jnp.array([9.0, 9.0, 9.0, 1.0, 0.5, 0.9]), task)
@@ -56,10 +68,12 @@ def test_smai_signal_and_reward_by_hand():
 
 def test_relative_reward_span_is_taken_where_each_command_is_given():
     """On the simplified agent with a command switch every 10 steps: every step pays
-    ``-|q - m| / span`` of the command in force, and a command's span is fixed at the step it
-    is given, from the state the body is in then (a goal's distance to go, a velocity's size)."""
+    ``-|q - m| / span`` of the command in force, plus the near-target bonus of its channel, and a
+    command's span is fixed at the step it is given, from the state the body is in then (a
+    goal's distance to go, a velocity's size)."""
     cur = CurriculumConfig(horizons=(40,), horizon_epochs=(), vel_half_until=0, switches=(4,), switch_epochs=(), perf_switch_prob=0.0)
-    stack = _smai_stack(cur, num_envs=8, rollouts_per_epoch=1000, reward="relative", action_cost=0.0)
+    stack = _smai_stack(cur, num_envs=8, rollouts_per_epoch=1000, reward="relative", action_cost=0.0, goal_near_bonus=((3.0, 0.5),),
+                        velocity_near_bonus=((1.0, 0.25),))  # fmt: skip
 
     def body(s, k):
         ns = stack.step(s, jax.random.uniform(k, (stack.num_envs, 1), minval=-1, maxval=1))
@@ -72,10 +86,12 @@ def test_relative_reward_span_is_taken_where_each_command_is_given():
         s0
     )
     tid, tgt, span, q_given, q_after, reward = map(np.asarray, (tid, tgt, span, q_given, q_after, reward))
-    np.testing.assert_allclose(reward, -np.abs(q_after - tgt) / span, rtol=1e-5, atol=1e-6)
+    vel, err = np.asarray(T.IS_VELOCITY)[tid], np.abs(q_after - tgt)
+    bonus = np.where(vel, 0.25 * (err < 1.0), 0.5 * (err < 3.0))
+    assert 0 < np.sum(bonus[vel] > 0) < vel.sum() and 0 < np.sum(bonus[~vel] > 0) < (~vel).sum()  # each tier paid on some steps
+    np.testing.assert_allclose(reward, -err / span + bonus, rtol=1e-5, atol=1e-6)
     new = np.concatenate([np.ones((1, 8), bool), (tid[1:] != tid[:-1]) | (tgt[1:] != tgt[:-1])])  # a command given at this step
     assert new.sum() >= 8 * 6  # the first command and a switch every 10 steps
-    vel = np.asarray(T.IS_VELOCITY)[tid]
     want = np.maximum(np.where(vel, np.abs(tgt), np.abs(tgt - q_given)), 0.5)
     np.testing.assert_allclose(span[new], want[new], rtol=1e-5)
     kept = ~new
@@ -139,8 +155,6 @@ def test_velocity_halving_horizon_stages_and_performance_switch():
 
 @pytest.mark.parametrize("bad", [dict(horizons=(300, 200), horizon_epochs=(5,)), dict(switches=(0, 2), switch_epochs=())])
 def test_curriculum_config_errors(bad):
-    from remap_jax.config import ConfigError, validate
-
     with pytest.raises(ConfigError, match="curriculum"):
         validate(LowLevelConfig(curriculum=dataclasses.replace(WALKER, **bad)))
 

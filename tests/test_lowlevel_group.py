@@ -224,10 +224,54 @@ def test_group_broadcasts_the_reward_and_budget_fields_to_every_body_and_refuses
     for preset in PRESETS:
         for name in LOW_LEVEL_BROADCAST:
             assert len({repr(getattr(low_level_preset(preset, b), name)) for b in BODIES}) == 1, (preset, name)
-    first = dataclasses.replace(low_level_preset("fast", "hopper"), reward="squared", healthy_bonus=5.0)
+    near = ((1.0, 0.5), (0.4, 0.7))
+    first = dataclasses.replace(low_level_preset("fast", "hopper"), reward="squared", healthy_bonus=5.0, goal_near_bonus=near)
     group = group_run.group_config("fast", ["hopper", "ant", "walker2d"], first, seeds=2)
-    assert [(b.env.name, b.reward, b.healthy_bonus) for b in group.bodies] == [("hopper", "squared", 5.0), ("ant", "squared", 5.0),
-                                                                               ("walker2d", "squared", 5.0)]  # fmt: skip
+    assert [(b.env.name, b.reward, b.healthy_bonus, b.goal_near_bonus) for b in group.bodies] == [
+        ("hopper", "squared", 5.0, near), ("ant", "squared", 5.0, near), ("walker2d", "squared", 5.0, near)]  # fmt: skip
     assert group.bodies[1].rollouts_per_epoch == low_level_preset("fast", "ant").rollouts_per_epoch  # its own curriculum pace
     with pytest.raises(ConfigError, match=r"epochs.*overrides only"):
         group_run.group_config("fast", ["hopper", "ant"], dataclasses.replace(first, epochs=7))
+
+
+def test_seed_hparams_each_member_learns_as_with_its_value_for_all_and_the_run_records_them(tmp_path):
+    """``member_hparams`` / ``--seed-hp``: in a sweep across the seeds, member ``k`` learns
+    exactly as it does when every member has seed ``k``'s values (and differently from the
+    other value); the run records each member's values and refuses others on ``--resume``, and
+    a count that is not one per seed before anything is written."""
+    import low_level_group
+
+    from remap_jax.lowlevel_group import make_low_level_group, member_hparams
+
+    group = LowLevelGroupConfig((low_level_preset("smoke", "hopper"),), seeds=2)
+    prog = make_low_level_group(group)
+    swept = member_hparams(1, 2, per_seed={"gamma": [0.5, 0.9], "lr_critic": [1e-3, 3e-4]})
+    np.testing.assert_allclose(swept.gamma, [0.5, 0.9]) and np.testing.assert_allclose(swept.tau, [0.005, 0.005])
+    alike = [member_hparams(1, 2, {"gamma": 0.5, "lr_critic": 1e-3}), member_hparams(1, 2, {"gamma": 0.9, "lr_critic": 3e-4})]
+    init, chunk = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2)
+
+    def critics(hp) -> np.ndarray:  # (members, every critic parameter) after 3 steps and updates
+        params = chunk(init(jax.random.PRNGKey(0), hp, prog.budget), hp, 3)[0].agent.critic_params
+        return np.concatenate([np.asarray(x).reshape(2, -1) for x in jax.tree_util.tree_leaves(params)], axis=1)
+
+    critics = [critics(hp) for hp in (swept, *alike)]
+    np.testing.assert_allclose(critics[0][0], critics[1][0], rtol=1e-6, atol=1e-7)  # seed 0 as with gamma 0.5 for all
+    np.testing.assert_allclose(critics[0][1], critics[2][1], rtol=1e-6, atol=1e-7)  # seed 1 as with gamma 0.9 for all
+    assert np.max(np.abs(critics[1][1] - critics[0][1])) > 1e-6  # and the values matter
+
+    argv = ["--agents", "hopper", "--preset", "smoke", "--seeds", "2", "--eval-steps", "8", "--eval-episodes", "1"]
+    with pytest.raises(ConfigError, match="seed_hp"):
+        low_level_group.main([*argv, "--out", str(tmp_path / "bad"), "--seed-hp", "gamma=0.5"])
+    with pytest.raises(ConfigError, match="seed_hp"):
+        low_level_group.main([*argv, "--out", str(tmp_path / "bad"), "--seed-hp", "gamma=0.5,2"])  # outside gamma's range
+    assert not (tmp_path / "bad").exists()
+    out = tmp_path / "swept"
+    low_level_group.main([*argv, "--out", str(out), "--hp", "tau=0.01", "--seed-hp", "gamma=0.5,0.9", "--max-wall-s", "1e-6"])
+    rec = json.loads((out / "hparams.json").read_text())
+    assert [rec[m]["gamma"] for m in ("hopper_s0", "hopper_s1")] == pytest.approx([0.5, 0.9]) and rec["hopper_s1"]["tau"] == pytest.approx(
+        0.01
+    )
+    kept = json.loads((out / "hopper" / "selection.json").read_text())
+    assert kept["hparams"] == rec and json.loads((out / "hopper" / "hparams.json").read_text()) == rec[kept["kept"]]
+    with pytest.raises(ConfigError, match="gamma"):
+        low_level_group.main([*argv, "--out", str(out), "--resume", "--hp", "tau=0.01", "--seed-hp", "gamma=0.5,0.95"])

@@ -36,5 +36,7 @@ CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "sac.data_shards",
     "sac.shard_placement",
     "healthy_bonus",
+    "goal_near_bonus",
+    "velocity_near_bonus",
     "action_cost",
 )

@@ -54,6 +54,14 @@ class LowLevelConfig:
     # steps against about 25), since ending the episode ended the penalty (docs/results.md,
     # "Healthy bonus"); with squared errors 10 keeps a step alive worth it within 3.2 of the command
     healthy_bonus: float = 10.0
+    # near-target bonuses, as in the authors' present Hopper and Walker2d rewards: tiers of
+    # (radius, bonus), each paying its bonus on a step ending within its radius of the command
+    # (|Phi_u(s) - m| < radius: m on goal channels, m/s on velocity channels), added to any
+    # tracking form.  Arriving then pays more than standing off the target, however far the
+    # target was; theirs: goal ((1.0, 0.5), (0.4, 0.7)), velocity ((0.4, 0.35), (0.22, 0.45)).
+    # () pays none
+    goal_near_bonus: tuple[tuple[float, float], ...] = ()
+    velocity_near_bonus: tuple[tuple[float, float], ...] = ()
     # first episode of each training env cut at a random length in [1, H]: episodes then end
     # spread over time rather than in waves of num_envs, so the epoch advances smoothly
     stagger_starts: bool = False
@@ -121,6 +129,10 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
         )
     for n in ("action_cost", "healthy_bonus"):
         _nonneg(f"{prefix}.{n}", getattr(cfg, n))
+    for n in ("goal_near_bonus", "velocity_near_bonus"):
+        for radius, bonus in getattr(cfg, n):
+            if not (math.isfinite(radius) and radius > 0 and math.isfinite(bonus) and bonus >= 0):
+                raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), "(radius, bonus) tiers with radius > 0 and bonus >= 0, both finite")
     if not (math.isfinite(cfg.relative_floor) and cfg.relative_floor > 0):
         raise ConfigError(f"{prefix}.relative_floor", cfg.relative_floor, "a finite number > 0 (the relative reward divides by it)")
     if cfg.env.horizon < max(cfg.curriculum.horizons):
@@ -135,8 +147,8 @@ LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
 # ... and those one command sets for every body although each body has its own (a budget, the
 # reward's form and terms, the controller's view of x): every preset gives all bodies the same
 # values of these (tests/test_lowlevel_group.py), so broadcasting the first body's loses nothing
-LOW_LEVEL_BROADCAST = (*LOW_LEVEL_SHARED, "max_env_steps", "reward", "relative_floor", "action_cost", "healthy_bonus", "x_observation",
-                       "stagger_starts")  # fmt: skip
+LOW_LEVEL_BROADCAST = (*LOW_LEVEL_SHARED, "max_env_steps", "reward", "relative_floor", "action_cost", "healthy_bonus", "goal_near_bonus",
+                       "velocity_near_bonus", "x_observation", "stagger_starts")  # fmt: skip
 
 
 def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") -> None:

@@ -39,7 +39,7 @@ from remap_jax.lowlevel import (
     make_low_level_eval,
     save_controller,
 )
-from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, member_names, pad, unpad
+from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, member_hparams, member_names, pad, unpad
 from remap_jax.report import write_json
 from remap_jax.runlog import RunDir
 from remap_jax.runs.low_level_train import continued_env, finish, max_chunks, outcome
@@ -94,13 +94,36 @@ def split_metrics(out: Path, agent: str) -> None:
 def train(
     group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
     continue_dirs: dict[str, str] | None = None, export_every: int = 0, selection: tuple[int, int] = (400, 10),
-    resume_step: int | None = None,
+    resume_step: int | None = None, hparams: SACHParams | None = None,
 ) -> dict:  # fmt: skip
     """The whole run of a group config into ``out`` (``low_level_group.py`` parses its command line into it);
     ``continue_dirs``: ``{member: saved controller}`` to start those members from;
     ``selection``: the validation episodes' ``(steps, episodes per command)``; ``resume_step``:
-    ``--resume-step``."""
-    return run(group, out, seed, resume, max_wall_s, continue_dirs, export_every, selection, resume_step)[0]
+    ``--resume-step``; ``hparams``: the members' SAC hyperparameters
+    (:func:`~remap_jax.lowlevel_group.member_hparams`; the defaults when ``None``)."""
+    return run(group, out, seed, resume, max_wall_s, continue_dirs, export_every, selection, resume_step, hparams)[0]
+
+
+def hparams_record(hp: SACHParams, names: Sequence[str]) -> dict[str, dict[str, float]]:
+    """``{member: {name: value}}`` of per-member hyperparameters (``hparams.json``)."""
+    return {n: {f.name: float(np.asarray(getattr(hp, f.name))[m]) for f in dataclasses.fields(hp)} for m, n in enumerate(names)}
+
+
+def check_hparams(out: Path, record: dict, resume: bool) -> None:
+    """On ``--resume`` the members' hyperparameters must be those the run started with
+    (``out/hparams.json``): a :class:`ConfigError` naming the first that differs, before anything
+    is compiled or written."""
+    saved = out / "hparams.json"
+    if not (resume and saved.exists()):
+        return
+    before = json.loads(saved.read_text())
+    for member, values in record.items():
+        for name, v in values.items():
+            was = before.get(member, {}).get(name)
+            if was is None or not np.isclose(was, v, rtol=1e-6):
+                raise ConfigError(
+                    "hp", f"{member}: {name}={v:g}", f"the run's own {name}={was} ({saved}): --resume with the same --hp/--seed-hp"
+                )
 
 
 def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, m: int, directory: Path, record: dict) -> GroupState:
@@ -144,7 +167,8 @@ def select_members(
         tmp = out / f".{agent}.selecting"
         shutil.rmtree(tmp, ignore_errors=True)
         shutil.copytree(out / best, tmp)
-        write_json(tmp / "selection.json", {"kept": best, "by": "score on the validation commands", "validation": reports})
+        hps = {n: json.loads((out / n / "hparams.json").read_text()) for n in reports if (out / n / "hparams.json").exists()}
+        write_json(tmp / "selection.json", {"kept": best, "by": "score on the validation commands", "validation": reports, "hparams": hps})
         write_json(tmp / "test_commands.json", {"member": best, **test})
         shutil.rmtree(out / agent, ignore_errors=True)  # the previous selection (derived from the members' folders)
         tmp.rename(out / agent)
@@ -163,7 +187,7 @@ def _padded(commands, n_envs: int, per: int):
 def run(
     group: LowLevelGroupConfig, out: Path, seed: int = 0, resume: bool = False, max_wall_s: float | None = None,
     continue_dirs: dict[str, str] | None = None, export_every: int = 0, selection: tuple[int, int] = (400, 10),
-    resume_step: int | None = None,
+    resume_step: int | None = None, hparams: SACHParams | None = None,
 ) -> tuple[dict, GroupState, GroupProgram]:  # fmt: skip
     """:func:`train`, also returning the final padded state and the program (for tests)."""
     cfgs = group.bodies
@@ -176,8 +200,13 @@ def run(
         directory, record = controller_record(source)
         check_continuation(directory, record, member_cfg[names.index(name)])  # refused before anything is written
         sources[name] = (directory, record)
+    hp = member_hparams(len(cfgs), group.seeds) if hparams is None else hparams
+    hp_record = hparams_record(hp, names)
+    check_hparams(out, hp_record, resume)
     rd = RunDir(out, group, resume=resume)
-    hp = SACHParams.default()
+    write_json(out / "hparams.json", hp_record)
+    for name in names:
+        write_json(out / name / "hparams.json", hp_record[name])
     prog = make_low_level_group(group)
     state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp, prog.budget)  # budgets as data: one program for any
     chunk = jax.jit(prog.run_chunk, static_argnums=2)
