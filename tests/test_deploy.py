@@ -360,9 +360,12 @@ def test_the_committed_modules_load_and_deploy(tmp_path):
     from remap_jax.runs import deploy_eval as deploy_run
 
     root = Path(__file__).resolve().parent.parent / "checkpoints"
+    # the two GPU runs the committed controllers come from (checkpoints/README.md)
+    low_steps = {"halfcheetah": 6_979_584, "walker2d": 6_979_584, "hopper": 7_593_984, "ant": 7_593_984}
     for body in BODIES:
         meta_cfg, low_cfg, mods, steps = deploy_run.load_modules(root / "meta", root / body, body)
-        assert meta_cfg.env.name == "simplified" and low_cfg.env.name == body and steps == {"meta": 15_856_000, "low_level": 6_979_584}
+        assert meta_cfg.env.name == "simplified" and low_cfg.env.name == body, body
+        assert steps == {"meta": 15_856_000, "low_level": low_steps[body]}, body
         for leaf in jax.tree_util.tree_leaves((mods.meta.vae_params, mods.controller.actor_params, mods.controller.obs_stats)):
             assert np.all(np.isfinite(np.asarray(leaf))), body
     dcfg = dataclasses.replace(deploy_preset("smoke"), seeds=1)

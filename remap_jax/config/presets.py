@@ -124,6 +124,9 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             stagger_starts=True,
             x_observation=PRESET_X_OBSERVATION,
             reward="relative",  # the authors' form, measured against squared: docs/choices.md "Reward default"
+            # beside the relative reward's -1..0 a step, a bonus of 10 made Hopper, Walker2d and Ant
+            # stand; at 2 they walk on velocity commands (docs/choices.md "Reward default")
+            healthy_bonus=2.0,
         )
     # small runs: short horizons, scaled schedules
     scale = 0.01 if preset == "smoke" else 0.1
