@@ -16,7 +16,12 @@ brax 0.14.2 calls ``jax.device_put_replicated``, which current jax has removed; 
 installs a drop-in (``jax.device_put`` of the stacked value onto a one-axis mesh, the
 replacement jax's pmap migration guide gives) before brax is imported, and says so in its output.
 Rows are written to ``OUT/bench_sac.json`` as each finishes; the table goes to
-``docs/benchmarks.md``.
+``docs/benchmarks.md``.  Each evaluation is ``(env steps, return, wall seconds since the
+start)``; ``--target-return 3000`` adds each trainer's seconds to its first evaluation at that
+return, compilation included, and ``--ours-recipe fast`` runs ours with the ``fast`` low-level
+preset's SAC settings (its envs, batch and updates) beside brax's at the benchmark's:
+
+    python experiments/bench_sac.py --preset paper --out runs/bench_fast --envs halfcheetah --ours-recipe fast --target-return 3000 --evals 20
 """
 
 from __future__ import annotations
@@ -36,6 +41,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--env-steps", type=int, default=None)
         p.add_argument("--evals", type=int, default=None, help="evaluations per run (default: the preset's)")
         p.add_argument("--no-brax", action="store_true", help="our trainer only")
+        p.add_argument("--ours-recipe", default="bench", choices=("bench", "fast"),
+                       help="our trainer's SAC: the benchmark's settings (brax's), or the fast low-level preset's (1024 envs, batch 4096, ...)")  # fmt: skip
+        p.add_argument("--target-return", type=float, default=None,
+                       help="also report each trainer's wall seconds (compilation included) to its first evaluation at this return")  # fmt: skip
         add_docs_flags(p, "docs/benchmarks.md")
         p.add_argument(
             "--docs-from",

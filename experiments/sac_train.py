@@ -4,7 +4,7 @@
     python experiments/sac_train.py --env halfcheetah --reward forward --preset paper --out runs/sac_cheetah --resume
     python experiments/sac_train.py --env hopper --preset cpu --out runs/sac_hopper --hp gamma=0.97 tau=0.01 lr_critic=1e-3
 
-The loop is :func:`remap_jax.sac.train.make_train`; this driver runs it in jitted chunks,
+The loop is :func:`remap_jax.env_train.make_env_train`; this driver runs it in jitted chunks,
 writing ``metrics.jsonl`` / TensorBoard after each, an orbax checkpoint every
 ``--checkpoint-every`` chunks and before ``--max-wall-s`` runs out, and resumes from the newest
 checkpoint with ``--resume``.  ``--hp`` sets the SAC hyperparameters (:class:`SACHParams`,

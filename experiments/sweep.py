@@ -4,7 +4,7 @@
         --grid lr_critic=1e-3,3e-4 tau=0.005,0.02 --seeds 3
 
 Every member (grid point x seed) is one lane of ``jax.vmap`` over
-:func:`remap_jax.sac.train.make_train`'s ``run_chunk`` + ``evaluate``: one compile, one program
+:func:`remap_jax.env_train.make_env_train`'s ``run_chunk`` + ``evaluate``: one compile, one program
 per round, all members on the GPU together.  With ``--devices N`` the members are spread over
 N devices (``jax.shard_map`` over a mesh axis ``sweep``, each device vmapping its members; the
 grid is padded with copies of its last member to a multiple of N, and the copies dropped).

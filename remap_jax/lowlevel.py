@@ -50,10 +50,11 @@ from remap_jax import curriculum as C
 from remap_jax import parallel
 from remap_jax.checkpoint import FrozenSpec, check_config, find_record, read_record, restore_frozen, save_frozen
 from remap_jax.config import TASK_NAMES, ConfigError, LowLevelConfig, to_dict, validate
+from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import write_json
 from remap_jax.sac.agent import AgentState, make_agent, optimizers
-from remap_jax.sac.train import SACProgram, make_train
+from remap_jax.sac.train import SACProgram
 
 NUM_CHANNELS = T.NUM_TASKS
 
@@ -227,12 +228,12 @@ class SMAIWrapper(Wrapper):
 
 @functools.lru_cache(maxsize=16)
 def make_low_level(cfg: LowLevelConfig) -> SACProgram:
-    """SAC on the SMAI-wrapped body (:func:`remap_jax.sac.train.make_train`).
+    """SAC on the SMAI-wrapped body (:func:`remap_jax.env_train.make_env_train`).
 
     One program per config (frozen, hashable) in a process: a second run with the same config
     (a resume, a test) gets the same functions, so jax's trace and compile caches serve it."""
     validate(cfg)
-    return make_train(cfg.env, cfg.sac, wrap_stack=lambda stack, training: SMAIWrapper(stack, cfg, training))
+    return make_env_train(cfg.env, cfg.sac, wrap_stack=lambda stack, training: SMAIWrapper(stack, cfg, training))
 
 
 class CommandSchedule(NamedTuple):

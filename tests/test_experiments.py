@@ -269,6 +269,45 @@ def test_bench_sac_scaling_table_from_saved_rows(tmp_path, monkeypatch):
         bench_sac.main([*argv[:-1], str(tmp_path / "b.json")])
 
 
+def test_bench_sac_seconds_to_a_return_and_the_fast_recipe(tmp_path, monkeypatch):
+    """``--target-return``: the wall seconds at the first evaluation reaching it (hand-made
+    evaluations), in the docs table beside brax's; ``--ours-recipe fast`` runs ours with the
+    fast preset's SAC sizes, and every evaluation carries its wall seconds."""
+    import bench_sac
+
+    from remap_jax.runs import bench_sac as bench_sac_run
+
+    evals = [(0, -50.0, 10.0), (1000, 2500.0, 40.0), (2000, 3100.0, 70.0), (3000, 2900.0, 100.0), (4000, 3500.0, 130.0)]
+    assert bench_sac_run.seconds_to(evals, 3000.0) == 70.0 and bench_sac_run.seconds_to(evals, 4000.0) is None
+    monkeypatch.setattr(bench_sac_run, "DOCS", tmp_path / "benchmarks.md")
+    trainer = {"env_steps_per_s": 1e4, "grad_updates_per_s": 1e3, "first_epoch_s": 5.0}
+    row = {"env": "halfcheetah", "updates": 8, "device": "GPU X", "target_return": 3000.0, "ours_recipe": "fast",
+           "ours": {**trainer, "evals": evals, "seconds_to_target": 70.0}, "brax": {**trainer, "evals": evals[:2], "seconds_to_target": None}}  # fmt: skip
+    (tmp_path / "r.json").write_text(json.dumps([row]))
+    bench_sac.main(["--preset", "paper", "--out", str(tmp_path / "o"), "--docs-from", str(tmp_path / "r.json")])
+    table = [ln for ln in (tmp_path / "benchmarks.md").read_text().splitlines() if ln.startswith("|")]
+    header, body = [c.strip() for c in table[0].split("|")], [c.strip() for c in table[2].split("|")]
+    assert body[header.index("ours s to 3000")] == "70" and body[header.index("brax s to 3000")] == "not reached"
+    assert "ours: the fast recipe's SAC" in body[header.index("options")]
+
+    fast = bench_sac_run.recipe_sac("fast", "halfcheetah")
+    assert (fast.num_envs, fast.batch_size, fast.critic_layer_norm) == (1024, 4096, True) and bench_sac_run.recipe_sac(
+        "bench", "ant"
+    ) is None
+    # the recipe's own sizes, scaled down to the CPU (its other settings kept: LayerNorm critics, policy delay, ...)
+    small = dataclasses.replace(
+        fast, num_envs=4, batch_size=32, prefill_steps=3, grad_updates_per_step=2, hidden=(16,), critic_hidden=(16,)
+    )
+    monkeypatch.setattr(bench_sac_run, "recipe_sac", lambda recipe, name: small if recipe == "fast" else None)
+    out = bench_sac.main(
+        ["--preset", "smoke", "--out", str(tmp_path / "run"), "--no-brax", "--ours-recipe", "fast", "--target-return=-1e9"]
+    )
+    ours = out[0]["ours"]
+    assert ours["sac"] == {"num_envs": 4, "batch_size": 32, "grad_updates_per_step": 2} and ours["evals"][0][0] == 4 * 3
+    times = [e[2] for e in ours["evals"]]
+    assert len(times) == 2 and 0 < times[0] < times[1] and ours["seconds_to_target"] == times[0]
+
+
 def test_markdown_section_update(tmp_path):
     p = tmp_path / "b.md"
     update_markdown_section(p, "a", "one", title="T")

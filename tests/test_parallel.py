@@ -32,7 +32,7 @@ CHILD = textwrap.dedent(
     from remap_jax import parallel
     from remap_jax.config import SACConfig, env_config
     from remap_jax.hparams import SACHParams
-    from remap_jax.sac.train import make_train
+    from remap_jax.env_train import make_env_train as make_train
 
     out = {"devices": len(jax.devices())}
 

@@ -7,8 +7,8 @@ import pytest
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import SACConfig, TaskConfig, env_config
+from remap_jax.env_train import make_env_train as make_train
 from remap_jax.hparams import SACHParams
-from remap_jax.sac.train import make_train
 
 ENV = env_config("simplified", horizon=50, tasks=TaskConfig(enabled=("goal_forward",), goal_forward=(2.9, 3.0)))
 CFG = SACConfig(hidden=(64, 64), num_envs=16, batch_size=256, replay_size=32000, prefill_steps=50, grad_updates_per_step=1)

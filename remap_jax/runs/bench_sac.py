@@ -4,6 +4,7 @@ runs it (its docstring says what is timed)."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -15,11 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from remap_jax.cli import RunArgs
-from remap_jax.config import SACConfig, env_config
+from remap_jax.config import SACConfig, env_config, low_level_preset
+from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import markdown_table, update_markdown_section, write_json
 from remap_jax.runlog import device_name
-from remap_jax.sac.train import make_train
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
 SIZES = {"smoke": dict(prefill=8, num_envs=4, batch=32, env_steps=256, evals=2, horizon=16, updates=(1,), hidden=(16, 16)),
@@ -48,12 +49,12 @@ def run_brax(name: str, s: dict, updates: int, env_steps: int, seed: int) -> dic
 
     env = brax_envs.get_environment(name, backend="mjx")
     prefill = s["prefill"] * s["num_envs"]
-    evals: list[tuple[int, float]] = []
+    evals: list[tuple[int, float, float]] = []  # (env steps, return, seconds since the start)
     sps: list[float] = []
     t0 = time.perf_counter()
 
     def progress(step, metrics):
-        evals.append((int(step), float(metrics["eval/episode_reward"])))
+        evals.append((int(step), float(metrics["eval/episode_reward"]), time.perf_counter() - t0))
         if "training/sps" in metrics:
             sps.append(float(metrics["training/sps"]))
             stamps.append(time.perf_counter() - t0)
@@ -77,26 +78,47 @@ def sac_options(ns) -> dict:
             "std_head": ns.std_head, "prefill_policy": ns.prefill_policy}  # fmt: skip
 
 
-def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, observe_x: bool = False, **options) -> dict:
+def recipe_sac(recipe: str, name: str) -> SACConfig | None:
+    """Our trainer's SAC settings for ``--ours-recipe``: ``"bench"`` (``None``: the benchmark's
+    own sizes, brax's settings) or ``"fast"`` (the ``fast`` low-level preset's SAC on ``name``:
+    thousands of envs, big batches, few updates per vectorized step)."""
+    return None if recipe == "bench" else low_level_preset(recipe, name).sac
+
+
+def seconds_to(evals: list, target: float) -> float | None:
+    """The wall seconds (compilation included) at the first evaluation whose return reaches
+    ``target``; ``evals``: ``(env steps, return, seconds)`` entries in order; ``None`` if none does."""
+    return next((float(e[2]) for e in evals if e[1] >= target), None)
+
+
+def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, observe_x: bool = False,
+             recipe: SACConfig | None = None, **options) -> dict:  # fmt: skip
     """Our trainer on brax's observation (no x position) unless ``observe_x`` (the task envs'
     observation); ``options`` are SACConfig fields (:func:`sac_options`, ``shard_placement``);
     ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the batch (weak
     scaling: each shard keeps the preset's share), one shard per device or, with
-    ``shard_placement="vmap"``, all shards on one device."""
+    ``shard_placement="vmap"``, all shards on one device.  ``recipe``: SAC settings instead of
+    the benchmark's (:func:`recipe_sac`; ``updates`` is then its own)."""
+    if recipe is not None:
+        s = {**s, "num_envs": recipe.num_envs, "batch": recipe.batch_size}
     s = {**s, "num_envs": s["num_envs"] * shards, "batch": s["batch"] * shards}
-    prefill_steps = s["prefill"]
+    prefill_steps = s["prefill"] if recipe is None else recipe.prefill_steps
     n_rounds = s["evals"] - 1
     per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
-    cfg = SACConfig(hidden=s["hidden"], num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
-                    replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], grad_updates_per_step=updates,
-                    normalize_observations=True, data_shards=shards, **options)  # fmt: skip
-    prog = make_train(env_config(name, reward="forward", horizon=s["horizon"], observe_x=observe_x), cfg)
+    sizes = dict(num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
+                 replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], normalize_observations=True, data_shards=shards, **options)  # fmt: skip
+    if recipe is None:
+        cfg = SACConfig(hidden=s["hidden"], grad_updates_per_step=updates, **sizes)
+    else:
+        cfg = dataclasses.replace(recipe, **{**sizes, "replay_size": min(recipe.replay_size, sizes["replay_size"])})
+        updates = cfg.grad_updates_per_step
+    prog = make_env_train(env_config(name, reward="forward", horizon=s["horizon"], observe_x=observe_x), cfg)
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
     init, chunk, evaluate = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2, donate_argnums=0), jax.jit(prog.evaluate)
     state = jax.block_until_ready(init(jax.random.PRNGKey(seed), hp))
     ev = evaluate(state, jax.random.PRNGKey(seed + 100))
-    evals = [(int(state.env_steps), float(ev["return"]))]
+    evals = [(int(state.env_steps), float(ev["return"]), time.perf_counter() - t0)]  # (env steps, return, seconds)
     times, stamps = [], []
     for r in range(n_rounds):
         t = time.perf_counter()
@@ -105,10 +127,11 @@ def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards
         times.append(time.perf_counter() - t)
         stamps.append(time.perf_counter() - t0)
         ev = evaluate(state, jax.random.PRNGKey(seed + 101 + r))
-        evals.append((int(state.env_steps), float(ev["return"])))
+        evals.append((int(state.env_steps), float(ev["return"]), time.perf_counter() - t0))
     steady = per_round * s["num_envs"] / (float(np.median(times[1:])) if len(times) > 1 else times[0])
     return {"env_steps_per_s": steady, "grad_updates_per_s": steady * updates / s["num_envs"], "evals": evals,
-            "first_epoch_s": stamps[0], "total_s": time.perf_counter() - t0, "finite": bool(np.isfinite(float(m["critic_loss"])))}  # fmt: skip
+            "first_epoch_s": stamps[0], "total_s": time.perf_counter() - t0, "finite": bool(np.isfinite(float(m["critic_loss"]))),
+            "sac": {"num_envs": cfg.num_envs, "batch_size": cfg.batch_size, "grad_updates_per_step": updates}}  # fmt: skip
 
 
 def saved_rows(path: Path, keys: tuple[str, ...] = ("ours", "brax")) -> list[dict]:
@@ -129,7 +152,8 @@ def write_docs(rows: list[dict], preset: str) -> str:
              f"{r['std_head']} std" if r.get("std_head", "tanh_log_std") != "tanh_log_std" else "",
              "initial-policy prefill" if r.get("prefill_policy") == "initial" else "",
              "x in obs" if r.get("observe_x", True) else "",  # rows before observe_x existed had it
-             "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else "", r.get("ours_code", "")]  # fmt: skip
+             "CUDA-graph flags" if "command_buffer" in r.get("xla_flags", "") else "", r.get("ours_code", ""),
+             "ours: the fast recipe's SAC" if r.get("ours_recipe", "bench") == "fast" else ""]  # fmt: skip
         return ", ".join(x for x in o if x) or "default"
 
     table = [{"env": r["env"], "updates/step": r["updates"], "device": r["device"], "options": options(r), "seed": r.get("seed", 0),
@@ -137,7 +161,9 @@ def write_docs(rows: list[dict], preset: str) -> str:
               "speed-up": r["ours"]["env_steps_per_s"] / r["brax"]["env_steps_per_s"],
               "brax grad updates/s": r["brax"]["grad_updates_per_s"], "ours grad updates/s": r["ours"]["grad_updates_per_s"],
               "brax 1st epoch s": r["brax"]["first_epoch_s"], "ours 1st epoch s": r["ours"]["first_epoch_s"],
-              "env steps": r["brax"]["evals"][-1][0], "brax return": r["brax"]["evals"][-1][1], "ours return": r["ours"]["evals"][-1][1]}
+              "env steps": r["brax"]["evals"][-1][0], "brax return": r["brax"]["evals"][-1][1], "ours return": r["ours"]["evals"][-1][1],
+              **({f"brax s to {r['target_return']:g}": r["brax"].get("seconds_to_target") or "not reached",
+                  f"ours s to {r['target_return']:g}": r["ours"].get("seconds_to_target") or "not reached"} if "target_return" in r else {})}
              for r in rows]  # fmt: skip
     body = (f"`experiments/bench_sac.py --preset {preset}`: both trainers in one process, same env, same settings "
             "(128 envs, batch 512, (256, 256) networks, Adam 3e-4, gamma 0.99, tau 0.005, target entropy -0.5|A|, "
@@ -213,11 +239,18 @@ def run(args: RunArgs, ns: argparse.Namespace) -> list[dict]:
             row = {"env": name, "updates": u, "device": device_name(), "preset": args.preset, "seed": args.seed, "drop_in_device_put_replicated": patched,
                    "unroll": ns.unroll, "flat_optimizer": ns.flat_optimizer, "stacked_critics": ns.stacked_critics, "std_head": ns.std_head,
                    "prefill_policy": ns.prefill_policy, "observe_x": ns.observe_x, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                   "ours": run_ours(name, s, u, steps, args.seed, observe_x=ns.observe_x, **sac_options(ns))}  # fmt: skip
+                   "ours_recipe": ns.ours_recipe,
+                   "ours": run_ours(name, s, u, steps, args.seed, observe_x=ns.observe_x, recipe=recipe_sac(ns.ours_recipe, name),
+                                    **sac_options(ns))}  # fmt: skip
             print(json.dumps({"env": name, "updates": u, "ours": row["ours"]}), flush=True)
             if not ns.no_brax:
                 row["brax"] = run_brax(name, s, u, steps, args.seed)
                 print(json.dumps({"env": name, "updates": u, "brax": row["brax"]}), flush=True)
+            if ns.target_return is not None:  # the wall seconds to the target return, compilation included
+                row["target_return"] = ns.target_return
+                for who in ("ours", "brax"):
+                    if who in row:
+                        row[who]["seconds_to_target"] = seconds_to(row[who]["evals"], ns.target_return)
             rows.append(row)
             write_json(out / "bench_sac.json", rows)
     if ns.docs and not ns.no_brax:

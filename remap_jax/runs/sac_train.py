@@ -1,4 +1,4 @@
-"""SAC alone on one env, as ``experiments/sac_train.py`` runs it: :func:`remap_jax.sac.train.make_train`
+"""SAC alone on one env, as ``experiments/sac_train.py`` runs it: :func:`remap_jax.env_train.make_env_train`
 in jitted chunks, ``metrics.jsonl`` / TensorBoard after each, orbax checkpoints every
 ``checkpoint_every`` chunks and before ``max_wall_s`` runs out, resume, the final evaluation."""
 
@@ -12,10 +12,10 @@ import numpy as np
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import SACRunConfig, to_dict
 from remap_jax.driver import resume_state, run_chunks
+from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import write_json
 from remap_jax.runlog import RunDir
-from remap_jax.sac.train import make_train
 
 
 def train(
@@ -30,7 +30,7 @@ def train(
     rd = RunDir(out, ck_config, resume=resume)
     write_json(out / "hparams.json", given)
     hp = SACHParams.default(**given)
-    prog = make_train(cfg.env, cfg.sac)
+    prog = make_env_train(cfg.env, cfg.sac)
     init, round_, evaluate = jax.jit(prog.init), jax.jit(prog.run_round, static_argnums=3), jax.jit(prog.evaluate)
     state = init(jax.random.PRNGKey(seed), hp)
     ck = Checkpointer(out / "checkpoints")

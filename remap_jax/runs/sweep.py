@@ -1,6 +1,6 @@
 """A SAC hyperparameter grid times seeds as one vmapped, jitted program, as
 ``experiments/sweep.py`` runs it: every member a lane of ``jax.vmap`` over
-:func:`remap_jax.sac.train.make_train`'s rounds (spread over ``devices`` with
+:func:`remap_jax.env_train.make_env_train`'s rounds (spread over ``devices`` with
 :func:`remap_jax.parallel.map_members`), a diverged member marked in its own row, the table
 per member and per grid point.  :func:`members` and :func:`write_report` serve the meta sweep too."""
 
@@ -19,10 +19,10 @@ from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import parse_grid
 from remap_jax.config import SAC_HP_NAMES, ConfigError, SweepConfig, to_dict
 from remap_jax.driver import resume_state, run_chunks
+from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import markdown_table, write_json
 from remap_jax.runlog import RunDir, device_name
-from remap_jax.sac.train import make_train
 
 
 def members(cfg, names: Sequence[str] = SAC_HP_NAMES) -> tuple[list[dict[str, float]], list[int]]:
@@ -67,7 +67,7 @@ def train(
     keys = parallel.pad_members(jnp.stack([jax.random.PRNGKey(seed + s) for _, s in rows]), n)
     out = Path(out)
     rd = RunDir(out, cfg, resume=resume)
-    prog = make_train(cfg.env, cfg.sac)
+    prog = make_env_train(cfg.env, cfg.sac)
 
     init_v = jax.jit(parallel.map_members(prog.init, n, cfg.devices))
     round_v = jax.jit(parallel.map_members(lambda st, hp, k: prog.run_round(st, hp, k, cfg.steps_per_round), n, cfg.devices))

@@ -1,4 +1,13 @@
-"""SAC on a vmapped env: ``make_train(env_cfg, cfg) -> SACProgram(init, run_chunk, train, evaluate)``.
+"""The off-policy loop: ``make_train(make_stack, cfg, horizon, tracked) -> SACProgram(init,
+run_chunk, train, evaluate)``, SAC on any batched brax-style stack, as brax's
+``train(environment, ...)`` takes its env: this package imports no env code
+(:func:`remap_jax.env_train.make_env_train` builds the stacks from an env config).
+
+``make_stack(num_envs, training)`` returns the batched stack of ``num_envs`` envs: with
+``training`` the auto-resetting training stack (its ``info["last_obs"]`` is the observation
+before a reset), without it the evaluation stack (no auto-reset).  Both keep
+``info["truncation"]`` and the per-env metric ``metrics[tracked]`` (e.g. the tracking error),
+which the loop logs per step and per evaluation step.
 
 ``init(key, hp) -> SACState`` builds the learner (:func:`remap_jax.sac.agent.make_agent`), the
 vmapped envs and the replay buffer, and fills the buffer with ``prefill_steps`` steps per env
@@ -14,12 +23,11 @@ by a deterministic evaluation, so seeds and hyperparameter sweeps are ``jax.vmap
 With ``cfg.data_shards > 1`` the same functions run data-parallel (:mod:`remap_jax.parallel`):
 envs, replay rows and batches split over a mesh axis, gradients averaged; the state keeps the
 global layout (full env batch and buffer, one copy of the agent), so drivers and checkpoints
-do not change.
+do not change.  The training stacks then hold one shard's envs (``make_stack`` is called
+with the per-shard count).
 
-``wrap_stack(stack, training)`` lets a caller put a wrapper around the batched training
-(``training=True``) and evaluation stacks (the low-level controllers add the SMAI command and
-the curriculum that way); it must keep
-``info["last_obs"]``, ``info["truncation"]`` and the metric ``tracking_error``.
+The pieces, :func:`transition` (a replay row) and :func:`update_scan` (a step's gradient
+updates), are also those of the body group (:mod:`remap_jax.lowlevel_group`).
 """
 
 from __future__ import annotations
@@ -29,11 +37,10 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env
+from brax.envs.base import Env, State
 
-import envs
 from remap_jax import parallel, replay
-from remap_jax.config import EnvConfig, SACConfig, validate
+from remap_jax.config import SACConfig, validate
 from remap_jax.hparams import SACHParams
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import Agent, AgentState, make_agent
@@ -41,7 +48,7 @@ from remap_jax.sac.agent import Agent, AgentState, make_agent
 
 class SACState(NamedTuple):
     agent: AgentState
-    env_state: envs.wrappers.State
+    env_state: State
     buffer: replay.ReplayState
     key: jax.Array
     env_steps: jax.Array  # int32, transitions simulated (prefill included)
@@ -88,18 +95,17 @@ def update_scan(
     return agent_state, jax.tree_util.tree_map(jnp.mean, m)
 
 
-def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None = None) -> SACProgram:
-    validate(env_cfg)
+def make_train(make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: int, tracked: str) -> SACProgram:
+    """SAC on the stacks ``make_stack`` builds (see the module docstring); ``horizon``: the
+    evaluation episode's steps; ``tracked``: the stacks' per-env metric that the loop logs."""
     validate(cfg)
-    env = envs.make_from_config(env_cfg)
-    wrap_stack = wrap_stack or (lambda s, training: s)
     # with data shards (remap_jax.parallel) the stacks below hold one shard's envs; the state
     # keeps the global layout and `parallel.map_shards` splits it
     local = parallel.per_shard(cfg) if parallel.sharded(cfg) else cfg
-    stack = wrap_stack(envs.wrap(env, local.num_envs), True)
-    shard_eval_stack = wrap_stack(envs.wrap(env, local.num_envs, auto_reset=False), False)
-    eval_stack = wrap_stack(envs.wrap(env, cfg.num_envs, auto_reset=False), False) if local is not cfg else shard_eval_stack
-    obs_size, act_size = stack.observation_size, env.action_size
+    stack = make_stack(local.num_envs, True)
+    shard_eval_stack = make_stack(local.num_envs, False)
+    eval_stack = make_stack(cfg.num_envs, False) if local is not cfg else shard_eval_stack
+    obs_size, act_size = stack.observation_size, stack.action_size
     agent = make_agent(obs_size, act_size, cfg)
     layout = SACState(agent=False, env_state=True, buffer=replay.ReplayState(True, False, False), key=False, env_steps=False,
                       episodes=False)  # fmt: skip
@@ -110,7 +116,7 @@ def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None =
         ns = stack.step(s, a)
         buf = replay.add(state.buffer, transition(s, a, ns))
         n_done = parallel.total(jnp.sum(ns.done).astype(jnp.int32), cfg)
-        metrics = {"reward": jnp.mean(ns.reward), "episodes_done": n_done, "tracking_error": jnp.mean(ns.metrics["tracking_error"])}
+        metrics = {"reward": jnp.mean(ns.reward), "episodes_done": n_done, tracked: jnp.mean(ns.metrics[tracked])}
         state = state._replace(
             agent=agent.observe(state.agent, s.obs), env_state=ns, buffer=buf,
             env_steps=state.env_steps + cfg.num_envs, episodes=state.episodes + n_done,
@@ -146,30 +152,31 @@ def make_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable | None =
         def one(s, _):
             ns = shard_eval_stack.step(s, agent.act_deterministic(state.agent, s.obs))
             alive = 1.0 - s.done
-            return ns, (ns.reward * alive, jnp.where(alive > 0, ns.metrics["tracking_error"], s.metrics["tracking_error"]))
+            return ns, (ns.reward * alive, jnp.where(alive > 0, ns.metrics[tracked], s.metrics[tracked]))
 
-        _, (rew, err) = jax.lax.scan(one, shard_eval_stack.reset(parallel.shard_key(key, cfg)), None, length=env_cfg.horizon)
-        return parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), "tracking_error_per_step": jnp.mean(err, axis=1)}, cfg)
+        _, (rew, err) = jax.lax.scan(one, shard_eval_stack.reset(parallel.shard_key(key, cfg)), None, length=horizon)
+        return parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), f"{tracked}_per_step": jnp.mean(err, axis=1)}, cfg)
 
     def evaluate(state: SACState, key: jax.Array) -> dict:
         """One deterministic episode per env (mean action) on fresh tasks: the return and the
-        per-step tracking error ``|target - Phi_u(s)|``, averaged over envs (shape (horizon,)).
-        A body that falls keeps its last error and collects no more reward."""
+        tracked metric per step (``<tracked>_per_step``, e.g. the tracking error ``|target -
+        Phi_u(s)|``), averaged over envs (shape (horizon,)).  A body that falls keeps its last
+        value and collects no more reward."""
         return parallel.map_shards(evaluate_shard, cfg, (layout, False), False)(state, key)
 
     def train(key: jax.Array, hp: SACHParams, n_evals: int, eval_every: int) -> tuple[SACState, dict]:
         """``n_evals`` rounds of ``eval_every`` env steps, each followed by an evaluation; the
-        metrics are stacked per round (``eval_return``, ``eval_tracking_error`` and the means
-        of the training metrics)."""
+        metrics are stacked per round (``eval_return``, ``eval_<tracked>`` and the means of
+        the training metrics)."""
         k_init, k_eval = jax.random.split(key)
         return jax.lax.scan(lambda st, k: run_round(st, hp, k, eval_every), init(k_init, hp), jax.random.split(k_eval, n_evals))
 
     def run_round(state: SACState, hp: SACHParams, key: jax.Array, n_steps: int) -> tuple[SACState, dict]:
         """``run_chunk`` then ``evaluate``: the training metrics' means plus ``eval_return``,
-        ``eval_tracking_error`` (last step of the episode) and ``env_steps``."""
+        ``eval_<tracked>`` (last step of the episode) and ``env_steps``."""
         state, m = run_chunk(state, hp, n_steps)
         ev = evaluate(state, key)
-        return state, {**m, "eval_return": ev["return"], "eval_tracking_error": ev["tracking_error_per_step"][-1],
+        return state, {**m, "eval_return": ev["return"], f"eval_{tracked}": ev[f"{tracked}_per_step"][-1],
                        "env_steps": state.env_steps}  # fmt: skip
 
     return SACProgram(init, run_chunk, run_round, train, evaluate, agent, stack, eval_stack)

@@ -1,0 +1,26 @@
+"""SAC on a task env given by its config: the stacks :func:`remap_jax.sac.train.make_train`
+takes, built from :mod:`envs` (the batched training stack of ``envs.wrap`` and the evaluation
+stack without auto-reset), with an optional wrapper around both (the low-level controllers put
+the SMAI command and the curriculum there, :func:`remap_jax.lowlevel.make_low_level`)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from brax.envs.base import Env
+
+import envs
+from remap_jax.config import EnvConfig, SACConfig, validate
+from remap_jax.sac.train import SACProgram, make_train
+
+TRACKED = "tracking_error"  # the task envs' per-step |target - Phi_u(s)| (envs.base), which the loop logs
+
+
+def make_env_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable[[Env, bool], Env] | None = None) -> SACProgram:
+    """SAC on ``env_cfg``'s env; ``wrap_stack(stack, training)`` goes around the batched
+    training (``training=True``) and evaluation stacks and must keep ``info["last_obs"]``,
+    ``info["truncation"]`` and the metric ``tracking_error``."""
+    validate(env_cfg)
+    env = envs.make_from_config(env_cfg)
+    wrap = wrap_stack or (lambda s, training: s)
+    return make_train(lambda n, training: wrap(envs.wrap(env, n, auto_reset=training), training), cfg, env_cfg.horizon, TRACKED)
