@@ -120,14 +120,8 @@ def test_detached_group_of_seeds_is_killed_goes_on_from_its_exports_and_keeps_a_
     the kept controller."""
     import low_level_group
 
-    # the healthy bonus the preset had until 2026-12-22: at its present 2, one of these tiny
-    # learners (16-wide, batch 16) got non-finite actor parameters from an update a few steps
-    # after going on from a kill that left its seeds' exports a chunk apart, under the suite's
-    # XLA flags (-O0) only, in about half the runs; what this test checks is the kill and the
-    # continuation, the divergence is recorded apart (the closing note of 2026-12-22)
     small = ["--preset", "fast", "--sac.num-envs", "4", "--sac.batch-size", "16", "--sac.replay-size", "1024", "--sac.prefill-steps", "2",
-             "--sac.grad-updates-per-step", "2", "--sac.hidden", "16", "16", "--sac.critic-hidden", "16", "16", "--chunk-steps", "5",
-             "--healthy-bonus", "10"]  # fmt: skip
+             "--sac.grad-updates-per-step", "2", "--sac.hidden", "16", "16", "--sac.critic-hidden", "16", "16", "--chunk-steps", "5"]  # fmt: skip
     first = tmp_path / "first"
     # XLA_FLAGS (conftest's) are inherited; where the suite has a persistent compile cache
     # (REMAP_JAX_TEST_CACHE), the child compiles into it too
