@@ -162,8 +162,8 @@ def write_docs(rows: list[dict], preset: str) -> str:
               "brax grad updates/s": r["brax"]["grad_updates_per_s"], "ours grad updates/s": r["ours"]["grad_updates_per_s"],
               "brax 1st epoch s": r["brax"]["first_epoch_s"], "ours 1st epoch s": r["ours"]["first_epoch_s"],
               "env steps": r["brax"]["evals"][-1][0], "brax return": r["brax"]["evals"][-1][1], "ours return": r["ours"]["evals"][-1][1],
-              **({f"brax s to {r['target_return']:g}": r["brax"].get("seconds_to_target") or "not reached",
-                  f"ours s to {r['target_return']:g}": r["ours"].get("seconds_to_target") or "not reached"} if "target_return" in r else {})}
+              **({f"{who} s to {r['target_return']:g}": "not reached" if r[who].get("seconds_to_target") is None else r[who]["seconds_to_target"]
+                  for who in ("brax", "ours")} if "target_return" in r else {})}
              for r in rows]  # fmt: skip
     body = (f"`experiments/bench_sac.py --preset {preset}`: both trainers in one process, same env, same settings "
             "(128 envs, batch 512, (256, 256) networks, Adam 3e-4, gamma 0.99, tau 0.005, target entropy -0.5|A|, "
