@@ -12,8 +12,8 @@ inside the jitted step (``jnp.where``, never Python) it
 * gives new episodes the horizon ``H(e)`` and, from ``E_rand`` on, a widened start ``p_rand``;
 * pays ``-(Phi_u(s) - m)^2`` (or ``-|Phi_u(s) - m|``, or the authors' ``-|Phi_u(s) - m| / span``:
   :func:`command_span`) ``- action_cost |a|^2``, plus the near-target bonuses
-  (:func:`near_bonus`) and ``healthy_bonus`` per step alive for bodies that can fall
-  (eq. `low_level_reward`).
+  (:func:`near_bonus`), the progress toward a goal (:func:`goal_progress`) and ``healthy_bonus``
+  per step alive for bodies that can fall (eq. `low_level_reward`).
 
 The epoch is ``episodes finished // rollouts_per_epoch``, counted by the wrapper itself.  The
 replay's next observation carries the command that was in force during the step; the new
@@ -98,16 +98,28 @@ def near_bonus(tiers: tuple[tuple[float, float], ...], err: jax.Array) -> jax.Ar
     return sum((b * (jnp.abs(err) < r) for r, b in tiers), jnp.zeros_like(err))
 
 
-def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool, span=1.0, is_velocity=False) -> jax.Array:
+def goal_progress(before: jax.Array, after: jax.Array, magnitude: jax.Array, dt: float, cap: float) -> jax.Array:
+    """The body's speed toward the goal ``m`` over a step from x ``before`` to ``after``:
+    ``(|before - m| - |after - m|) / dt`` (m/s; negative away from it), clipped to ``+-cap``
+    (``LowLevelConfig.goal_progress_cap``).  A potential-based term (potential ``-|x - m| / dt``):
+    each metre toward the goal pays alike, whatever the distance."""
+    return jnp.clip((jnp.abs(before - magnitude) - jnp.abs(after - magnitude)) / dt, -cap, cap)
+
+
+def tracking_reward(cfg: LowLevelConfig, quantity, magnitude, action, terminated, can_fall: bool, span=1.0, is_velocity=False,
+                    progress=0.0) -> jax.Array:  # fmt: skip
     """Eq. `low_level_reward` (``squared``), the absolute error, or the authors' relative error
     ``|Phi_u(s) - m| / span`` (``span``: :func:`command_span` of the command in force), minus the
-    action cost, plus the near-target bonus of the command's channel (``is_velocity``) and the
+    action cost, plus the near-target bonus of the command's channel (``is_velocity``),
+    ``cfg.goal_progress`` x ``progress`` (:func:`goal_progress`) on goal channels, and the
     healthy bonus for bodies that can fall."""
     err = quantity - magnitude
     track = {"squared": lambda: -(err**2), "absolute": lambda: -jnp.abs(err), "relative": lambda: -jnp.abs(err) / span}[cfg.reward]()
     r = track - cfg.action_cost * jnp.sum(jnp.square(action), axis=-1)
     if cfg.goal_near_bonus or cfg.velocity_near_bonus:
         r = r + jnp.where(is_velocity, near_bonus(cfg.velocity_near_bonus, err), near_bonus(cfg.goal_near_bonus, err))
+    if cfg.goal_progress:
+        r = r + cfg.goal_progress * jnp.where(is_velocity, 0.0, progress)
     if can_fall:
         r = r + cfg.healthy_bonus * (1.0 - terminated)
     return r.astype(jnp.float32)
@@ -136,6 +148,8 @@ class SMAIWrapper(Wrapper):
         self.base = base
         self.can_fall = bool(getattr(base, "can_fall", False))
         self.auto_reset = hasattr(env, "reset_mode")
+        with jax.ensure_compile_time_eval():  # a body's dt is a constant of its model, also when built under a trace
+            self.dt = float(base.dt)
 
     @property
     def observation_size(self) -> int:
@@ -189,7 +203,13 @@ class SMAIWrapper(Wrapper):
         ns = self.env.step(state.replace(obs=state.info["body_obs"]), action)
         q = ns.metrics["task_quantity"]  # of the finished step, under the old command
         terminated = ns.done * (1.0 - ns.info["truncation"])
-        reward = tracking_reward(self.cfg, q, m_old, action, terminated, self.can_fall, state.info["command_span"], T.IS_VELOCITY[id_old])
+        progress = 0.0
+        if self.cfg.goal_progress:  # x before the step and after it (q, x on the goal channels
+            # where it counts; ns itself may be the next episode's start)
+            x0 = self.env.abstract_state(state)[0]
+            progress = goal_progress(x0, q, m_old, self.dt, self.cfg.goal_progress_cap)
+        reward = tracking_reward(self.cfg, q, m_old, action, terminated, self.can_fall, state.info["command_span"], T.IS_VELOCITY[id_old],
+                                 progress)  # fmt: skip
         done = ns.done > 0
         finished = jnp.sum(ns.done).astype(jnp.int32)
         if self.training:  # the curriculum's epoch counts the episodes of every data shard

@@ -11,7 +11,7 @@ import envs
 from envs import tasks as T
 from remap_jax import curriculum as C
 from remap_jax.config import ConfigError, CurriculumConfig, LowLevelConfig, env_config, validate
-from remap_jax.lowlevel import SMAIWrapper, command_span, near_bonus, smai, tracking_reward
+from remap_jax.lowlevel import SMAIWrapper, command_span, goal_progress, near_bonus, smai, tracking_reward
 
 # Walker2d's schedule from the authors' code (SPEC section 7)
 WALKER = CurriculumConfig(horizons=(300, 500, 700), horizon_epochs=(350, 700), vel_half_until=200, switches=(0, 2, 4),
@@ -96,6 +96,38 @@ def test_relative_reward_span_is_taken_where_each_command_is_given():
     np.testing.assert_allclose(span[new], want[new], rtol=1e-5)
     kept = ~new
     np.testing.assert_array_equal(span[1:][kept[1:]], span[:-1][kept[1:]])  # unchanged while the command holds
+
+
+def test_goal_progress_pays_the_speed_toward_the_goal_in_force_across_switches_and_restarts():
+    """``goal_progress`` adds ``w * clip((|x - m| - |x' - m|) / dt, +-cap)`` on goal channels only,
+    ``m`` the command in force during the step and ``x'`` where the step ended, also on the step
+    that ends an episode (whose next state is already the next episode's start)."""
+    np.testing.assert_allclose(goal_progress(jnp.array([0.0, 0.0, 4.0, 2.9]), jnp.array([0.1, -0.1, 4.2, 3.1]), jnp.array([3.0, 3.0, 3.0, 3.0]),
+                                             0.1, 1.5), [1.0, -1.0, -1.5, 0.0], rtol=1e-5, atol=1e-6)  # fmt: skip
+    cfg = LowLevelConfig()
+    with pytest.raises(ConfigError, match="goal_progress_cap"):
+        validate(dataclasses.replace(cfg, goal_progress_cap=0.0))
+    with pytest.raises(ConfigError, match="goal_progress"):
+        validate(dataclasses.replace(cfg, goal_progress=-1.0))
+    cur = CurriculumConfig(horizons=(25,), horizon_epochs=(), vel_half_until=0, switches=(2,), switch_epochs=(), perf_switch_prob=0.0)
+    stack = _smai_stack(cur, num_envs=8, horizon=25, rollouts_per_epoch=1000, reward="absolute", action_cost=0.0, goal_progress=0.5,
+                        goal_progress_cap=0.3)  # fmt: skip
+    dt = stack.dt
+
+    def body(s, k):
+        ns = stack.step(s, jax.random.uniform(k, (stack.num_envs, 1), minval=-1, maxval=1))
+        return ns, (s.info["task_id"], s.info["target"], stack.abstract_state(s)[0], ns.metrics["task_quantity"], ns.done, ns.reward)
+
+    s0 = stack.reset(jax.random.PRNGKey(5))
+    _, (tid, tgt, x0, q_after, done, reward) = jax.jit(lambda s: jax.lax.scan(body, s, jax.random.split(jax.random.PRNGKey(6), 60)))(s0)
+    tid, tgt, x0, q_after, done, reward = map(np.asarray, (tid, tgt, x0, q_after, done, reward))
+    vel = np.asarray(T.IS_VELOCITY)[tid]
+    speed = (np.abs(x0 - tgt) - np.abs(q_after - tgt)) / dt
+    want = -np.abs(q_after - tgt) + np.where(vel, 0.0, 0.5 * np.clip(speed, -0.3, 0.3))
+    np.testing.assert_allclose(reward, want, rtol=1e-5, atol=1e-5)
+    goal = ~vel
+    assert np.any(goal & (np.abs(speed) > 0.3)) and np.any(goal & (np.abs(speed) < 0.3))  # the cap binds on some steps only
+    assert np.any(goal & (done > 0)) and np.any(vel)  # restarts and velocity channels covered
 
 
 def _smai_stack(cur: CurriculumConfig, num_envs: int = 3, horizon: int = 40, **kw):

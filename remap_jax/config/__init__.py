@@ -69,6 +69,8 @@ from remap_jax.config.deploy import (  # noqa: F401
     validate_deployable_meta,
 )
 from remap_jax.config.low_level import (  # noqa: F401
+    AUTHORS_GOAL_NEAR_BONUS,
+    AUTHORS_VELOCITY_NEAR_BONUS,
     LOW_LEVEL_BROADCAST,
     LOW_LEVEL_SHARED,
     LOW_REWARDS,

@@ -38,5 +38,7 @@ CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "healthy_bonus",
     "goal_near_bonus",
     "velocity_near_bonus",
+    "goal_progress",
+    "goal_progress_cap",
     "action_cost",
 )

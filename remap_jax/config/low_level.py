@@ -32,6 +32,12 @@ class CurriculumConfig:
     perf_switch_threshold: float = 0.1
 
 
+# the authors' near-target tiers (LowLevelConfig.goal_near_bonus / velocity_near_bonus), the
+# `fast` preset's (docs/choices.md, "Reward default")
+AUTHORS_GOAL_NEAR_BONUS = ((1.0, 0.5), (0.4, 0.7))
+AUTHORS_VELOCITY_NEAR_BONUS = ((0.4, 0.35), (0.22, 0.45))
+
+
 @dataclass(frozen=True)
 class LowLevelConfig:
     """Low-level SMAI controller for one body (paper section `lowlevelpretrain`)."""
@@ -58,10 +64,15 @@ class LowLevelConfig:
     # (radius, bonus), each paying its bonus on a step ending within its radius of the command
     # (|Phi_u(s) - m| < radius: m on goal channels, m/s on velocity channels), added to any
     # tracking form.  Arriving then pays more than standing off the target, however far the
-    # target was; theirs: goal ((1.0, 0.5), (0.4, 0.7)), velocity ((0.4, 0.35), (0.22, 0.45)).
-    # () pays none
+    # target was; theirs: AUTHORS_GOAL_NEAR_BONUS and AUTHORS_VELOCITY_NEAR_BONUS.  () pays none
     goal_near_bonus: tuple[tuple[float, float], ...] = ()
     velocity_near_bonus: tuple[tuple[float, float], ...] = ()
+    # progress toward the goal on goal channels: `goal_progress` x the body's speed toward m
+    # ((|x - m| - |x' - m|) / dt over the step, m/s), clipped to +-`goal_progress_cap` m/s.  It
+    # pays each metre alike however far the goal is, where the relative error's gain per metre
+    # shrinks as 1 / span and a near bonus pays only on arrival; 0 pays none
+    goal_progress: float = 0.0
+    goal_progress_cap: float = 1.0
     # first episode of each training env cut at a random length in [1, H]: episodes then end
     # spread over time rather than in waves of num_envs, so the epoch advances smoothly
     stagger_starts: bool = False
@@ -127,8 +138,10 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
         raise ConfigError(
             f"{prefix}.max_env_steps", cfg.max_env_steps, f">= {least}, the prefill and one training step of {cfg.sac.num_envs} envs"
         )
-    for n in ("action_cost", "healthy_bonus"):
+    for n in ("action_cost", "healthy_bonus", "goal_progress"):
         _nonneg(f"{prefix}.{n}", getattr(cfg, n))
+    if not (math.isfinite(cfg.goal_progress_cap) and cfg.goal_progress_cap > 0):
+        raise ConfigError(f"{prefix}.goal_progress_cap", cfg.goal_progress_cap, "a finite speed > 0 (m/s)")
     for n in ("goal_near_bonus", "velocity_near_bonus"):
         for radius, bonus in getattr(cfg, n):
             if not (math.isfinite(radius) and radius > 0 and math.isfinite(bonus) and bonus >= 0):
@@ -148,7 +161,7 @@ LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
 # reward's form and terms, the controller's view of x): every preset gives all bodies the same
 # values of these (tests/test_lowlevel_group.py), so broadcasting the first body's loses nothing
 LOW_LEVEL_BROADCAST = (*LOW_LEVEL_SHARED, "max_env_steps", "reward", "relative_floor", "action_cost", "healthy_bonus", "goal_near_bonus",
-                       "velocity_near_bonus", "x_observation", "stagger_starts")  # fmt: skip
+                       "velocity_near_bonus", "goal_progress", "goal_progress_cap", "x_observation", "stagger_starts")  # fmt: skip
 
 
 def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") -> None:

@@ -9,7 +9,14 @@ from collections.abc import Sequence
 from envs.config import BODIES, ConfigError, _one_of, env_config
 from remap_jax.config.common import PAPER_ENV_STEPS, PRESETS
 from remap_jax.config.deploy import LEAKS, PROTOCOLS, DeployConfig
-from remap_jax.config.low_level import LOW_LEVEL_BROADCAST, CurriculumConfig, LowLevelConfig, LowLevelGroupConfig
+from remap_jax.config.low_level import (
+    AUTHORS_GOAL_NEAR_BONUS,
+    AUTHORS_VELOCITY_NEAR_BONUS,
+    LOW_LEVEL_BROADCAST,
+    CurriculumConfig,
+    LowLevelConfig,
+    LowLevelGroupConfig,
+)
 from remap_jax.config.meta import DPMMConfig, MetaConfig
 from remap_jax.config.pipeline import PipelineConfig
 from remap_jax.config.runs import MetaSweepConfig, SACRunConfig, SweepConfig
@@ -127,6 +134,10 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             # beside the relative reward's -1..0 a step, a bonus of 10 made Hopper, Walker2d and Ant
             # stand; at 2 they walk on velocity commands (docs/choices.md "Reward default")
             healthy_bonus=2.0,
+            # with them Hopper, Walker2d and Ant reach goals of 2-5 m that they stood off before
+            # (docs/choices.md "Reward default")
+            goal_near_bonus=AUTHORS_GOAL_NEAR_BONUS,
+            velocity_near_bonus=AUTHORS_VELOCITY_NEAR_BONUS,
         )
     # small runs: short horizons, scaled schedules
     scale = 0.01 if preset == "smoke" else 0.1
