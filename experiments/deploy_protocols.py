@@ -19,7 +19,9 @@ the rows compile twice in all: once for the paper's targets, once for sampled on
 Every row uses the preset's deploy config (seeds, episodes, adaptation) and the same seed;
 the scalars are means over the seeds with their spread (std over seeds).  ``--rows`` picks a
 subset (names as in the table); a row whose ``eval.json`` exists is read, not rerun, so an
-interrupted comparison goes on where it stopped.
+interrupted comparison goes on where it stopped, but only when it was made with the same
+modules (``remap_jax.runs.deploy_eval.check_identity``: the folders' fingerprints, or their
+env steps for a row from before they were recorded); a row of other modules is refused.
 """
 
 from __future__ import annotations
@@ -83,6 +85,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
         rows = {r: rows[r] for r in ns.rows}
     from remap_jax.runs import deploy_eval as deploy_run  # after the command line: JAX loads here
 
+    # every row already there was made with these modules (checked before anything runs)
+    identity = deploy_run.module_identity(ns.meta, ns.low)
+    for name in rows:
+        saved = Path(run.out) / slug(name) / ns.agent
+        if saved.exists() and not deploy_run.check_identity(saved, identity, f"row {name!r}"):
+            print(f"row {name!r}: {saved} records no module fingerprints (made before they were recorded); read as made with "
+                  f"these modules, by its env steps", flush=True)  # fmt: skip
     out = Path(run.out) / ns.agent
     results = {}
     for name, (cfg, paper_targets) in rows.items():

@@ -10,6 +10,7 @@ folder; nothing on disk is touched by a failed restore.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -23,6 +24,18 @@ import orbax.checkpoint as ocp
 from remap_jax.config import ConfigError, normalized, to_dict
 from remap_jax.errors import CheckpointCorruptError, CheckpointError, CheckpointNotFoundError, ConfigMismatchError
 from remap_jax.report import json_ready, write_json
+
+
+def fingerprint(directory: str | Path) -> str:
+    """The sha256 of a saved module's folder: every file's path (relative, sorted) and bytes,
+    orbax's unfinished temporary folders left out.  Two folders that hold the same module
+    give the same value wherever they lie; a module trained on or replaced gives another."""
+    root = Path(directory)
+    h = hashlib.sha256()
+    for f in sorted(p for p in root.rglob("*") if p.is_file() and "orbax-checkpoint-tmp" not in str(p.relative_to(root))):
+        h.update(str(f.relative_to(root).as_posix()).encode() + b"\0")
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def config_diff(saved: Any, now: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:

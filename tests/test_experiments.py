@@ -130,6 +130,25 @@ def test_pipeline_smoke_runs_and_skips_finished_stages(tmp_path, capsys, monkeyp
     with monkeypatch.context() as m:
         m.setattr(deploy_run, "deploy", lambda *a, **k: pytest.fail("a finished row was deployed again"))
         assert deploy_protocols.main(argv)["authors, paper's targets"]["goal_mse_mean"] == ev["goal_mse_mean"]
+        # ... but not one made with other modules saved since under a path: refused by the
+        # fingerprints its config.json records, or, for a row from before they were recorded,
+        # by the env steps of its eval.json
+        other = tmp_path / "low_other"
+        shutil.copytree(out / "low_level" / "halfcheetah" / "run" / "controller", other)
+        (other / "note.txt").write_text("trained on since")
+        with pytest.raises(ConfigError, match="fingerprint differs"):
+            deploy_protocols.main([*argv[:6], "--low", str(other), *argv[8:]])
+        cfg_file = tmp_path / "prot" / "authors_paper_s_targets" / "halfcheetah" / "config.json"
+        saved = json.loads(cfg_file.read_text())
+        assert saved["config"]["modules"]["low"]["env_steps"] == ev["env_steps"]["low_level"]
+        cfg_file.write_text(json.dumps({**saved, "config": {k: v for k, v in saved["config"].items() if k != "modules"}}))
+        assert deploy_protocols.main([*argv[:6], "--low", str(other), *argv[8:]])["authors, paper's targets"] == ev
+        ev_file = tmp_path / "prot" / "authors_paper_s_targets" / "halfcheetah" / "task" / "eval.json"
+        ev_file.write_text(json.dumps({**ev, "env_steps": {**ev["env_steps"], "low_level": ev["env_steps"]["low_level"] + 1}}))
+        with pytest.raises(ConfigError, match="env steps"):
+            deploy_protocols.main(argv)
+        ev_file.write_text(json.dumps(ev))
+        cfg_file.write_text(json.dumps(saved))
     # deploy_eval keeps a training run's folder rules: a deployment's config.json (commit,
     # packages, device), a second run into the folder refused, --resume reading the finished
     # modes without deploying again, another config refused by field; "strict" with the true

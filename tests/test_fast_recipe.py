@@ -148,11 +148,26 @@ def test_detached_group_of_seeds_is_killed_goes_on_from_its_exports_and_keeps_a_
 
     second = tmp_path / "second"
     budget = max(r["env_steps"] for r in exported.values()) + 4 * (2 + 10)
-    res = low_level_group.main(["--agents", "hopper", "--seeds", "2", *small, "--out", str(second), "--continue-from", str(first),
-                                "--max-env-steps", str(budget), "--eval-steps", "30", "--eval-episodes", "1"])  # fmt: skip
+    # the continued run in a process of its own at XLA's default CPU optimization: under the
+    # suite's --xla_backend_optimization_level=0 (conftest) a 16-wide learner's actor update went
+    # non-finite in about half the runs, by which exports the kill had left (a NaN that the
+    # optimized code does not produce: docs/benchmarks.md, "A NaN only at -O0")
+    fast_flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level"))
+    cmd = [sys.executable, str(ROOT / "experiments" / "low_level_group.py"), "--agents", "hopper", "--seeds", "2", *small, "--out", str(second),
+           "--continue-from", str(first), "--max-env-steps", str(budget), "--eval-steps", "30", "--eval-episodes", "1"]  # fmt: skip
+    done = subprocess.run(cmd, env={**env, "XLA_FLAGS": fast_flags}, capture_output=True, text=True, timeout=900, check=False)
+    assert done.returncode == 0, done.stderr[-3000:]
+    # its result as main() returns it, from the lines it prints ("  bodies M: {...}", "  selected B: {...}")
+    res = {"bodies": {}, "selected": {}}
+    for line in done.stdout.splitlines():
+        for kind in ("bodies", "selected"):
+            if line.startswith(f"  {kind} "):
+                name, _, js = line[len(kind) + 3 :].partition(": ")
+                res[kind][name] = json.loads(js)
     for m, rec in exported.items():
         body = res["bodies"][m]
-        assert body["continued_from"]["env_steps"] == rec["env_steps"] and body["finished"] and body["budget_reached"]
+        came = json.loads((second / m / "continued_from.json").read_text())
+        assert came["env_steps"] == rec["env_steps"] and body["finished"] and body["budget_reached"]
         rows = [json.loads(line) for line in (second / m / "metrics.jsonl").read_text().splitlines()]
         assert rows[0]["epoch"] >= rec["epochs"] and rows[-1]["env_steps"] == budget
     # the two seeds are different learners

@@ -17,6 +17,7 @@ import numpy as np
 
 from envs.tasks import VELOCITY_IDS
 from remap_jax import plots
+from remap_jax.checkpoint import fingerprint
 from remap_jax.config import (
     TARGET_SOURCES,
     TASK_NAMES,
@@ -59,6 +60,40 @@ def parse_targets(values: Sequence[str] | None) -> tuple[tuple[float, ...], ...]
         raise ConfigError("targets", tuple(values), "4 k numbers: k per task (goal fwd, goal bwd, vel fwd, vel bwd)")
     k = len(nums) // 4
     return tuple(tuple(nums[i * k : (i + 1) * k]) for i in range(4))
+
+
+def module_identity(meta_dir: str | Path, low_dir: str | Path) -> dict:
+    """What a deployment ran on: per module (``meta``, ``low``) the folder's
+    :func:`~remap_jax.checkpoint.fingerprint` and its training env steps.  ``config.json``
+    records it, so a deployment read back later can be told from one of other modules that
+    were saved under the same path since."""
+    (m_dir, m_json), (c_dir, c_json) = module_record(meta_dir), controller_record(low_dir)
+    return {"meta": {"fingerprint": fingerprint(m_dir), "env_steps": int(m_json.get("env_steps", 0))},
+            "low": {"fingerprint": fingerprint(c_dir), "env_steps": int(c_json.get("env_steps", 0))}}  # fmt: skip
+
+
+def check_identity(saved_dir: Path, identity: dict, where: str) -> bool:
+    """Refuse (:class:`~remap_jax.config.ConfigError`, naming ``where``) a deployment in
+    ``saved_dir`` (``OUT/<agent>/``) made with other modules than ``identity``
+    (:func:`module_identity`): by the fingerprints its ``config.json`` records, or, for one from
+    before they were recorded, by the env steps its ``eval.json`` files count.  True when the
+    fingerprints matched, False when only the env steps could be compared."""
+    cfg_file = saved_dir / "config.json"
+    recorded = json.loads(cfg_file.read_text()).get("config", {}).get("modules") if cfg_file.exists() else None
+    if recorded is not None:
+        for k in ("meta", "low"):
+            if recorded[k]["fingerprint"] != identity[k]["fingerprint"]:
+                raise ConfigError(where, str(saved_dir), f"a deployment of the {k} module given now ({k} folder fingerprint differs: "
+                                  f"it was retrained or replaced since); choose another --out")  # fmt: skip
+        return True
+    names = {"meta": "meta", "low": "low_level"}
+    for ev_file in sorted(saved_dir.glob("*/eval.json")):
+        steps = json.loads(ev_file.read_text()).get("env_steps", {})
+        for k, n in names.items():
+            if n in steps and steps[n] != identity[k]["env_steps"]:
+                raise ConfigError(where, str(ev_file), f"a deployment of the {k} module given now (made with one of {steps[n]:,} env "
+                                  f"steps, not {identity[k]['env_steps']:,}); choose another --out")  # fmt: skip
+    return False
 
 
 def load_modules(meta_dir: str | Path, low_dir: str | Path, agent: str) -> tuple[MetaConfig, LowLevelConfig, Modules, dict]:
@@ -212,9 +247,9 @@ def deploy(
     taken = [str(root / m / "eval.json") for m in modes if (root / m / "eval.json").exists()]
     if taken and not (root / "config.json").exists():  # a deployment from before config.json was written
         raise ConfigError("out", str(out_root), f"a folder without a deployment of {agent} ({taken[0]} would be overwritten)")
-    record = {"deploy": to_dict(dcfg), "agent": agent, "meta": str(meta_dir), "low": str(low_dir), "seed": seed,
-              "targets": None if targets is None else [list(t) for t in targets]}  # fmt: skip
     meta_cfg, low_cfg, mods, steps = load_modules(meta_dir, low_dir, agent)  # a missing module is refused before the record
+    record = {"deploy": to_dict(dcfg), "agent": agent, "meta": str(meta_dir), "low": str(low_dir), "seed": seed,
+              "targets": None if targets is None else [list(t) for t in targets], "modules": module_identity(meta_dir, low_dir)}  # fmt: skip
     RunDir(root, record, resume=resume, tensorboard=False, metrics=False).close()
     results = {m: json.loads((root / m / "eval.json").read_text()) for m in modes if (root / m / "eval.json").exists()}
     modes = [m for m in modes if m not in results]
