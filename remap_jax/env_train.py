@@ -10,17 +10,19 @@ from collections.abc import Callable
 from brax.envs.base import Env
 
 import envs
-from remap_jax.config import EnvConfig, SACConfig, validate
+from remap_jax.config import UNSHARDED, EnvConfig, ParallelConfig, SACConfig, validate
 from remap_jax.sac.train import SACProgram, make_train
 
 TRACKED = "tracking_error"  # the task envs' per-step |target - Phi_u(s)| (envs.base), which the loop logs
 
 
-def make_env_train(env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable[[Env, bool], Env] | None = None) -> SACProgram:
-    """SAC on ``env_cfg``'s env; ``wrap_stack(stack, training)`` goes around the batched
-    training (``training=True``) and evaluation stacks and must keep ``info["last_obs"]``,
-    ``info["truncation"]`` and the metric ``tracking_error``."""
+def make_env_train(
+    env_cfg: EnvConfig, cfg: SACConfig, wrap_stack: Callable[[Env, bool], Env] | None = None, parallel: ParallelConfig = UNSHARDED
+) -> SACProgram:
+    """SAC on ``env_cfg``'s env in the data shards of ``parallel``; ``wrap_stack(stack,
+    training)`` goes around the batched training (``training=True``) and evaluation stacks and
+    must keep ``info["last_obs"]``, ``info["truncation"]`` and the metric ``tracking_error``."""
     validate(env_cfg)
     env = envs.make_from_config(env_cfg)
     wrap = wrap_stack or (lambda s, training: s)
-    return make_train(lambda n, training: wrap(envs.wrap(env, n, auto_reset=training), training), cfg, env_cfg.horizon, TRACKED)
+    return make_train(lambda n, training: wrap(envs.wrap(env, n, auto_reset=training), training), cfg, env_cfg.horizon, TRACKED, parallel)

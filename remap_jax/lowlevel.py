@@ -213,7 +213,7 @@ class SMAIWrapper(Wrapper):
         done = ns.done > 0
         finished = jnp.sum(ns.done).astype(jnp.int32)
         if self.training:  # the curriculum's epoch counts the episodes of every data shard
-            finished = parallel.total(finished, self.cfg.sac)
+            finished = parallel.total(finished, self.cfg.parallel)
         episodes = state.info["episodes_total"] + finished
         epoch = self._epoch(episodes)
         keys = jax.vmap(lambda k: jax.random.split(k, 4))(state.info["smai_key"])
@@ -253,7 +253,7 @@ def make_low_level(cfg: LowLevelConfig) -> SACProgram:
     One program per config (frozen, hashable) in a process: a second run with the same config
     (a resume, a test) gets the same functions, so jax's trace and compile caches serve it."""
     validate(cfg)
-    return make_env_train(cfg.env, cfg.sac, wrap_stack=lambda stack, training: SMAIWrapper(stack, cfg, training))
+    return make_env_train(cfg.env, cfg.sac, wrap_stack=lambda stack, training: SMAIWrapper(stack, cfg, training), parallel=cfg.parallel)
 
 
 class CommandSchedule(NamedTuple):
@@ -400,9 +400,10 @@ def make_low_level_eval(cfg: LowLevelConfig, num_envs: int, steps: int) -> SACPr
     import dataclasses
 
     env = dataclasses.replace(cfg.env, horizon=max(cfg.env.horizon, steps))
-    sac = dataclasses.replace(cfg.sac, num_envs=num_envs, replay_size=max(cfg.sac.batch_size, num_envs) * 2, data_shards=1)
+    sac = dataclasses.replace(cfg.sac, num_envs=num_envs, replay_size=max(cfg.sac.batch_size, num_envs) * 2)
     sac = dataclasses.replace(sac, replay_size=sac.replay_size - sac.replay_size % num_envs + num_envs)
-    return make_low_level(dataclasses.replace(cfg, env=env, sac=sac, max_env_steps=0))
+    one_shard = dataclasses.replace(cfg.parallel, data_shards=1)
+    return make_low_level(dataclasses.replace(cfg, env=env, sac=sac, parallel=one_shard, max_env_steps=0))
 
 
 # a run dir saves its controller in controller/, as params/ + controller.json

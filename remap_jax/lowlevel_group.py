@@ -121,7 +121,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     member_cfgs = tuple(c for c in cfgs for _ in range(n_seeds))
 
     def agent_for(mask: jax.Array | None):
-        return make_agent(obs_max, act_max, sac, mask)
+        return make_agent(obs_max, act_max, sac, mask, parallel=cfgs[0].parallel)
 
     def pad_obs(x: jax.Array, b: int) -> jax.Array:
         return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, obs_max - obs_sizes[b])])

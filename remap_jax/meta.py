@@ -83,16 +83,11 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     if cfg.trajectories_per_epoch % n_env:
         raise ConfigError("meta.trajectories_per_epoch", cfg.trajectories_per_epoch, f"a multiple of meta.sac.num_envs={n_env}")
     rounds = cfg.trajectories_per_epoch // n_env
-    # data shards (remap_jax.parallel, cfg.sac.data_shards): each runs n_env / D envs into its own
-    # replay block and samples 1/D of every batch; SAC and VAE gradients are averaged, the
-    # latent buffer is gathered so that every shard fits the same DPMM
-    shards = parallel.sharded(cfg.sac)
-    d = cfg.sac.data_shards
-    if shards:
-        for name in ("rec_batch_size", "latent_buffer_size"):
-            if getattr(cfg, name) % d:
-                raise ConfigError(f"meta.{name}", getattr(cfg, name), f"a multiple of meta.sac.data_shards={d}")
-    local = parallel.per_shard(cfg.sac) if shards else cfg.sac
+    # data shards (remap_jax.parallel, MetaConfig.parallel: what each shard runs, what is averaged
+    # and gathered; validate_meta checks that the sizes split evenly)
+    shards = parallel.sharded(cfg.parallel)
+    d = cfg.parallel.data_shards
+    local = parallel.per_shard(cfg.sac, cfg.parallel) if shards else cfg.sac
     stack = envs.wrap(env, n_env, auto_reset=False)
     shard_stack = envs.wrap(env, local.num_envs, auto_reset=False) if shards else stack
     obs_dim, act_dim = env.observation_size, env.action_size
@@ -100,7 +95,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     oracle = cfg.policy_input == "oracle"
     keep_target = oracle or cfg.target_head  # replay rows carry the episode's target
     ranges = cfg.env.tasks.ranges()
-    agent = make_agent(obs_dim + policy_latent_size(cfg), act_dim, cfg.sac)
+    agent = make_agent(obs_dim + policy_latent_size(cfg), act_dim, cfg.sac, parallel=cfg.parallel)
 
     def vae_opt(hp: MetaHParams):
         return optax.adam(hp.lr_vae)
@@ -166,7 +161,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
 
     def init_shard(key: jax.Array, hp: MetaStageHParams) -> MetaState:
         k_vae, k_agent, k_prior, k_pre, key = jax.random.split(key, 5)
-        k_pre = parallel.shard_key(k_pre, cfg.sac)
+        k_pre = parallel.shard_key(k_pre, cfg.parallel)
         ex = example_row()
         params = vae.init(k_vae, ex["ctx"][None], ex["mask"][None], ex["action"][None], ex["obs"][None], k_vae)
         template = jax.random.normal(k_prior, (cfg.latent_buffer_size, cfg.latent_dim))
@@ -200,7 +195,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
 
     def epoch(state: MetaState, hp: MetaStageHParams) -> tuple[MetaState, dict]:
         key, k_col, k_rec, k_lat, k_prior = jax.random.split(state.key, 5)
-        k_col, k_rec, k_lat = (parallel.shard_key(k, cfg.sac) for k in (k_col, k_rec, k_lat))
+        k_col, k_rec, k_lat = (parallel.shard_key(k, cfg.parallel) for k in (k_col, k_rec, k_lat))
 
         # 1. collect with SAC updates after every env step
         def on_step(ag, buf, row, k):
@@ -229,7 +224,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             if cfg.target_head:
                 rows = {**rows, "target_unit": target_unit(rows["task_id"], rows["target"], ranges)}
             (_, info), g = jax.value_and_grad(V.inference_loss, has_aux=True)(params, vae, rows, state.prior, state.fitted, hp.meta, k_z)
-            upd, opt_state = opt.update(parallel.mean(g, cfg.sac), opt_state)
+            upd, opt_state = opt.update(parallel.mean(g, cfg.parallel), opt_state)
             return (optax.apply_updates(params, upd), opt_state), info
 
         (params, vae_opt_state), rec = jax.lax.scan(
@@ -250,21 +245,21 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         acc_prior = label_purity(labels, task_id, cfg.dpmm.k_max)
         steps = rounds * horizon * n_env
         state = MetaState(params, vae_opt_state, ag, prior, jnp.array(True), buf, key, state.env_steps + steps, state.epoch + 1)
-        col, rec = parallel.mean((col, rec), cfg.sac)
+        col, rec = parallel.mean((col, rec), cfg.parallel)
         metrics = {**col, **rec, "components": p_info["n_effective"], "elbo": p_info["elbo"], "births": p_info["births_accepted"],
                    "merges": p_info["merges_accepted"], "prior_purity": acc_prior, "env_steps": state.env_steps, "epoch": state.epoch}  # fmt: skip
         return state, metrics
 
     layout = MetaState(vae_params=False, vae_opt=False, agent=False, prior=False, fitted=False,
                        buffer=replay.ReplayState(True, False, False), key=False, env_steps=False, epoch=False)  # fmt: skip
-    init = parallel.map_shards(init_shard, cfg.sac, (False, False), layout)
+    init = parallel.map_shards(init_shard, cfg.parallel, (False, False), layout)
 
     def run_epochs(state: MetaState, hp: MetaStageHParams, n: int) -> tuple[MetaState, dict]:
         def run(state, hp):
             state, m = jax.lax.scan(lambda s, _: epoch(s, hp), state, None, length=n)
             return state, jax.tree_util.tree_map(lambda v: v[-1], m)
 
-        return parallel.map_shards(run, cfg.sac, (layout, False), (layout, False))(state, hp)
+        return parallel.map_shards(run, cfg.parallel, (layout, False), (layout, False))(state, hp)
 
     return MetaProgram(init, run_epochs, rollout, vae, agent)
 

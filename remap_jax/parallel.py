@@ -5,12 +5,13 @@ replay buffer's rows have their full leading size (shard ``i`` owns the ``i``-th
 block), parameters and counters are single copies (a buffer's ``size`` / ``insert_pos`` count
 the rows of each block, equal on every shard).
 :func:`map_shards` runs a per-shard function over ``data_shards`` slices of the leading axis of
-the arguments marked sharded (and whole copies of the others):
+the arguments marked sharded (and whole copies of the others), as the stage's
+:class:`~remap_jax.config.ParallelConfig` (its config's field ``parallel``) says:
 
-* ``shard_placement = "devices"``: ``jax.shard_map`` over a 1-D mesh of ``data_shards``
+* ``placement = "devices"``: ``jax.shard_map`` over a 1-D mesh of ``data_shards``
   devices with axis :data:`AXIS`; sharded leaves are split along it (``P("data")``), the others
   replicated (``P()``).
-* ``shard_placement = "vmap"``: the same shards as a ``jax.vmap`` with ``axis_name=AXIS`` on
+* ``placement = "vmap"``: the same shards as a ``jax.vmap`` with ``axis_name=AXIS`` on
   one device, so the collectives mean the same and the numbers agree with the devices run
   (up to float reduction order): this is what the CPU tests compare.
 
@@ -34,29 +35,30 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import PartitionSpec as P
 
-from remap_jax.config import ConfigError, SACConfig
+from remap_jax.config import ConfigError, ParallelConfig, SACConfig
 
 AXIS = "data"
 SWEEP_AXIS = "sweep"
 
 
-def sharded(cfg: SACConfig) -> bool:
-    """Whether ``cfg`` runs its envs, replay and batches as data-parallel shards."""
-    return cfg.data_shards > 1 or cfg.shard_placement == "vmap"
+def sharded(cfg: ParallelConfig) -> bool:
+    """Whether ``cfg`` runs a stage's envs, replay and batches as data-parallel shards."""
+    return cfg.data_shards > 1 or cfg.placement == "vmap"
 
 
-def per_shard(cfg: SACConfig) -> SACConfig:
-    """The config one shard runs: ``num_envs``, ``batch_size`` and ``replay_size`` divided."""
+def per_shard(sac: SACConfig, cfg: ParallelConfig) -> SACConfig:
+    """The SAC config one of ``cfg``'s shards runs: ``num_envs``, ``batch_size`` and
+    ``replay_size`` of ``sac`` divided."""
     d = cfg.data_shards
-    return dataclasses.replace(cfg, num_envs=cfg.num_envs // d, batch_size=cfg.batch_size // d, replay_size=cfg.replay_size // d)
+    return dataclasses.replace(sac, num_envs=sac.num_envs // d, batch_size=sac.batch_size // d, replay_size=sac.replay_size // d)
 
 
 def check_devices(cfg: Any, prefix: str = "") -> None:
-    """Every :class:`SACConfig` inside ``cfg`` (a config dataclass, nested, or a tuple of them)
-    that puts its shards on devices asks for no more than jax sees: the check that depends on
-    the machine, run by the command lines before a run directory is made."""
-    if isinstance(cfg, SACConfig):
-        if cfg.shard_placement == "devices" and cfg.data_shards > 1:
+    """Every :class:`ParallelConfig` inside ``cfg`` (a config dataclass, nested, or a tuple of
+    them) that puts its shards on devices asks for no more than jax sees: the check that depends
+    on the machine, run by the command lines before a run directory is made."""
+    if isinstance(cfg, ParallelConfig):
+        if cfg.placement == "devices" and cfg.data_shards > 1:
             mesh(cfg.data_shards, field=f"{prefix}data_shards")
     elif isinstance(cfg, (tuple, list)):
         for i, c in enumerate(cfg):
@@ -66,32 +68,32 @@ def check_devices(cfg: Any, prefix: str = "") -> None:
             check_devices(getattr(cfg, f.name), f"{prefix}{f.name}.")
 
 
-def mesh(n: int, axis: str = AXIS, field: str = "sac.data_shards") -> jax.sharding.Mesh:
+def mesh(n: int, axis: str = AXIS, field: str = "parallel.data_shards") -> jax.sharding.Mesh:
     """A 1-D mesh of the first ``n`` devices, or a clear error when there are fewer."""
     devices = jax.devices()
     if len(devices) < n:
-        raise ConfigError(field, n, f"at most the {len(devices)} {devices[0].platform} device(s) jax sees (or shard_placement='vmap')")
+        raise ConfigError(field, n, f"at most the {len(devices)} {devices[0].platform} device(s) jax sees (or placement='vmap')")
     # an Auto axis (not make_mesh's default Explicit): jit moves inputs onto the mesh as needed,
     # e.g. a state restored from a checkpoint onto one device
     return jax.sharding.Mesh(np.array(devices[:n]), (axis,))
 
 
-def mean(x: Any, cfg: SACConfig) -> Any:
+def mean(x: Any, cfg: ParallelConfig) -> Any:
     """Mean over shards (``lax.pmean``) of every leaf; identity when unsharded."""
     return jax.lax.pmean(x, AXIS) if sharded(cfg) else x
 
 
-def total(x: Any, cfg: SACConfig) -> Any:
+def total(x: Any, cfg: ParallelConfig) -> Any:
     """Sum over shards (``lax.psum``) of every leaf; identity when unsharded."""
     return jax.lax.psum(x, AXIS) if sharded(cfg) else x
 
 
-def shard_key(key: jax.Array, cfg: SACConfig) -> jax.Array:
+def shard_key(key: jax.Array, cfg: ParallelConfig) -> jax.Array:
     """A key of this shard's own (``key`` folded with the shard index); ``key`` when unsharded."""
     return jax.random.fold_in(key, jax.lax.axis_index(AXIS)) if sharded(cfg) else key
 
 
-def map_shards(fn: Callable, cfg: SACConfig, in_sharded: Sequence[Any], out_sharded: Any) -> Callable:
+def map_shards(fn: Callable, cfg: ParallelConfig, in_sharded: Sequence[Any], out_sharded: Any) -> Callable:
     """``fn`` (per-shard, written with :func:`mean` / :func:`total`) over ``cfg.data_shards``
     shards.  ``in_sharded`` / ``out_sharded`` are pytree prefixes of the arguments / output with
     ``True`` where the leaves are split along their leading axis and ``False`` where they are
@@ -99,7 +101,7 @@ def map_shards(fn: Callable, cfg: SACConfig, in_sharded: Sequence[Any], out_shar
     if not sharded(cfg):
         return fn
     d = cfg.data_shards
-    if cfg.shard_placement == "devices":
+    if cfg.placement == "devices":
 
         def spec(flags):
             return jax.tree_util.tree_map(lambda f: P(AXIS) if f else P(), flags)

@@ -131,17 +131,17 @@ def test_wrong_structure_is_a_clear_error(tmp_path):
 
 
 def test_module_saved_before_a_field_was_added_or_renamed_still_loads(tmp_path):
-    """With ``config_type`` the saved config is read through ``from_dict``: a key renamed since
-    (``num_devices`` -> ``data_shards``) and fields added since (their defaults) still match;
-    a real difference is still refused."""
+    """With ``config_type`` the saved config is read through ``from_dict``: a key renamed and
+    moved since (``sac.num_devices`` -> ``sac.data_shards`` -> ``parallel.data_shards``) and
+    fields added since (their defaults) still match; a real difference is still refused."""
     import dataclasses
 
     from remap_jax.config import LowLevelConfig, low_level_preset, to_dict
 
     cfg = low_level_preset("smoke", "halfcheetah")
     old = to_dict(cfg)
-    old["sac"]["num_devices"] = old["sac"].pop("data_shards")
-    for added in ("update_unroll", "flat_optimizer", "shard_placement", "stacked_critics"):
+    old["sac"]["num_devices"] = old.pop("parallel")["data_shards"]
+    for added in ("update_unroll", "flat_optimizer", "stacked_critics"):
         del old["sac"][added]
     state = {"w": jnp.arange(3.0)}
     with Checkpointer(tmp_path / "ck") as ck:
@@ -154,6 +154,64 @@ def test_module_saved_before_a_field_was_added_or_renamed_still_loads(tmp_path):
         other = dataclasses.replace(cfg, epochs=cfg.epochs + 1)
         with pytest.raises(ConfigMismatchError, match="epochs"):
             ck.restore(state, expect_config=to_dict(other), config_type=LowLevelConfig)
+
+
+def test_a_saved_config_with_the_sharding_under_sac_loads_into_the_stages_parallel_config(tmp_path):
+    """Configs saved before the stages' ``parallel`` existed have ``sac.data_shards`` and
+    ``sac.shard_placement``: they load to the same config as one saved now, in every stage
+    that holds both (nested too), a data_shards other than 1 carried over; the saved record is
+    left as it was."""
+    import copy
+    import dataclasses
+
+    from remap_jax.config import (
+        LowLevelConfig,
+        MetaConfig,
+        ParallelConfig,
+        PipelineConfig,
+        SACRunConfig,
+        from_dict,
+        get_preset,
+        low_level_preset,
+        meta_preset,
+        normalized,
+        sac_run_preset,
+        to_dict,
+    )
+
+    def saved_before(d: dict) -> dict:
+        """``d`` (a stage's config as saved now) as it was saved before the move."""
+        d = copy.deepcopy(d)
+        par = d.pop("parallel")
+        d["sac"] = {**d["sac"], "data_shards": par["data_shards"], "shard_placement": par["placement"]}
+        return d
+
+    four = ParallelConfig(data_shards=4, placement="vmap")
+    for cls, cfg in ((LowLevelConfig, low_level_preset("smoke", "halfcheetah")), (MetaConfig, meta_preset("smoke"))):
+        for par in (ParallelConfig(), four):
+            now = dataclasses.replace(cfg, parallel=par)
+            old = saved_before(to_dict(now))
+            kept = copy.deepcopy(old)
+            assert from_dict(cls, old) == now and normalized(cls, old) == to_dict(now), (cls.__name__, par)
+            assert old == kept  # read, not rewritten
+    run = sac_run_preset("smoke", "simplified")  # no defaults of its own: read onto a base
+    assert from_dict(SACRunConfig, saved_before(to_dict(dataclasses.replace(run, parallel=four))), run).parallel == four
+    # nested: the pipeline's meta and low-level configs each take their own
+    pipe = get_preset("smoke")
+    pipe = dataclasses.replace(pipe, meta=dataclasses.replace(pipe.meta, parallel=four))
+    old = to_dict(pipe)
+    old["meta"], old["low_level"] = saved_before(old["meta"]), saved_before(old["low_level"])
+    assert from_dict(PipelineConfig, old) == pipe
+    # a saved module of the old layout loads under its new config
+    cfg = low_level_preset("smoke", "halfcheetah")
+    state = {"w": jnp.arange(3.0)}
+    with Checkpointer(tmp_path / "ck") as ck:
+        ck.save(1, state, config=saved_before(to_dict(cfg)))
+    with Checkpointer(tmp_path / "ck") as ck:
+        got, _ = ck.restore(state, expect_config=to_dict(cfg), config_type=LowLevelConfig)
+        np.testing.assert_array_equal(got["w"], [0.0, 1.0, 2.0])
+        with pytest.raises(ConfigMismatchError, match=r"parallel\.data_shards"):
+            ck.restore(state, expect_config=to_dict(dataclasses.replace(cfg, parallel=four)), config_type=LowLevelConfig)
 
 
 def test_frozen_module_is_found_in_its_folder_or_its_run_dir(tmp_path):

@@ -58,7 +58,7 @@ def test_help_lists_every_override_with_its_value_type_and_range_and_the_presets
     assert "--sac.batch-size int = 48  [an integer > 0" in text  # the override given, applied
     assert "--sac.num-atoms int = 0  [0 (a scalar critic) or an integer >= 2 (C51 atoms)]" in text
     assert "--env.name str = 'hopper'  [one of ('simplified', 'hopper'" in text
-    assert "--sac.shard-placement Placement = 'devices'  [one of ('devices', 'vmap')]" in text
+    assert "--parallel.placement Placement = 'devices'  [one of ('devices', 'vmap')]" in text
     assert "--env.observe-x/--env.no-observe-x bool = True\n" in text and "--resume-step N" in text
     assert all(f"  {name:<6} " in text for name in PRESETS)
     flags = {line.split()[0].split("/")[0] for line in text.splitlines() if line.startswith("    --sac.")}
@@ -88,7 +88,7 @@ BAD_INPUTS = [
     # (script, argv after --out, a fragment of the one-line message)
     ("sac_train", [*SMOKE, "--sac.batch-size", "0"], "sac.batch_size` = 0 is invalid: allowed an integer > 0"),
     ("sac_train", [*SMOKE, "--env.horizon", "3000000000"], "below 2**31"),
-    ("sac_train", [*SMOKE, "--sac.data-shards", "3", "--sac.num-envs", "6", "--sac.batch-size", "6", "--sac.replay-size", "600"], "data_shards"),
+    ("sac_train", [*SMOKE, "--parallel.data-shards", "3", "--sac.num-envs", "6", "--sac.batch-size", "6", "--sac.replay-size", "600"], "data_shards"),
     ("sac_train", [*SMOKE, "--hp", "gamma=1.5"], "gamma a finite number in [0, 1)"),
     ("sac_train", [*SMOKE, "--hp", "learning_rate=1e-3"], "name one of ('lr_actor'"),
     ("sac_train", [*SMOKE, "--max-wall-s", "-5"], "max_wall_s"),

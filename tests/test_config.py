@@ -9,6 +9,7 @@ from remap_jax.config import (
     CurriculumConfig,
     DeployConfig,
     DPMMConfig,
+    ParallelConfig,
     SACConfig,
     SimplifiedConfig,
     TaskConfig,
@@ -16,8 +17,10 @@ from remap_jax.config import (
     get_preset,
     low_level_preset,
     meta_preset,
+    sac_run_preset,
     to_dict,
     validate,
+    validate_sac_split,
 )
 
 
@@ -78,8 +81,21 @@ def test_abstract_state_choice():
 
 
 def test_batch_not_divisible_by_shards():
-    _raises("sac.num_envs", lambda: validate(SACConfig(num_envs=6, batch_size=8, data_shards=4, replay_size=1024)))
-    _raises("sac.batch_size", lambda: validate(SACConfig(num_envs=8, batch_size=6, data_shards=4, replay_size=1024)))
+    four = ParallelConfig(data_shards=4)
+    _raises("sac.num_envs", lambda: validate_sac_split(SACConfig(num_envs=6, batch_size=8, replay_size=1024), four))
+    _raises("sac.batch_size", lambda: validate_sac_split(SACConfig(num_envs=8, batch_size=6, replay_size=1024), four))
+    # every stage that shards checks its SAC sizes (and the meta stage its own batches) against its parallel config
+    three = ParallelConfig(data_shards=3)
+    err = _raises("sac.num_envs", lambda: validate(dataclasses.replace(sac_run_preset("smoke", "simplified"), parallel=three)))
+    assert "a multiple of parallel.data_shards=3" in str(err)
+    _raises("low_level.sac.num_envs", lambda: validate(dataclasses.replace(low_level_preset("smoke", "hopper"), parallel=three)))
+    err = _raises("meta.sac.num_envs", lambda: validate(dataclasses.replace(meta_preset("smoke"), parallel=three)))
+    assert "a multiple of meta.parallel.data_shards=3" in str(err)
+    _raises("meta.rec_batch_size", lambda: validate(dataclasses.replace(meta_preset("smoke"), rec_batch_size=30, parallel=four)))
+    _raises("meta.latent_buffer_size", lambda: validate(dataclasses.replace(meta_preset("smoke"), latent_buffer_size=66, parallel=four)))
+    _raises("parallel.data_shards", lambda: validate(ParallelConfig(data_shards=0)))
+    gpu = ParallelConfig(placement="gpu")
+    _raises("meta.parallel.placement", lambda: validate(dataclasses.replace(meta_preset("smoke"), parallel=gpu)))
 
 
 def test_unknown_std_head():

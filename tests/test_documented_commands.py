@@ -59,7 +59,7 @@ def test_documented_command_parses(where, script, args, monkeypatch):
         raise _Parsed
 
     monkeypatch.setattr(mod, "parse", parse_then_stop)
-    # a command for a machine with more devices (--sac.data-shards 4) parses here too: the check
+    # a command for a machine with more devices (--parallel.data-shards 4) parses here too: the check
     # of the machine (remap_jax.parallel.check_devices) is what runs on the machine itself
     monkeypatch.setattr("remap_jax.parallel.check_devices", lambda cfg, prefix="": None)
     with pytest.raises(_Parsed):

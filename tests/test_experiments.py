@@ -706,16 +706,17 @@ def test_every_sweepable_hyperparameter_has_a_range_checked_before_anything_is_w
 
 
 def test_machine_and_int32_checks_come_before_the_run_directory(tmp_path):
-    """Found: ``--sac.data-shards 2`` on one device and ``--env.horizon 3000000000`` (an int32
-    overflow) both failed after the run directory existed, and the half-made folder then
-    blocked the same ``--out``.  Both are now refused with the field and its range before."""
+    """Found: ``--sac.data-shards 2`` (now ``--parallel.data-shards``) on one device and
+    ``--env.horizon 3000000000`` (an int32 overflow) both failed after the run directory existed,
+    and the half-made folder then blocked the same ``--out``.  Both are now refused with the
+    field and its range before."""
     import jax
     import sac_train
 
     out = tmp_path / "sac"
     base = ["--preset", "smoke", "--out", str(out), "--env", "simplified"]
-    with pytest.raises(ConfigError, match=rf"sac\.data_shards.*at most the {jax.device_count()} cpu device"):
-        sac_train.main([*base, "--sac.data-shards", str(jax.device_count() + 1), "--sac.num-envs", "4", "--sac.batch-size", "32"])
+    with pytest.raises(ConfigError, match=rf"parallel\.data_shards.*at most the {jax.device_count()} cpu device"):
+        sac_train.main([*base, "--parallel.data-shards", str(jax.device_count() + 1), "--sac.num-envs", "4", "--sac.batch-size", "32"])
     with pytest.raises(ConfigError, match=r"env\.horizon.*below 2\*\*31"):
         sac_train.main([*base, "--env.horizon", "3000000000"])
     assert not out.exists()

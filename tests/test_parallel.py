@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from remap_jax import parallel
-from remap_jax.config import ConfigError, SACConfig
+from remap_jax.config import ConfigError, ParallelConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -30,7 +30,7 @@ CHILD = textwrap.dedent(
     import jax, jax.numpy as jnp, numpy as np
     from jax.flatten_util import ravel_pytree
     from remap_jax import parallel
-    from remap_jax.config import SACConfig, env_config
+    from remap_jax.config import ParallelConfig, SACConfig, env_config
     from remap_jax.hparams import SACHParams
     from remap_jax.env_train import make_env_train as make_train
 
@@ -42,18 +42,18 @@ CHILD = textwrap.dedent(
     loss = lambda w, x, y: jnp.mean((jnp.tanh(x @ w) - y) ** 2)
     g_global = jax.grad(loss)(w, x, y)
     for place in ("devices", "vmap"):
-        cfg = SACConfig(data_shards=4, shard_placement=place, num_envs=4, batch_size=64, replay_size=64)
+        cfg = ParallelConfig(data_shards=4, placement=place)
         g = parallel.map_shards(lambda w, x, y: parallel.mean(jax.grad(loss)(w, x, y), cfg), cfg, (False, True, True), False)
         out[f"grad_err_{place}"] = float(jnp.max(jnp.abs(jax.jit(g)(w, x, y) - g_global)))
 
     # 2. the SAC program: 4 shards on 4 devices against the same 4 shards on one device
     env = env_config("simplified", horizon=20)
     base = SACConfig(hidden=(16, 16), num_envs=8, batch_size=32, replay_size=512, prefill_steps=4, grad_updates_per_step=2,
-                     normalize_observations=True, data_shards=4)
+                     normalize_observations=True)
     hp = SACHParams.default()
     runs = {}
     for place in ("devices", "vmap"):
-        prog = make_train(env, dataclasses.replace(base, shard_placement=place))
+        prog = make_train(env, base, parallel=ParallelConfig(data_shards=4, placement=place))
         st, m = jax.jit(lambda k: prog.train(k, hp, 2, 12))(jax.random.PRNGKey(3))
         runs[place] = (st, m)
         out[f"on_{place}"] = {"env_steps": int(st.env_steps), "episodes": int(st.episodes), "buffer": int(st.buffer.size),
@@ -79,7 +79,7 @@ CHILD = textwrap.dedent(
     mhp = MetaStageHParams.default()
     metas = {}
     for place in ("devices", "vmap"):
-        mcfg = dataclasses.replace(meta, sac=dataclasses.replace(meta.sac, data_shards=4, shard_placement=place))
+        mcfg = dataclasses.replace(meta, parallel=ParallelConfig(data_shards=4, placement=place))
         mprog = make_meta(mcfg)
         mst, mm = jax.jit(mprog.run_epochs, static_argnums=2)(jax.jit(mprog.init)(jax.random.PRNGKey(4), mhp), mhp, 1)
         metas[place] = mst
@@ -142,15 +142,15 @@ def test_four_devices_equal_one_device():
 
 
 def test_too_many_shards_is_a_config_error():
-    cfg = SACConfig(data_shards=len(jax.devices()) + 1, num_envs=8 * (len(jax.devices()) + 1), batch_size=64 * (len(jax.devices()) + 1))
-    with pytest.raises(ConfigError, match=r"sac\.data_shards"):
+    cfg = ParallelConfig(data_shards=len(jax.devices()) + 1)
+    with pytest.raises(ConfigError, match=r"parallel\.data_shards"):
         parallel.map_shards(lambda x: x, cfg, (True,), True)
 
 
 def test_vmap_placement_on_one_device_splits_and_joins():
     """Sharded leaves are split into contiguous blocks and joined back; replicated outputs
     are shard 0's copy; psum counts every shard."""
-    cfg = SACConfig(data_shards=4, shard_placement="vmap", num_envs=8, batch_size=8, replay_size=64)
+    cfg = ParallelConfig(data_shards=4, placement="vmap")
     x = jnp.arange(8.0)
 
     def per_shard(x, c):

@@ -7,7 +7,8 @@ passed to the jitted program as an argument, so a sweep is a ``jax.vmap`` over i
 imports no JAX: a command line's ``--help`` and its checks run before JAX loads.
 
 One module per stage, each config beside its validator (:mod:`.sac`, :mod:`.meta`,
-:mod:`.low_level`, :mod:`.deploy`, :mod:`.pipeline`; :mod:`.runs` for SAC alone and the sweeps),
+:mod:`.low_level`, :mod:`.deploy`, :mod:`.pipeline`; :mod:`.runs` for SAC alone and the sweeps;
+:mod:`.parallel` for the data-parallel config every stage that shards holds as ``parallel``),
 the hyperparameters' ranges (:mod:`.ranges`), the shared names (:mod:`.common`), the presets
 (:mod:`.presets`), JSON (:mod:`.serialize`) and :func:`validate` (:mod:`.validation`); every
 public name is importable from ``remap_jax.config`` itself.
@@ -95,6 +96,15 @@ from remap_jax.config.meta import (  # noqa: F401
     validate_dpmm,
     validate_meta,
 )
+from remap_jax.config.parallel import (  # noqa: F401
+    PLACEMENTS,
+    UNSHARDED,
+    ParallelConfig,
+    Placement,
+    validate_parallel,
+    validate_sac_split,
+    validate_split,
+)
 from remap_jax.config.pipeline import (  # noqa: F401
     PipelineConfig,
     validate_pipeline,
@@ -133,17 +143,16 @@ from remap_jax.config.runs import (  # noqa: F401
 )
 from remap_jax.config.sac import (  # noqa: F401
     COMPUTE_DTYPES,
-    PLACEMENTS,
     PREFILL_POLICIES,
     STD_HEADS,
     ComputeDtype,
-    Placement,
     PrefillPolicy,
     SACConfig,
     StdHead,
     validate_sac,
 )
 from remap_jax.config.serialize import (  # noqa: F401
+    MOVED_FIELDS,
     RENAMED_FIELDS,
     from_dict,
     normalized,

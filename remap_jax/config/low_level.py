@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 from envs.config import BODIES, ConfigError, EnvConfig, _increasing, _nonneg, _one_of, _positive_ints, env_config, validate_env
+from remap_jax.config.parallel import ParallelConfig, validate_parallel, validate_sac_split
 from remap_jax.config.sac import SACConfig, validate_sac
 
 LowReward = Literal["squared", "absolute", "relative"]  # LowLevelConfig.reward
@@ -87,6 +88,9 @@ class LowLevelConfig:
     # comes first (:func:`remap_jax.lowlevel.training_done`), e.g. the paper's per-body env steps
     max_env_steps: int = 0
     sac: SACConfig = field(default_factory=lambda: SACConfig(hidden=(300, 300, 300, 300)))
+    # data shards (remap_jax.parallel) of the SAC program; the curriculum's epoch counts the
+    # episodes of every shard
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
     curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
 
 
@@ -151,12 +155,14 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
     if cfg.env.horizon < max(cfg.curriculum.horizons):
         raise ConfigError(f"{prefix}.env.horizon", cfg.env.horizon, f">= the longest curriculum horizon {max(cfg.curriculum.horizons)}")
     validate_sac(cfg.sac, f"{prefix}.sac")
+    validate_parallel(cfg.parallel, f"{prefix}.parallel")
+    validate_sac_split(cfg.sac, cfg.parallel, prefix)
     validate_curriculum(cfg.curriculum, f"{prefix}.curriculum")
 
 
 # the low-level fields every body of a group shares (their updates are one vmap), and that one
 # pipeline command sets for every body
-LOW_LEVEL_SHARED = ("sac", "chunk_steps", "checkpoint_every")
+LOW_LEVEL_SHARED = ("sac", "parallel", "chunk_steps", "checkpoint_every")
 # ... and those one command sets for every body although each body has its own (a budget, the
 # reward's form and terms, the controller's view of x): every preset gives all bodies the same
 # values of these (tests/test_lowlevel_group.py), so broadcasting the first body's loses nothing
@@ -180,5 +186,5 @@ def validate_low_level_group(cfg: LowLevelGroupConfig, prefix: str = "group") ->
                 raise ConfigError(
                     f"{prefix}.bodies[{i}].{name}", getattr(b, name), f"the same as {names[0]}'s (the bodies share one update)"
                 )
-    if first.sac.data_shards != 1:
-        raise ConfigError(f"{prefix}.sac.data_shards", first.sac.data_shards, "1 (a group runs on one device)")
+    if first.parallel.data_shards != 1:
+        raise ConfigError(f"{prefix}.parallel.data_shards", first.parallel.data_shards, "1 (a group runs on one device)")

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from typing import Literal, get_args
 
 from envs.config import ConfigError, EnvConfig, _nonneg, _one_of, _positive, _positive_ints, env_config, validate_env
+from remap_jax.config.parallel import ParallelConfig, validate_parallel, validate_sac_split, validate_split
 from remap_jax.config.sac import SACConfig, validate_sac
 
 PRIORS: tuple[str, ...] = ("dpmm", "stick_breaking", "gmm", "gaussian")
@@ -80,6 +81,10 @@ class MetaConfig:
     target_head: bool = False
     # the prefill acts with the initial policy on (s, z) (meta_preset keeps it so in every preset)
     sac: SACConfig = field(default_factory=lambda: SACConfig(prefill_policy="initial"))
+    # data shards (remap_jax.parallel): each runs sac.num_envs / D envs into its own replay
+    # block and samples 1/D of every SAC, task-inference and latent batch; the SAC and VAE
+    # gradients are averaged, the latent buffer gathered so that every shard fits the same DPMM
+    parallel: ParallelConfig = field(default_factory=ParallelConfig)
     dpmm: DPMMConfig = field(default_factory=DPMMConfig)
 
 
@@ -131,6 +136,9 @@ def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
         )
     _nonneg(f"{prefix}.policy_x_clip", cfg.policy_x_clip)
     validate_sac(cfg.sac, f"{prefix}.sac")
+    validate_parallel(cfg.parallel, f"{prefix}.parallel")
+    validate_sac_split(cfg.sac, cfg.parallel, prefix)
+    validate_split(cfg.parallel, {"rec_batch_size": cfg.rec_batch_size, "latent_buffer_size": cfg.latent_buffer_size}, prefix)
     validate_dpmm(cfg.dpmm, f"{prefix}.dpmm")
     if cfg.latent_buffer_size % cfg.dpmm.num_batches:
         raise ConfigError(

@@ -14,8 +14,8 @@ from remap_jax.config.meta import MetaConfig, validate_meta
 @dataclass(frozen=True)
 class PipelineConfig:
     """All stages; ``agents`` are the bodies the pipeline runs on.  ``low_level`` is the first
-    agent's controller config; its ``sac``, ``chunk_steps``, ``checkpoint_every`` and
-    ``max_env_steps`` (with their overrides, :data:`LOW_LEVEL_BROADCAST`) apply to every body
+    agent's controller config; its ``sac``, ``parallel``, ``chunk_steps``, ``checkpoint_every``
+    and ``max_env_steps`` (with their overrides, :data:`LOW_LEVEL_BROADCAST`) apply to every body
     (:func:`pipeline_low_level`).  ``low_level_group``: train the bodies' controllers side by
     side as one program (:mod:`remap_jax.lowlevel_group`) instead of one after another."""
 

@@ -12,18 +12,17 @@ from envs.config import ConfigError, _nonneg, _one_of, _positive_ints
 # the choices of the string fields: each once, as the field's type and as the tuple that
 # validation, the CLIs and the networks check against
 PrefillPolicy = Literal["uniform", "initial"]  # SACConfig.prefill_policy
-Placement = Literal["devices", "vmap"]  # SACConfig.shard_placement
 StdHead = Literal["tanh_log_std", "softplus"]  # SACConfig.std_head (sac.networks.Actor)
 ComputeDtype = Literal["float32", "bfloat16"]  # SACConfig.compute_dtype (sac.networks.MLP)
 PREFILL_POLICIES: tuple[str, ...] = get_args(PrefillPolicy)
-PLACEMENTS: tuple[str, ...] = get_args(Placement)
 STD_HEADS: tuple[str, ...] = get_args(StdHead)
 COMPUTE_DTYPES: tuple[str, ...] = get_args(ComputeDtype)
 
 
 @dataclass(frozen=True)
 class SACConfig:
-    """Static part of SAC (shapes and loop sizes)."""
+    """Static part of SAC (shapes and loop sizes); how a stage shards it is the stage's
+    :class:`~remap_jax.config.parallel.ParallelConfig`."""
 
     hidden: tuple[int, ...] = (256, 256)
     num_envs: int = 16
@@ -34,12 +33,6 @@ class SACConfig:
     prefill_policy: PrefillPolicy = "uniform"
     grad_updates_per_step: int = 1
     normalize_observations: bool = False
-    # data parallelism (remap_jax.parallel): envs, replay and each batch split `data_shards`
-    # ways along the mesh axis "data", parameters replicated, gradients averaged across shards;
-    # "devices" puts one shard per device, "vmap" runs the shards vmapped on one device (the
-    # same numbers, for tests and for checking a multi-device config on one device)
-    data_shards: int = 1
-    shard_placement: Placement = "devices"
     update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
     flat_optimizer: bool = False  # Adam over raveled parameters (optax.flatten; speed only, other opt-state layout)
     stacked_critics: bool = False  # the twin critics as one vmapped ensemble (batched matmuls; speed only, other parameter layout)
@@ -62,11 +55,10 @@ class SACConfig:
 
 
 def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
-    _positive_ints(prefix, cfg, ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "data_shards", "update_unroll"))
+    _positive_ints(prefix, cfg, ("num_envs", "batch_size", "replay_size", "grad_updates_per_step", "update_unroll"))
     _nonneg(f"{prefix}.prefill_steps", cfg.prefill_steps)
     if not cfg.hidden or any(h <= 0 for h in cfg.hidden):
         raise ConfigError(f"{prefix}.hidden", cfg.hidden, "a non-empty tuple of positive widths")
-    _one_of(f"{prefix}.shard_placement", cfg.shard_placement, PLACEMENTS)
     _one_of(f"{prefix}.prefill_policy", cfg.prefill_policy, PREFILL_POLICIES)
     _one_of(f"{prefix}.std_head", cfg.std_head, STD_HEADS)
     _one_of(f"{prefix}.compute_dtype", cfg.compute_dtype, COMPUTE_DTYPES)
@@ -83,9 +75,6 @@ def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
             f"an integer >= 1 dividing {prefix}.grad_updates_per_step={cfg.grad_updates_per_step}",
         )
     _nonneg(f"{prefix}.weight_decay", cfg.weight_decay)
-    for n in ("num_envs", "batch_size"):
-        if getattr(cfg, n) % cfg.data_shards:
-            raise ConfigError(f"{prefix}.{n}", getattr(cfg, n), f"a multiple of {prefix}.data_shards={cfg.data_shards}")
     if cfg.replay_size < cfg.batch_size:
         raise ConfigError(f"{prefix}.replay_size", cfg.replay_size, f">= {prefix}.batch_size={cfg.batch_size}")
     if cfg.replay_size % cfg.num_envs:

@@ -22,7 +22,15 @@ def to_dict(cfg: Any) -> Any:
 
 
 # fields renamed since configs were first saved: (class name, old name) -> new name
-RENAMED_FIELDS = {("SACConfig", "num_devices"): "data_shards"}
+RENAMED_FIELDS: dict[tuple[str, str], str] = {}
+# fields moved since from a nested config into a sibling: (old field, old name) -> (new field,
+# new name), in a config that holds both fields.  The sharding settings left SACConfig for the
+# stage's ParallelConfig (sac.num_devices, later sac.data_shards, and sac.shard_placement)
+MOVED_FIELDS: dict[tuple[str, str], tuple[str, str]] = {
+    ("sac", "num_devices"): ("parallel", "data_shards"),
+    ("sac", "data_shards"): ("parallel", "data_shards"),
+    ("sac", "shard_placement"): ("parallel", "placement"),
+}
 
 
 def from_dict(cls: type, data: dict, base: Any = None) -> Any:
@@ -30,9 +38,9 @@ def from_dict(cls: type, data: dict, base: Any = None) -> Any:
     ``config.json``); unknown keys are an error, missing keys keep the defaults (of ``base``,
     ``cls()`` unless given: a nested config's are its parent field's default, e.g. the meta
     stage's ``SACConfig(prefill_policy="initial")``), renamed keys (:data:`RENAMED_FIELDS`) are
-    read under their new names."""
+    read under their new names and moved ones (:data:`MOVED_FIELDS`) in their new place."""
     base = cls() if base is None else base
-    data = {RENAMED_FIELDS.get((cls.__name__, k), k): v for k, v in data.items()}
+    data = {RENAMED_FIELDS.get((cls.__name__, k), k): v for k, v in _moved(cls, data).items()}
     known = {f.name for f in fields(cls)}
     unknown = set(data) - known
     if unknown:
@@ -49,6 +57,18 @@ def from_dict(cls: type, data: dict, base: Any = None) -> Any:
         else:
             values[f.name] = v
     return dataclasses.replace(base, **values)
+
+
+def _moved(cls: type, data: dict) -> dict:
+    """``data`` (a saved ``cls``) with the keys of :data:`MOVED_FIELDS` that ``cls`` has both
+    fields of under their new field (a value saved there already wins); ``data`` is left as it is."""
+    known = {f.name for f in fields(cls)}
+    out = dict(data)
+    for (src, old), (dst, new) in MOVED_FIELDS.items():
+        if {src, dst} <= known and isinstance(out.get(src), dict) and old in out[src]:
+            out[src] = {k: v for k, v in out[src].items() if k != old}
+            out[dst] = {new: data[src][old], **out.get(dst, {})}
+    return out
 
 
 def normalized(cls: type, data: dict) -> dict:

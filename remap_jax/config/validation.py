@@ -17,6 +17,7 @@ from remap_jax.config.low_level import (
     validate_low_level_group,
 )
 from remap_jax.config.meta import DPMMConfig, MetaConfig, validate_dpmm, validate_meta
+from remap_jax.config.parallel import ParallelConfig, validate_parallel, validate_sac_split
 from remap_jax.config.pipeline import PipelineConfig, validate_pipeline
 from remap_jax.config.sac import SACConfig, validate_sac
 
@@ -24,6 +25,7 @@ _VALIDATORS = {
     TaskConfig: validate_tasks,
     EnvConfig: validate_env,
     SACConfig: validate_sac,
+    ParallelConfig: validate_parallel,
     DPMMConfig: validate_dpmm,
     MetaConfig: validate_meta,
     CurriculumConfig: validate_curriculum,
@@ -40,13 +42,17 @@ def validate(cfg: Any) -> Any:
     if fn is not None:
         fn(cfg)
     elif is_dataclass(cfg) and not isinstance(cfg, type):
-        # a program's own run config: validate the configs of this package it holds
+        # a program's own run config: validate the configs of this package it holds, and its
+        # SAC config against the data shards it runs in
         for f in fields(cfg):
             value = getattr(cfg, f.name)
             if type(value) in _VALIDATORS:
                 _VALIDATORS[type(value)](value, f.name)
             elif isinstance(value, int) and not isinstance(value, bool) and value <= 0:
                 raise ConfigError(f.name, value, "an integer > 0")
+        sac, par = getattr(cfg, "sac", None), getattr(cfg, "parallel", None)
+        if isinstance(sac, SACConfig) and isinstance(par, ParallelConfig):
+            validate_sac_split(sac, par)
     else:
         raise TypeError(f"no validator for {type(cfg).__name__}")
     return cfg

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from remap_jax.cli import RunArgs
-from remap_jax.config import SACConfig, env_config, low_level_preset
+from remap_jax.config import ParallelConfig, Placement, SACConfig, env_config, low_level_preset
 from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import markdown_table, update_markdown_section, write_json
@@ -92,13 +92,13 @@ def seconds_to(evals: list, target: float) -> float | None:
 
 
 def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards: int = 1, observe_x: bool = False,
-             recipe: SACConfig | None = None, **options) -> dict:  # fmt: skip
+             recipe: SACConfig | None = None, placement: Placement = "devices", **options) -> dict:  # fmt: skip
     """Our trainer on brax's observation (no x position) unless ``observe_x`` (the task envs'
-    observation); ``options`` are SACConfig fields (:func:`sac_options`, ``shard_placement``);
-    ``shards > 1`` runs it data-parallel with ``shards`` times the envs and the batch (weak
-    scaling: each shard keeps the preset's share), one shard per device or, with
-    ``shard_placement="vmap"``, all shards on one device.  ``recipe``: SAC settings instead of
-    the benchmark's (:func:`recipe_sac`; ``updates`` is then its own)."""
+    observation); ``options`` are SACConfig fields (:func:`sac_options`); ``shards > 1`` runs
+    it data-parallel (``ParallelConfig(shards, placement)``) with ``shards`` times the envs and
+    the batch (weak scaling: each shard keeps the preset's share), one shard per device or, with
+    ``placement="vmap"``, all shards on one device.  ``recipe``: SAC settings instead of the
+    benchmark's (:func:`recipe_sac`; ``updates`` is then its own)."""
     if recipe is not None:
         s = {**s, "num_envs": recipe.num_envs, "batch": recipe.batch_size}
     s = {**s, "num_envs": s["num_envs"] * shards, "batch": s["batch"] * shards}
@@ -106,13 +106,14 @@ def run_ours(name: str, s: dict, updates: int, env_steps: int, seed: int, shards
     n_rounds = s["evals"] - 1
     per_round = max(1, (env_steps - prefill_steps * s["num_envs"]) // (s["num_envs"] * n_rounds))
     sizes = dict(num_envs=s["num_envs"], batch_size=s["batch"], prefill_steps=prefill_steps,
-                 replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], normalize_observations=True, data_shards=shards, **options)  # fmt: skip
+                 replay_size=-(-env_steps // s["num_envs"]) * s["num_envs"], normalize_observations=True, **options)  # fmt: skip
     if recipe is None:
         cfg = SACConfig(hidden=s["hidden"], grad_updates_per_step=updates, **sizes)
     else:
         cfg = dataclasses.replace(recipe, **{**sizes, "replay_size": min(recipe.replay_size, sizes["replay_size"])})
         updates = cfg.grad_updates_per_step
-    prog = make_env_train(env_config(name, reward="forward", horizon=s["horizon"], observe_x=observe_x), cfg)
+    env = env_config(name, reward="forward", horizon=s["horizon"], observe_x=observe_x)
+    prog = make_env_train(env, cfg, parallel=ParallelConfig(shards, placement))
     hp = SACHParams.default(target_entropy_scale=0.5)
     t0 = time.perf_counter()
     init, chunk, evaluate = jax.jit(prog.init), jax.jit(prog.run_chunk, static_argnums=2, donate_argnums=0), jax.jit(prog.evaluate)
@@ -189,7 +190,7 @@ def scaling(ns: argparse.Namespace, s: dict, args: RunArgs, out: Path) -> list[d
                     row["note"] = f"not run: {jax.device_count()} device(s) visible"
                 else:
                     row["ours"] = run_ours(
-                        name, s, u, (ns.env_steps or s["env_steps"]) * n, args.seed, shards=n, shard_placement=ns.placement,
+                        name, s, u, (ns.env_steps or s["env_steps"]) * n, args.seed, shards=n, placement=ns.placement,
                         observe_x=ns.observe_x, **sac_options(ns),
                     )  # fmt: skip
                 print(json.dumps(row), flush=True)
@@ -207,7 +208,7 @@ def write_scaling_docs(rows: list[dict], preset: str) -> str:
               "envs": s["num_envs"] * r["devices"], "batch": s["batch"] * r["devices"],
               "env steps/s": r["ours"]["env_steps_per_s"] if r["ours"] else r["note"],
               "grad updates/s": r["ours"]["grad_updates_per_s"] if r["ours"] else "-"} for r in rows]  # fmt: skip
-    body = (f"`experiments/bench_sac.py --preset {preset} --scaling ...`: our trainer data-parallel in N shards (`SACConfig.data_shards`, "
+    body = (f"`experiments/bench_sac.py --preset {preset} --scaling ...`: our trainer data-parallel in N shards (`ParallelConfig.data_shards`, "
             "mesh axis `data`; placement `devices`: one GPU each, `vmap`: all on one GPU), weak scaling: "
             f"{s['num_envs']} envs and batch {s['batch']} per shard, gradients averaged across shards.\n\n"
             + markdown_table(table, list(table[0])))  # fmt: skip

@@ -48,8 +48,10 @@ def train(
     mcfg = cfg.meta
     points, seeds = members(cfg, HP_NAMES)
     rows = [(p, s) for p in points for s in seeds]
-    if parallel.sharded(mcfg.sac):
-        raise ConfigError("meta.sac.data_shards", mcfg.sac.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
+    if parallel.sharded(mcfg.parallel):
+        raise ConfigError(
+            "meta.parallel.data_shards", mcfg.parallel.data_shards, "1 in a sweep (members, not data, are spread over --devices)"
+        )
     n = -(-len(rows) // cfg.devices) * cfg.devices  # padded to a multiple of the devices
     hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[make_hparams(p, mcfg) for p, _ in rows]), n)
     keys = parallel.pad_members(jnp.stack([jax.random.PRNGKey(seed + s) for _, s in rows]), n)

@@ -30,7 +30,7 @@ def train(
     rd = RunDir(out, ck_config, resume=resume)
     write_json(out / "hparams.json", given)
     hp = SACHParams.default(**given)
-    prog = make_env_train(cfg.env, cfg.sac)
+    prog = make_env_train(cfg.env, cfg.sac, parallel=cfg.parallel)
     init, round_, evaluate = jax.jit(prog.init), jax.jit(prog.run_round, static_argnums=3), jax.jit(prog.evaluate)
     state = init(jax.random.PRNGKey(seed), hp)
     ck = Checkpointer(out / "checkpoints")

@@ -60,14 +60,14 @@ def train(
     evaluation, status), also in ``sweep.json`` and ``sweep.md``."""
     points, seeds = members(cfg)
     rows = [(p, s) for p in points for s in seeds]
-    if parallel.sharded(cfg.sac):
-        raise ConfigError("sac.data_shards", cfg.sac.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
+    if parallel.sharded(cfg.parallel):
+        raise ConfigError("parallel.data_shards", cfg.parallel.data_shards, "1 in a sweep (members, not data, are spread over --devices)")
     n = -(-len(rows) // cfg.devices) * cfg.devices  # padded to a multiple of the devices
     hps = parallel.pad_members(jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[SACHParams.default(**p) for p, _ in rows]), n)
     keys = parallel.pad_members(jnp.stack([jax.random.PRNGKey(seed + s) for _, s in rows]), n)
     out = Path(out)
     rd = RunDir(out, cfg, resume=resume)
-    prog = make_env_train(cfg.env, cfg.sac)
+    prog = make_env_train(cfg.env, cfg.sac, parallel=cfg.parallel)
 
     init_v = jax.jit(parallel.map_members(prog.init, n, cfg.devices))
     round_v = jax.jit(parallel.map_members(lambda st, hp, k: prog.run_round(st, hp, k, cfg.steps_per_round), n, cfg.devices))

@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import optax
 from brax.training.acme import running_statistics, specs
 
-from remap_jax import parallel
-from remap_jax.config import SACConfig
+from remap_jax import parallel as data_parallel
+from remap_jax.config import UNSHARDED, ParallelConfig, SACConfig
 from remap_jax.hparams import SACHParams
 from remap_jax.sac import losses as L
 from remap_jax.sac.networks import Actor, TwinCritic, mean_action, sample_action
@@ -74,8 +74,11 @@ def optimizers(hp: SACHParams, flat: bool = False, weight_decay: float = 0.0) ->
     return net(hp.lr_actor), net(hp.lr_critic), optax.adam(hp.lr_alpha)
 
 
-def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Array | None = None) -> Agent:
-    """The learner for ``obs_size``-dim observations and ``act_size``-dim actions.
+def make_agent(
+    obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Array | None = None, parallel: ParallelConfig = UNSHARDED
+) -> Agent:
+    """The learner for ``obs_size``-dim observations and ``act_size``-dim actions, run in the data
+    shards of ``parallel`` (:mod:`remap_jax.parallel`; the default: unsharded).
 
     ``action_mask`` (``(act_size,)`` of 0/1, may be traced) trains a policy padded to
     ``act_size`` dimensions as one over the unmasked ones: masked dimensions are 0 in every
@@ -95,7 +98,7 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
     def observe(state: AgentState, obs: jax.Array) -> AgentState:
         if not cfg.normalize_observations:
             return state
-        axis = parallel.AXIS if parallel.sharded(cfg) else None
+        axis = data_parallel.AXIS if data_parallel.sharded(parallel) else None
         return state._replace(obs_stats=running_statistics.update(state.obs_stats, obs, pmap_axis_name=axis))
 
     def init(key: jax.Array, hp: SACHParams) -> AgentState:
@@ -112,7 +115,7 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
 
     def step(state: AgentState, batch: L.Transition, hp: SACHParams, key: jax.Array, policy: bool = True) -> tuple[AgentState, dict]:
         # one gradient step on a batch whose observations are already normalised; data-parallel
-        # shards (cfg.data_shards > 1) average each gradient across shards, so every shard
+        # shards (parallel.data_shards > 1) average each gradient across shards, so every shard
         # applies the same update to its copy of the parameters.  ``policy=False`` (a static
         # choice, SACConfig.policy_delay) steps the critics and their targets only
         k_c, k_a = jax.random.split(key)
@@ -120,7 +123,7 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
         (_, c_info), g = jax.value_and_grad(L.critic_loss, has_aux=True)(
             state.critic_params, state.target_params, state.actor_params, state.log_alpha, batch, k_c, hp.gamma, actor, critic, action_mask
         )
-        upd, critic_opt = o_c.update(parallel.mean(g, cfg), state.critic_opt, state.critic_params)
+        upd, critic_opt = o_c.update(data_parallel.mean(g, parallel), state.critic_opt, state.critic_params)
         critic_params = optax.apply_updates(state.critic_params, upd)
         state = state._replace(critic_params=critic_params, target_params=L.polyak(state.target_params, critic_params, hp.tau),
                                critic_opt=critic_opt, grad_steps=state.grad_steps + 1)  # fmt: skip
@@ -129,11 +132,11 @@ def make_agent(obs_size: int, act_size: int, cfg: SACConfig, action_mask: jax.Ar
         (_, (a_info, logp)), g = jax.value_and_grad(L.actor_loss, has_aux=True)(
             state.actor_params, critic_params, state.log_alpha, batch, k_a, actor, critic, action_mask
         )
-        upd, actor_opt = o_a.update(parallel.mean(g, cfg), state.actor_opt, state.actor_params)
+        upd, actor_opt = o_a.update(data_parallel.mean(g, parallel), state.actor_opt, state.actor_params)
         actor_params = optax.apply_updates(state.actor_params, upd)
         target_entropy = -hp.target_entropy_scale * act_dims
         (_, al_info), g = jax.value_and_grad(L.alpha_loss, has_aux=True)(state.log_alpha, logp, target_entropy)
-        upd, alpha_opt = o_al.update(parallel.mean(g, cfg), state.alpha_opt)
+        upd, alpha_opt = o_al.update(data_parallel.mean(g, parallel), state.alpha_opt)
         # a fixed temperature (SACConfig.fixed_alpha) keeps log alpha at its initial value
         log_alpha = state.log_alpha if cfg.fixed_alpha else optax.apply_updates(state.log_alpha, upd)
         state = state._replace(actor_params=actor_params, log_alpha=log_alpha, actor_opt=actor_opt, alpha_opt=alpha_opt)

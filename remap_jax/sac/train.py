@@ -20,11 +20,12 @@ is the whole run in one pure function: ``n_evals`` rounds of ``eval_every`` step
 by a deterministic evaluation, so seeds and hyperparameter sweeps are ``jax.vmap(train)``.
 ``evaluate(state, key)`` rolls the deterministic policy for one episode per env.
 
-With ``cfg.data_shards > 1`` the same functions run data-parallel (:mod:`remap_jax.parallel`):
-envs, replay rows and batches split over a mesh axis, gradients averaged; the state keeps the
-global layout (full env batch and buffer, one copy of the agent), so drivers and checkpoints
-do not change.  The training stacks then hold one shard's envs (``make_stack`` is called
-with the per-shard count).
+With ``parallel.data_shards > 1`` (``make_train``'s argument ``parallel``, the stage's
+:class:`~remap_jax.config.ParallelConfig`) the same functions run data-parallel
+(:mod:`remap_jax.parallel`): envs, replay rows and batches split over a mesh axis, gradients
+averaged; the state keeps the global layout (full env batch and buffer, one copy of the agent),
+so drivers and checkpoints do not change.  The training stacks then hold one shard's envs
+(``make_stack`` is called with the per-shard count).
 
 The pieces, :func:`transition` (a replay row) and :func:`update_scan` (a step's gradient
 updates), are also those of the body group (:mod:`remap_jax.lowlevel_group`).
@@ -39,8 +40,9 @@ import jax
 import jax.numpy as jnp
 from brax.envs.base import Env, State
 
-from remap_jax import parallel, replay
-from remap_jax.config import SACConfig, validate
+from remap_jax import parallel as data_parallel
+from remap_jax import replay
+from remap_jax.config import UNSHARDED, ParallelConfig, SACConfig, validate, validate_sac_split
 from remap_jax.hparams import SACHParams
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import Agent, AgentState, make_agent
@@ -95,18 +97,23 @@ def update_scan(
     return agent_state, jax.tree_util.tree_map(jnp.mean, m)
 
 
-def make_train(make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: int, tracked: str) -> SACProgram:
+def make_train(
+    make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: int, tracked: str, parallel: ParallelConfig = UNSHARDED
+) -> SACProgram:
     """SAC on the stacks ``make_stack`` builds (see the module docstring); ``horizon``: the
-    evaluation episode's steps; ``tracked``: the stacks' per-env metric that the loop logs."""
+    evaluation episode's steps; ``tracked``: the stacks' per-env metric that the loop logs;
+    ``parallel``: the data shards it runs in (the default: unsharded)."""
     validate(cfg)
+    validate(parallel)
+    validate_sac_split(cfg, parallel)
     # with data shards (remap_jax.parallel) the stacks below hold one shard's envs; the state
-    # keeps the global layout and `parallel.map_shards` splits it
-    local = parallel.per_shard(cfg) if parallel.sharded(cfg) else cfg
+    # keeps the global layout and `map_shards` splits it
+    local = data_parallel.per_shard(cfg, parallel) if data_parallel.sharded(parallel) else cfg
     stack = make_stack(local.num_envs, True)
     shard_eval_stack = make_stack(local.num_envs, False)
     eval_stack = make_stack(cfg.num_envs, False) if local is not cfg else shard_eval_stack
     obs_size, act_size = stack.observation_size, stack.action_size
-    agent = make_agent(obs_size, act_size, cfg)
+    agent = make_agent(obs_size, act_size, cfg, parallel=parallel)
     layout = SACState(agent=False, env_state=True, buffer=replay.ReplayState(True, False, False), key=False, env_steps=False,
                       episodes=False)  # fmt: skip
 
@@ -115,7 +122,7 @@ def make_train(make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: 
         a = (agent.act_prefill if prefill else agent.act)(state.agent, s.obs, key)
         ns = stack.step(s, a)
         buf = replay.add(state.buffer, transition(s, a, ns))
-        n_done = parallel.total(jnp.sum(ns.done).astype(jnp.int32), cfg)
+        n_done = data_parallel.total(jnp.sum(ns.done).astype(jnp.int32), parallel)
         metrics = {"reward": jnp.mean(ns.reward), "episodes_done": n_done, tracked: jnp.mean(ns.metrics[tracked])}
         state = state._replace(
             agent=agent.observe(state.agent, s.obs), env_state=ns, buffer=buf,
@@ -125,7 +132,7 @@ def make_train(make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: 
 
     def init_shard(key: jax.Array, hp: SACHParams) -> SACState:
         k_agent, k_env, k_pre, key = jax.random.split(key, 4)
-        k_env, k_pre = parallel.shard_key(k_env, cfg), parallel.shard_key(k_pre, cfg)
+        k_env, k_pre = data_parallel.shard_key(k_env, parallel), data_parallel.shard_key(k_pre, parallel)
         env_state = stack.reset(k_env)
         example = jax.tree_util.tree_map(lambda x: x[0], transition(env_state, jnp.zeros((local.num_envs, act_size)), env_state))
         state = SACState(agent.init(k_agent, hp), env_state, replay.init(example, local.replay_size), key, jnp.int32(0), jnp.int32(0))
@@ -135,17 +142,17 @@ def make_train(make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: 
     def run_chunk_shard(state: SACState, hp: SACHParams, n_steps: int) -> tuple[SACState, dict]:
         def one(state, _):
             key, k_env, k_up = jax.random.split(state.key, 3)
-            state, m_env = env_step(state._replace(key=key), parallel.shard_key(k_env, cfg), False)
-            ag, m_up = update_scan(agent, local, state.agent, state.buffer, hp, parallel.shard_key(k_up, cfg))
+            state, m_env = env_step(state._replace(key=key), data_parallel.shard_key(k_env, parallel), False)
+            ag, m_up = update_scan(agent, local, state.agent, state.buffer, hp, data_parallel.shard_key(k_up, parallel))
             return state._replace(agent=ag), {**m_env, **m_up}
 
         state, metrics = jax.lax.scan(one, state, None, length=n_steps)
-        return state, parallel.mean(jax.tree_util.tree_map(jnp.mean, metrics), cfg)
+        return state, data_parallel.mean(jax.tree_util.tree_map(jnp.mean, metrics), parallel)
 
-    init = parallel.map_shards(init_shard, cfg, (False, False), layout)
+    init = data_parallel.map_shards(init_shard, parallel, (False, False), layout)
 
     def run_chunk(state: SACState, hp: SACHParams, n_steps: int) -> tuple[SACState, dict]:
-        fn = parallel.map_shards(lambda st, h: run_chunk_shard(st, h, n_steps), cfg, (layout, False), (layout, False))
+        fn = data_parallel.map_shards(lambda st, h: run_chunk_shard(st, h, n_steps), parallel, (layout, False), (layout, False))
         return fn(state, hp)
 
     def evaluate_shard(state: SACState, key: jax.Array) -> dict:
@@ -154,15 +161,15 @@ def make_train(make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: 
             alive = 1.0 - s.done
             return ns, (ns.reward * alive, jnp.where(alive > 0, ns.metrics[tracked], s.metrics[tracked]))
 
-        _, (rew, err) = jax.lax.scan(one, shard_eval_stack.reset(parallel.shard_key(key, cfg)), None, length=horizon)
-        return parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), f"{tracked}_per_step": jnp.mean(err, axis=1)}, cfg)
+        _, (rew, err) = jax.lax.scan(one, shard_eval_stack.reset(data_parallel.shard_key(key, parallel)), None, length=horizon)
+        return data_parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), f"{tracked}_per_step": jnp.mean(err, axis=1)}, parallel)
 
     def evaluate(state: SACState, key: jax.Array) -> dict:
         """One deterministic episode per env (mean action) on fresh tasks: the return and the
         tracked metric per step (``<tracked>_per_step``, e.g. the tracking error ``|target -
         Phi_u(s)|``), averaged over envs (shape (horizon,)).  A body that falls keeps its last
         value and collects no more reward."""
-        return parallel.map_shards(evaluate_shard, cfg, (layout, False), False)(state, key)
+        return data_parallel.map_shards(evaluate_shard, parallel, (layout, False), False)(state, key)
 
     def train(key: jax.Array, hp: SACHParams, n_evals: int, eval_every: int) -> tuple[SACState, dict]:
         """``n_evals`` rounds of ``eval_every`` env steps, each followed by an evaluation; the
