@@ -129,7 +129,12 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             ),
             curriculum=cur,
             stagger_starts=True,
-            x_observation=PRESET_X_OBSERVATION,
+            # x seen as x - m on goal channels (0 on velocity ones), and the speed toward the goal
+            # paid: with both, Walker2d from scratch reached goals of 5-7 m that it stood off
+            # with the near bonuses alone (docs/choices.md "Reward default")
+            x_observation="relative",
+            goal_progress=0.5,
+            goal_progress_cap=1.5,
             reward="relative",  # the authors' form, measured against squared: docs/choices.md "Reward default"
             # beside the relative reward's -1..0 a step, a bonus of 10 made Hopper, Walker2d and Ant
             # stand; at 2 they walk on velocity commands (docs/choices.md "Reward default")
