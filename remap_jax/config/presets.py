@@ -63,8 +63,9 @@ _BODY_EPOCHS = {"halfcheetah": 300, "ant": 1500, "walker2d": 3000, "hopper": 300
 _FAST_ROLLOUTS = {"halfcheetah": 8, "ant": 7, "walker2d": 14, "hopper": 14}
 FAST_ENV_STEPS = 10_240_000  # the `fast` preset's env-step budget per controller (10k steps of 1024 envs)
 CPU_LOW_LEVEL_ENV_STEPS = 300_000  # the `cpu` preset's env steps per body controller
-# the presets' view of x: hidden on velocity channels, where a running body's x leaves the range
-# seen in training and an "absolute" controller stops (docs/results.md, "x out of range")
+# the smoke, cpu and paper presets' view of x (fast: "relative"): hidden on velocity channels,
+# where a running body's x leaves the range seen in training and an "absolute" controller stops
+# (docs/results.md, "x out of range")
 PRESET_X_OBSERVATION = "hidden_on_velocity"
 
 
