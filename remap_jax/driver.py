@@ -116,6 +116,7 @@ def run_chunks(
     finite_keys: tuple[str, ...] = (),
     extra: Callable[[Any], dict[str, Any]] | None = None,
     stop: Callable[[Any], bool] | None = None,
+    after: Callable[[Any, int], None] | None = None,
 ) -> tuple[Any, int]:
     """Chunks ``start .. n_chunks - 1`` of ``chunk_fn(state, chunk_index) -> (state, metrics)``.
 
@@ -129,7 +130,9 @@ def run_chunks(
     value under ``finite_keys`` raises :class:`DivergedError` without checkpointing the bad
     state.  ``extra(state)`` adds values (e.g. env steps) to the checkpoint's metadata;
     ``stop(state)`` ends the run early (after a checkpoint), e.g. once a curriculum has run its
-    epochs.  Returns ``(state, chunks_done)``.
+    epochs.  ``after(state, chunk_index)`` runs once the chunk has passed that check (e.g. the
+    exports of a run's modules: a diverged chunk never overwrites them).  Returns
+    ``(state, chunks_done)``.
     """
     t0 = time.perf_counter() - wall_s
     limit = None if max_wall_s is None else time.perf_counter() + max_wall_s
@@ -154,6 +157,8 @@ def run_chunks(
                 raise DivergedError(
                     f"{desc}: {bad[0]} is {metrics[bad[0]]} at step {done * steps_per_chunk}; last good checkpoint: {ck.latest_step()}"
                 )
+            if after is not None:
+                after(state, c)
             out_of_time = limit is not None and time.perf_counter() > limit
             finished = stop is not None and stop(state)
             if done % checkpoint_every == 0 or done == n_chunks or out_of_time or finished:

@@ -51,6 +51,7 @@ from remap_jax import parallel
 from remap_jax.checkpoint import FrozenSpec, check_config, find_record, read_record, restore_frozen, save_frozen
 from remap_jax.config import TASK_NAMES, ConfigError, LowLevelConfig, to_dict, validate
 from remap_jax.env_train import make_env_train
+from remap_jax.errors import DivergedError
 from remap_jax.hparams import SACHParams
 from remap_jax.report import write_json
 from remap_jax.sac.agent import AgentState, make_agent, optimizers
@@ -412,7 +413,9 @@ CONTROLLER = FrozenSpec("controller", "controller.json", "trained controller")
 
 def save_controller(directory: str | Path, cfg: LowLevelConfig, agent_state: AgentState, **meta) -> Path:
     """The trained controller as deployment loads it: the agent state and ``controller.json``
-    (its config and ``meta``: env steps, ...)."""
+    (its config and ``meta``: env steps, ...); a learner with a non-finite part is refused
+    (:func:`check_finite`) before anything is written, so the controller saved there stays."""
+    check_finite(agent_state, directory)
     return save_frozen(directory, CONTROLLER, agent_state, cfg, **meta)
 
 
@@ -452,6 +455,19 @@ def compact_arrays(state: AgentState, with_critic: bool = True) -> dict[str, np.
     return {jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_leaves_with_path(parts)}
 
 
+def check_finite(state: AgentState, directory: str | Path) -> None:
+    """:class:`~remap_jax.errors.DivergedError`, naming the first leaf, where the learner's
+    :data:`COMPACT_PARTS` (networks, statistics, temperature) hold a NaN or an infinity: a
+    chunk's losses can be finite while its last actor update left the actor non-finite."""
+    for path, x in jax.tree_util.tree_leaves_with_path({k: getattr(state, k) for k in COMPACT_PARTS}):
+        x = np.asarray(x)
+        if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
+            n = x.size - int(np.isfinite(x).sum())
+            raise DivergedError(
+                f"controller {directory}: {jax.tree_util.keystr(path)} has {n} non-finite values; not saved (what is there is kept)"
+            )
+
+
 def from_compact(arrays: dict[str, np.ndarray], template: AgentState, cfg: LowLevelConfig) -> AgentState:
     """A learner from :func:`compact_arrays`: the saved parts into ``template`` (parts not saved,
     e.g. the critics, keep the template's), the targets equal to the critics, fresh Adam states.
@@ -474,6 +490,7 @@ def save_compact_controller(directory: str | Path, cfg: LowLevelConfig, agent_st
     """The controller in its compact form: ``directory/compact.npz`` (:func:`compact_arrays`) and
     ``controller.json`` (config and ``meta``, with ``compact: true``); :func:`load_controller`
     reads it like a full one (Adam restarts, the targets start at the critics)."""
+    check_finite(agent_state, directory)
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / f".{COMPACT_FILE}"

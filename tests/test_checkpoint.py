@@ -348,6 +348,25 @@ def test_a_resumed_run_logs_each_step_once(tmp_path):
     assert any((tmp_path / "run" / "tb").iterdir())  # TensorBoard went on (its writer reopened with purge_step=5)
 
 
+def test_after_runs_only_for_chunks_whose_losses_are_finite(tmp_path):
+    """``run_chunks(after=...)`` (where a run exports its modules) runs after each chunk whose
+    ``finite_keys`` values are finite, and not for the chunk that diverges: the run raises
+    DivergedError naming the key and step, and the last export stays the one of chunk 1."""
+    from remap_jax.driver import run_chunks
+    from remap_jax.errors import DivergedError
+    from remap_jax.runlog import RunDir
+
+    losses, exported = [1.0, 0.5, float("nan"), 0.2], []
+
+    def chunk(state, c):
+        return state, {"loss": losses[c]}
+
+    with RunDir(tmp_path / "run", {"a": 1}) as rd, pytest.raises(DivergedError, match="loss is nan at step 6"):
+        run_chunks(_state(), chunk, n_chunks=4, start=0, rd=rd, ck=Checkpointer(tmp_path / "ck"), config={"a": 1}, steps_per_chunk=2,
+                   finite_keys=("loss",), after=lambda st, c: exported.append(c))  # fmt: skip
+    assert exported == [0, 1]
+
+
 def test_progress_lines_name_the_metrics_one_line_per_chunk_in_a_log(tmp_path, capsys):
     """Output that is not a terminal (pytest's capture, a log file) gets one plain line per
     chunk as it happens, with the chunk's reward and tracking error (a group's: the mean over

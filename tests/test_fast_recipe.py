@@ -68,6 +68,30 @@ def test_command_schedule_and_report_by_hand():
     assert not set(VALIDATION_COMMANDS) & set(TEST_COMMANDS)  # members are never chosen on the test commands
 
 
+def test_a_non_finite_controller_is_refused_and_the_saved_one_is_kept(tmp_path):
+    """``save_controller`` and ``save_compact_controller`` refuse a learner with a NaN in any of
+    its saved parts (DivergedError naming the leaf) before writing: the controller exported
+    there before stays as it was, and loads."""
+    from remap_jax.errors import DivergedError
+    from remap_jax.lowlevel import save_controller
+
+    cfg = low_level_preset("smoke", "hopper")
+    agent = make_agent(16, 3, cfg.sac)
+    good = agent.init(jax.random.PRNGKey(0), SACHParams.default())
+    kernel = good.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    bad = good._replace(actor_params=jax.tree_util.tree_map(lambda x: x, good.actor_params))
+    bad.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"] = kernel.at[0, 0].set(jnp.nan)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (8, 16))
+    for save in (save_controller, save_compact_controller):
+        d = tmp_path / save.__name__
+        save(d, cfg, good, env_steps=5, epochs=1, obs_size=16, act_size=3)
+        before = {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+        with pytest.raises(DivergedError, match=r"Dense_0.*kernel.*1 non-finite"):
+            save(d, cfg, bad, env_steps=9, epochs=2, obs_size=16, act_size=3)
+        assert {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()} == before
+        np.testing.assert_array_equal(agent.act_deterministic(load_controller(d, cfg, 16, 3), obs), agent.act_deterministic(good, obs))
+
+
 def test_compact_controller_round_trip(tmp_path):
     cfg = low_level_preset("smoke", "hopper")
     agent = make_agent(16, 3, cfg.sac)
@@ -148,10 +172,11 @@ def test_detached_group_of_seeds_is_killed_goes_on_from_its_exports_and_keeps_a_
 
     second = tmp_path / "second"
     budget = max(r["env_steps"] for r in exported.values()) + 4 * (2 + 10)
-    # the continued run in a process of its own at XLA's default CPU optimization: under the
-    # suite's --xla_backend_optimization_level=0 (conftest) a 16-wide learner's actor update went
-    # non-finite in about half the runs, by which exports the kill had left (a NaN that the
-    # optimized code does not produce: docs/benchmarks.md, "A NaN only at -O0")
+    # the continued run in a process of its own at XLA's default CPU optimization.  It once
+    # diverged in about half the runs: a command channel that no episode had used yet had a
+    # std of 1e-6, and its first command, normalised to about 1e6, sent the 16-wide learner to
+    # NaN (docs/benchmarks.md, "The NaN of an unused channel"; the fast preset's obs_clip now
+    # bounds it, and exports refuse a non-finite learner)
     fast_flags = " ".join(f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_backend_optimization_level"))
     cmd = [sys.executable, str(ROOT / "experiments" / "low_level_group.py"), "--agents", "hopper", "--seeds", "2", *small, "--out", str(second),
            "--continue-from", str(first), "--max-env-steps", str(budget), "--eval-steps", "30", "--eval-episodes", "1"]  # fmt: skip

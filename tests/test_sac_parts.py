@@ -233,6 +233,29 @@ def test_update_scan_is_its_updates_one_at_a_time():
         assert float(m[name]) == pytest.approx(np.mean([float(i[name]) for i in infos]), rel=1e-4, abs=1e-6)
 
 
+def test_obs_clip_bounds_a_dimension_that_was_constant_until_now():
+    """``obs_clip``: the normalised observation ``(obs - mean) / std`` clipped to ``+-obs_clip``.
+    A dimension that was 0 in every observation so far (a command channel no episode has used)
+    has brax's floor std 1e-6, so a first value of -2 normalises to -2e6 unclipped (the input
+    that sent a small learner's critic target to NaN) and to -10 at ``obs_clip=10``; the other
+    dimensions, by hand from the data's mean and (population) std, are the same either way."""
+    from remap_jax.config import ConfigError, SACConfig, validate
+    from remap_jax.hparams import SACHParams
+    from remap_jax.sac.agent import make_agent
+
+    seen = jnp.asarray([[1.0, 0.0], [3.0, 0.0], [5.0, 0.0], [7.0, 0.0]])  # column 0: mean 4, std sqrt(5)
+    obs = jnp.asarray([[4.0 + 2.0 * np.sqrt(5.0), -2.0], [4.0 - 30.0 * np.sqrt(5.0), 0.0]])
+    out = {}
+    for clip in (0.0, 10.0):
+        agent = make_agent(2, 1, SACConfig(hidden=(4,), normalize_observations=True, obs_clip=clip))
+        state = agent.observe(agent.init(jax.random.PRNGKey(0), SACHParams.default()), seen)
+        out[clip] = np.asarray(agent.normalize(state, obs))
+    np.testing.assert_allclose(out[0.0], [[2.0, -2e6], [-30.0, 0.0]], rtol=1e-5)
+    np.testing.assert_allclose(out[10.0], [[2.0, -10.0], [-10.0, 0.0]], rtol=1e-5)
+    with pytest.raises(ConfigError, match="obs_clip"):
+        validate(SACConfig(obs_clip=-1.0))
+
+
 @pytest.mark.parametrize("mask", [None, (1.0, 0.0, 1.0)])
 def test_prefill_actions_are_uniform_or_the_initial_policy(mask):
     """``act_prefill``: uniform on [-1, 1] with masked dimensions 0 (``prefill_policy="uniform"``),

@@ -33,6 +33,7 @@ CONTINUE_MAY_DIFFER: tuple[str, ...] = (
     "sac.grad_updates_per_step",
     "sac.update_unroll",
     "sac.policy_delay",
+    "sac.obs_clip",
     "parallel.data_shards",
     "parallel.placement",
     "healthy_bonus",

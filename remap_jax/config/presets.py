@@ -125,6 +125,10 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
                 grad_updates_per_step=16,
                 policy_delay=2,
                 normalize_observations=True,
+                # a channel's first command, normalised by the std of a dimension that was 0
+                # until then, came out about 1e6 and sent a small learner's critic target to NaN
+                # (docs/benchmarks.md, "The NaN of an unused channel")
+                obs_clip=10.0,
                 flat_optimizer=True,
                 stacked_critics=True,
             ),

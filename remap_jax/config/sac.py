@@ -33,6 +33,10 @@ class SACConfig:
     prefill_policy: PrefillPolicy = "uniform"
     grad_updates_per_step: int = 1
     normalize_observations: bool = False
+    # > 0: the normalised observations clipped to +-obs_clip (as SB3's VecNormalize, 10 there);
+    # 0: not clipped (brax's SAC).  A dimension constant so far (a command channel no episode
+    # has used yet) has a std of 1e-6, so its first nonzero value comes out about 1e6
+    obs_clip: float = 0.0
     update_unroll: int = 1  # lax.scan unroll of the grad_updates_per_step loop (speed only)
     flat_optimizer: bool = False  # Adam over raveled parameters (optax.flatten; speed only, other opt-state layout)
     stacked_critics: bool = False  # the twin critics as one vmapped ensemble (batched matmuls; speed only, other parameter layout)
@@ -75,6 +79,7 @@ def validate_sac(cfg: SACConfig, prefix: str = "sac") -> None:
             f"an integer >= 1 dividing {prefix}.grad_updates_per_step={cfg.grad_updates_per_step}",
         )
     _nonneg(f"{prefix}.weight_decay", cfg.weight_decay)
+    _nonneg(f"{prefix}.obs_clip", cfg.obs_clip)
     if cfg.replay_size < cfg.batch_size:
         raise ConfigError(f"{prefix}.replay_size", cfg.replay_size, f">= {prefix}.batch_size={cfg.batch_size}")
     if cfg.replay_size % cfg.num_envs:

@@ -235,9 +235,11 @@ def run(
         for i, name in enumerate(names):
             row.update({f"{name}/env_steps": int(steps[i]), f"{name}/grad_steps": int(grads[i]), f"{name}/epoch": int(ep[i]),
                         f"{name}/episodes": int(st.episodes[i]), **{f"{name}/{k}": float(v[i]) for k, v in m.items()}})  # fmt: skip
+        return st, row
+
+    def after(st, c) -> None:  # exports once the chunk's losses are known finite
         if export_every and (c + 1) % export_every == 0:
             export(st)
-        return st, row
 
     def over(st) -> bool:
         return bool(np.all(np.asarray(prog.done(st))))
@@ -250,7 +252,7 @@ def run(
             rd=rd, ck=ck, config=to_dict(group), wall_s=wall_s, max_wall_s=max_wall_s, checkpoint_every=first.checkpoint_every,
             desc=f"low-level {'+'.join(names)}", finite_keys=tuple(f"{n}/critic_loss" for n in names),
             extra=lambda st: {"env_steps": [int(x) for x in st.env_steps], "epochs": [int(x) for x in epochs(st)]},
-            stop=over,
+            stop=over, after=after,
         )  # fmt: skip
     rd.close()
     ep = epochs(state)

@@ -93,7 +93,7 @@ def make_agent(
     def normalize(state: AgentState, obs: jax.Array) -> jax.Array:
         if not cfg.normalize_observations:
             return obs
-        return running_statistics.normalize(obs, state.obs_stats)
+        return running_statistics.normalize(obs, state.obs_stats, max_abs_value=cfg.obs_clip or None)
 
     def observe(state: AgentState, obs: jax.Array) -> AgentState:
         if not cfg.normalize_observations:
