@@ -3,8 +3,9 @@
 A :class:`TaskEnv` is a brax ``Env``: ``reset(key) -> State``, ``step(state, action) -> State``.
 It owns the task: ``reset`` samples one from the config's task suite (``reset_with_task`` takes
 one explicitly, for evaluation), ``set_task`` switches it mid-episode (for the curriculum), and
-``step`` replaces the body's reward with the task reward ``-|target - Phi_u(s)|`` (unless
-``cfg.reward == "forward"``, which keeps brax's own locomotion reward for SAC benchmarks).
+``step`` replaces the body's reward with the task reward ``-|target - Phi_u(s)|`` (over
+``|target|`` under ``cfg.reward == "relative"``; ``"forward"`` keeps brax's own locomotion reward
+for SAC benchmarks).
 Subclasses only say how the body resets and steps and what its abstract state ``(x, vx)`` is.
 """
 
@@ -68,7 +69,7 @@ class TaskEnv(Env, abc.ABC):
         zero = jnp.zeros_like(state.done)
         nstate = self._body_step(state.replace(done=zero, metrics=dict(state.metrics)), action)
         x, vx = self.abstract_state(nstate)
-        reward = T.task_reward(self.task(nstate), x, vx) if self.cfg.reward == "task" else nstate.reward
+        reward = nstate.reward if self.cfg.reward == "forward" else T.task_reward(self.task(nstate), x, vx, T.reward_floor(self.cfg))
         return self._with_task_metrics(nstate.replace(reward=reward.astype(jnp.float32), done=jnp.asarray(nstate.done, jnp.float32)))
 
     def task(self, state: State) -> T.Task:

@@ -25,7 +25,7 @@ TASK_NAMES: tuple[str, ...] = (
 # the choices of the string fields (each once: the field's type and the tuple checked against)
 Dynamics = Literal["mass_damper", "kinematic"]  # SimplifiedConfig.dynamics
 AbstractState = Literal["com", "root"]  # EnvConfig.abstract_state
-EnvReward = Literal["task", "forward"]  # EnvConfig.reward
+EnvReward = Literal["task", "relative", "forward"]  # EnvConfig.reward
 DYNAMICS: tuple[str, ...] = get_args(Dynamics)
 ABSTRACT_STATES: tuple[str, ...] = get_args(AbstractState)
 ENV_REWARDS: tuple[str, ...] = get_args(EnvReward)
@@ -98,9 +98,13 @@ class EnvConfig:
     # MJX bodies: brax's defaults where None
     reset_noise_scale: float | None = None
     terminate_when_unhealthy: bool = True
-    # "task": -|target - Phi_u(s)|; "forward": the body's own brax reward (forward velocity +
-    # healthy bonus - control cost), to check SAC on the standard locomotion benchmark
+    # "task": -|target - Phi_u(s)|; "relative": the authors' -|target - Phi_u(s)| / |target|
+    # (their simplified agent's reward, toy1d_multi._step), with |target| floored at
+    # relative_floor so that a goal near the start stays finite; "forward": the body's own brax
+    # reward (forward velocity + healthy bonus - control cost), to check SAC on the standard
+    # locomotion benchmark
     reward: EnvReward = "task"
+    relative_floor: float = 1.0  # the authors' smallest goal is 1 m
     # MJX bodies: the root's x position in the observation (goal tracking needs it); brax's
     # locomotion envs leave it out, so the forward-reward benchmark against brax does too
     observe_x: bool = True
@@ -178,6 +182,7 @@ def validate_env(cfg: EnvConfig, prefix: str = "env") -> None:
     _one_of(f"{prefix}.abstract_state", cfg.abstract_state, ABSTRACT_STATES)
     validate_tasks(cfg.tasks, f"{prefix}.tasks")
     _one_of(f"{prefix}.reward", cfg.reward, ENV_REWARDS)
+    _positive(f"{prefix}.relative_floor", cfg.relative_floor)
     if cfg.reward == "forward" and cfg.name == "simplified":
         raise ConfigError(f"{prefix}.reward", cfg.reward, "'task' for the simplified agent (it has no body reward)")
     if not cfg.observe_x and (cfg.reward != "forward" or cfg.name == "simplified"):

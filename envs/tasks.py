@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from envs.config import TASK_NAMES, TaskConfig
+from envs.config import TASK_NAMES, EnvConfig, TaskConfig
 
 GOAL_FORWARD, GOAL_BACKWARD, VELOCITY_FORWARD, VELOCITY_BACKWARD = range(4)
 NUM_TASKS = len(TASK_NAMES)
@@ -64,6 +64,15 @@ def task_quantity(x: jax.Array, vx: jax.Array, channel: jax.Array) -> jax.Array:
     return jnp.where(IS_VELOCITY[channel], vx, x)
 
 
-def task_reward(task: Task, x: jax.Array, vx: jax.Array) -> jax.Array:
-    """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`)."""
-    return -jnp.abs(task.target - task_quantity(x, vx, task.task_id))
+def task_reward(task: Task, x: jax.Array, vx: jax.Array, relative_floor: float = 0.0) -> jax.Array:
+    """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`); with
+    ``relative_floor > 0`` the relative form ``-|target - quantity| / max(|target|, relative_floor)``
+    (:func:`reward_floor`)."""
+    err = jnp.abs(task.target - task_quantity(x, vx, task.task_id))
+    return -err / jnp.maximum(jnp.abs(task.target), relative_floor) if relative_floor > 0 else -err
+
+
+def reward_floor(cfg: EnvConfig) -> float:
+    """The ``relative_floor`` argument of :func:`task_reward` that ``cfg.reward`` asks for (0: the
+    plain form); the env's step and deployment's contexts read the reward through it."""
+    return cfg.relative_floor if cfg.reward == "relative" else 0.0

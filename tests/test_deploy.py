@@ -54,6 +54,48 @@ def test_inferred_target_from_two_rewards():
     np.testing.assert_allclose(infer_target(vctx, both, jnp.array([T.VELOCITY_BACKWARD]), jnp.array([2.0])), [-1.0])
 
 
+def test_inferred_target_under_the_relative_reward():
+    """Relative reward (floor 1): goal 5, positions 2 then 3 give rewards -3/5, -2/5.  The newest
+    entry's candidates are 3 +- 0.4 (not below the floor: dropped), 3 / 0.6 = 5 and 3 / 1.4 =
+    2.14 (both 0.4 of themselves from 3); only 5 is 0.6 of itself from 2.  Goal 0.5 (below the
+    floor): positions 0 then 0.2 give -0.5, -0.3; candidates 0.2 +- 0.3 = {0.5, -0.1}; 0.5 is
+    0.5 from 0.  One entry: forward takes the largest candidate."""
+    ctx = jnp.zeros((2, 4, 5))
+    ctx = ctx.at[0, -2].set(jnp.array([0.0, 0, -0.6, 2.0, 0])).at[0, -1].set(jnp.array([2.0, 0, -0.4, 3.0, 0]))
+    ctx = ctx.at[1, -2].set(jnp.array([0.0, 0, -0.5, 0.0, 0])).at[1, -1].set(jnp.array([0.0, 0, -0.3, 0.2, 0]))
+    both, fwd = jnp.array([[0, 0, 1, 1]] * 2, jnp.float32), jnp.array([T.GOAL_FORWARD] * 2)
+    np.testing.assert_allclose(infer_target(ctx, both, fwd, jnp.zeros(2), 1.0), [5.0, 0.5], rtol=1e-5)
+    one = jnp.array([[0, 0, 0, 1]] * 2, jnp.float32)
+    np.testing.assert_allclose(infer_target(ctx, one, fwd, jnp.zeros(2), 1.0), [5.0, 0.5], rtol=1e-5)
+
+
+def test_strict_deployment_recovers_the_target_from_contexts_of_either_reward_form():
+    """With the high-level policy's output pinned at ``alpha = 1`` (``m_t = m*``) and the oracle
+    channel, strict deployment (``target_source = "inferred"``) commands the true goal once the
+    context holds two entries, whether the module's reward is plain or relative: the contexts'
+    rewards are written in the module's form and inverted in that form.  Under the relative
+    reward the first entry, at the start, gives -1 for every goal beyond the floor (1 m): the
+    command after it is the nearest such goal, +-1 m (a goal of 0.6 m is read at once)."""
+    meta_cfg, low_cfg, mods = _tiny_modules()
+    pol = mods.meta.policy
+    last = max(k for k in pol.actor_params["params"]["MLP_0"] if k.startswith("Dense_"))
+    layer = pol.actor_params["params"]["MLP_0"][last]
+    pinned = {"kernel": jnp.zeros_like(layer["kernel"]), "bias": jnp.asarray([20.0, 0.0])}  # tanh(20) = 1: alpha = 1
+    actor = {"params": {"MLP_0": {**pol.actor_params["params"]["MLP_0"], last: pinned}}}
+    mods = mods._replace(meta=mods.meta._replace(policy=pol._replace(actor_params=actor)))
+    dcfg = DeployConfig(episodes_per_task=2, high_level_steps=6, max_stride=2, seeds=1, adaptation_episodes=2, stride_hidden=(8,),
+                        target_source="inferred", channel_source="oracle")  # fmt: skip
+    goals = T.Task(jnp.array([0, 0, 1, 1], jnp.int32), jnp.array([4.0, 0.6, -3.0, -7.5]))
+    for reward in ("task", "relative"):
+        cfg = dataclasses.replace(meta_cfg, env=dataclasses.replace(meta_cfg.env, reward=reward))
+        prog = make_deploy(cfg, low_cfg, dcfg)
+        st, buf = prog.init_stride(jax.random.PRNGKey(2))
+        rec = prog.run(mods, st, buf, jax.random.PRNGKey(4), goals, False)[2]
+        np.testing.assert_allclose(rec["command"][:, 2:], np.broadcast_to(np.asarray(goals.target)[:, None], (4, 4)), rtol=1e-4, atol=1e-4)
+        first = [4.0, 0.6, -3.0, -7.5] if reward == "task" else [1.0, 0.6, -1.0, -1.0]
+        np.testing.assert_allclose(rec["command"][:, 1], first, rtol=1e-4)
+
+
 def test_summary_matches_direct_numpy():
     rng = np.random.default_rng(0)
     S, E, HL = 3, 8, 12

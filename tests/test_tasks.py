@@ -49,3 +49,27 @@ def test_reward_by_hand(task_id, target, x, vx, expected):
     r = T.task_reward(T.make_task(task_id, target), jnp.float32(x), jnp.float32(vx))
     assert float(r) == pytest.approx(expected)
     assert T.task_quantity(jnp.float32(x), jnp.float32(vx), jnp.int32(task_id)) == (vx if task_id >= 2 else x)
+
+
+@pytest.mark.parametrize(
+    "task_id,target,x,vx,expected",
+    # over |target| (the authors' toy1d_multi._step), |target| floored at 1: a 0.5 m goal divides by 1
+    [(0, 4.0, 1.5, -2.0, -2.5 / 4), (1, -2.0, 1.0, 0.5, -3.0 / 2), (3, -1.5, -9.0, 1.0, -2.5 / 1.5), (0, 0.5, 2.0, 0.0, -1.5)],
+)
+def test_relative_reward_by_hand(task_id, target, x, vx, expected):
+    """``env.reward = "relative"``: ``-|target - quantity| / max(|target|, relative_floor)``, the
+    same from :func:`task_reward` and from the simplified agent's step."""
+    import dataclasses
+
+    import envs
+    from remap_jax.config import env_config
+
+    task = T.make_task(task_id, target)
+    assert float(T.task_reward(task, jnp.float32(x), jnp.float32(vx), 1.0)) == pytest.approx(expected)
+    cfg = env_config("simplified", reward="relative")
+    assert T.reward_floor(cfg) == 1.0 and T.reward_floor(dataclasses.replace(cfg, reward="task")) == 0.0
+    env = envs.make_from_config(cfg)
+    s = env.step(env.reset_with_task(jax.random.PRNGKey(0), task), jnp.array([0.7]))
+    x1, v1 = (float(v) for v in s.obs)
+    q = v1 if task_id >= 2 else x1
+    assert float(s.reward) == pytest.approx(-abs(target - q) / max(abs(target), 1.0), rel=1e-6)
