@@ -94,6 +94,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
     vae = V.make_vae(cfg)
     oracle = cfg.policy_input == "oracle"
     keep_target = oracle or cfg.target_head  # replay rows carry the episode's target
+    keep_step = cfg.reconstruction == "episode"  # replay rows carry their step in the episode (episode_rows)
     ranges = cfg.env.tasks.ranges()
     agent = make_agent(obs_dim + policy_latent_size(cfg), act_dim, cfg.sac, parallel=cfg.parallel)
 
@@ -115,7 +116,7 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         z = jnp.zeros
         return {"ctx": z((H, V.CONTEXT_WIDTH)), "mask": z((H,)), "obs": z((obs_dim,)), "action": z((act_dim,)), "reward": z(()),
                 "next_obs": z((obs_dim,)), "done": z(()), "truncation": z(()), "task_id": jnp.zeros((), jnp.int32),
-                **({"target": z(())} if keep_target else {})}  # fmt: skip
+                **({"target": z(())} if keep_target else {}), **({"t": jnp.zeros((), jnp.int32)} if keep_step else {})}  # fmt: skip
 
     def sac_batch(params, rows, key) -> L.Transition:
         """Replay rows -> SAC transitions with latents from the current encoder (``key``: their
@@ -137,7 +138,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         s0 = stack.reset(k_reset) if task is None else stack.reset_with_task(k_reset, task)
         ctx0, mask0 = jnp.zeros((stack.num_envs, H, V.CONTEXT_WIDTH)), jnp.zeros((stack.num_envs, H))
 
-        def body(carry, k):
+        def body(carry, xs):
+            k, t = xs
             s, ctx, mask, ag, extra = carry
             k_act, k_upd = jax.random.split(k)
             z, z_policy = latent(params, ctx, mask, jax.random.fold_in(k, 1))  # records keep the mean
@@ -148,7 +150,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             ns = stack.step(s, a)
             row = {"ctx": ctx, "mask": mask, "obs": s.obs, "action": a, "reward": ns.reward, "next_obs": ns.obs, "done": ns.done,
                    "truncation": ns.info["truncation"], "task_id": s.info["task_id"],
-                   **({"target": s.info["target"]} if keep_target else {})}  # fmt: skip
+                   **({"target": s.info["target"]} if keep_target else {}),
+                   **({"t": jnp.full((stack.num_envs,), t, jnp.int32)} if keep_step else {})}  # fmt: skip
             ctx2, mask2 = V.push(ctx, mask, V.context_row(s.obs, ns.reward, ns.obs))
             metrics = {}
             if on_step is not None:
@@ -156,7 +159,8 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
             out = (row, z, {"target": s.info["target"], "x": ns.obs[:, 0], "v": ns.obs[:, 1]}, metrics)
             return (ns, ctx2, mask2, ag, extra), out
 
-        (_, _, _, ag, extra), out = jax.lax.scan(body, (s0, ctx0, mask0, agent_state, extra), jax.random.split(k_scan, horizon))
+        xs = (jax.random.split(k_scan, horizon), jnp.arange(horizon, dtype=jnp.int32))
+        (_, _, _, ag, extra), out = jax.lax.scan(body, (s0, ctx0, mask0, agent_state, extra), xs)
         return (ag, extra), out
 
     def init_shard(key: jax.Array, hp: MetaStageHParams) -> MetaState:
@@ -220,7 +224,11 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         def rec_step(carry, k):
             params, opt_state = carry
             k_s, k_z = jax.random.split(k)
-            rows = replay.sample(buf, k_s, cfg.rec_batch_size // d)
+            k_ep = jax.random.fold_in(k, 2)  # (a key of its own: "next" keeps the draws it had)
+            idx = replay.sample_index(buf, k_s, cfg.rec_batch_size // d)
+            rows = replay.gather(buf, idx)
+            if keep_step:  # each window's z decodes transitions of its whole episode
+                rows = {**rows, "episode": episode_rows(buf, idx, rows["t"], k_ep, local.num_envs, horizon, cfg.reconstruction_steps)}
             if cfg.target_head:
                 rows = {**rows, "target_unit": target_unit(rows["task_id"], rows["target"], ranges)}
             (_, info), g = jax.value_and_grad(V.inference_loss, has_aux=True)(params, vae, rows, state.prior, state.fitted, hp.meta, k_z)
@@ -262,6 +270,24 @@ def make_meta(cfg: MetaConfig) -> MetaProgram:
         return parallel.map_shards(run, cfg.parallel, (layout, False), (layout, False))(state, hp)
 
     return MetaProgram(init, run_epochs, rollout, vae, agent)
+
+
+def episode_rows(
+    buf: replay.ReplayState, idx: jax.Array, t: jax.Array, key: jax.Array, num_envs: int, horizon: int, k: int
+) -> dict[str, jax.Array]:
+    """``k`` transitions of the episode that each sampled row ``idx`` (at step ``t`` of it) belongs
+    to, their steps drawn uniformly from ``0 .. horizon - 1`` (``MetaConfig.reconstruction =
+    "episode"``): ``obs, action, reward, next_obs`` of shape ``(B, k, ...)`` and ``weight``.
+    Collection writes an episode's ``num_envs`` envs step after step, so step ``t'`` of a row's
+    episode is ``(t' - t) num_envs`` rows away (around the ring).  A row of it that has since
+    been overwritten (or not written yet) gets weight 0: its age (:func:`remap_jax.replay.age`)
+    must lie in ``[0, size)``."""
+    steps = jax.random.randint(key, (idx.shape[0], k), 0, horizon)
+    shift = (steps - t[:, None]) * num_envs
+    rows = replay.gather(buf, (idx[:, None] + shift) % replay.capacity(buf))
+    age = replay.age(buf, idx)[:, None] - shift
+    weight = ((age >= 0) & (age < buf.size)).astype(jnp.float32)
+    return {"obs": rows["obs"], "action": rows["action"], "reward": rows["reward"], "next_obs": rows["next_obs"], "weight": weight}
 
 
 def policy_state(s: jax.Array, cfg: MetaConfig) -> jax.Array:

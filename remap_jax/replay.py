@@ -45,8 +45,23 @@ def add(state: ReplayState, batch: Any) -> ReplayState:
 
 def sample(state: ReplayState, key: jax.Array, batch_size: int) -> Any:
     """``batch_size`` transitions drawn uniformly (with replacement) from the filled rows."""
-    idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+    return gather(state, sample_index(state, key, batch_size))
+
+
+def sample_index(state: ReplayState, key: jax.Array, batch_size: int) -> jax.Array:
+    """The row indices :func:`sample` draws: uniform (with replacement) over the filled rows."""
+    return jax.random.randint(key, (batch_size,), 0, jnp.maximum(state.size, 1))
+
+
+def gather(state: ReplayState, idx: jax.Array) -> Any:
+    """The rows at ``idx`` (any shape: the leaves get it as their leading axes)."""
     return jax.tree_util.tree_map(lambda d: d[idx], state.data)
+
+
+def age(state: ReplayState, idx: jax.Array) -> jax.Array:
+    """How many rows were written after row ``idx`` (0: the newest); a row whose age is at least
+    ``size`` holds nothing yet."""
+    return (state.insert_pos - 1 - idx) % capacity(state)
 
 
 def add_masked(state: ReplayState, batch: Any, mask: jax.Array) -> ReplayState:

@@ -135,23 +135,29 @@ def latent_samples(vae: VAE, params, ctx: jax.Array, mask: jax.Array, key: jax.A
 
 
 def reconstruction_loss(
-    pred: tuple, s_next: jax.Array, r: jax.Array, y: jax.Array, hp: MetaHParams, target: jax.Array | None = None
-) -> tuple[jax.Array, dict]:
+    pred: tuple, s_next: jax.Array, r: jax.Array, y: jax.Array, hp: MetaHParams, target: jax.Array | None = None,
+    weight: jax.Array | None = None,
+) -> tuple[jax.Array, dict]:  # fmt: skip
     """``L_rec = l_s MSE(s') + l_r MSE(r) + l_y CE(task)`` (eq. `rec_loss`); states and rewards in
     the context's scaled units, MSE averaged over the batch (and state dimensions).  With a
     target head (``pred`` of four) ``+ l_m MSE(m_hat, target)``, ``target`` in the head's units
-    (the task's target over its range's largest magnitude)."""
+    (the task's target over its range's largest magnitude).  ``weight`` (the shape of ``r``):
+    the averages over the batch weighted by it (0 leaves an element out)."""
+
+    def avg(x):
+        return jnp.mean(x) if weight is None else jnp.sum(weight * x) / jnp.maximum(jnp.sum(weight), 1.0)
+
     s_hat, r_hat, logits = pred[:3]
-    mse_s = jnp.mean(jnp.square((s_hat - s_next) / CONTEXT_SCALE[:2]))
-    mse_r = jnp.mean(jnp.square((r_hat - r) / CONTEXT_SCALE[2]))
-    ce = jnp.mean(-jnp.take_along_axis(jax.nn.log_softmax(logits), y[..., None].astype(jnp.int32), axis=-1)[..., 0])
+    mse_s = avg(jnp.mean(jnp.square((s_hat - s_next) / CONTEXT_SCALE[:2]), axis=-1))
+    mse_r = avg(jnp.square((r_hat - r) / CONTEXT_SCALE[2]))
+    ce = avg(-jnp.take_along_axis(jax.nn.log_softmax(logits), y[..., None].astype(jnp.int32), axis=-1)[..., 0])
     loss = hp.lambda_s * mse_s + hp.lambda_r * mse_r + hp.lambda_y * ce
-    acc = jnp.mean(jnp.argmax(logits, -1) == y)
+    acc = avg(jnp.argmax(logits, -1) == y)
     info = {"mse_state": mse_s, "mse_reward": mse_r, "ce_task": ce, "task_accuracy": acc}
     if len(pred) == 4:
         if target is None:
             raise ValueError("a decoder with a target head needs the batch's targets (its 'target_unit')")
-        info["mse_target"] = jnp.mean(jnp.square(pred[3] - target))
+        info["mse_target"] = avg(jnp.square(pred[3] - target))
         loss = loss + hp.lambda_m * info["mse_target"]
     return loss, {"rec_loss": loss, **info}
 
@@ -169,9 +175,23 @@ def prior_kl(mean: jax.Array, logvar: jax.Array, state: dpmm.DPMMState, fitted: 
 
 def inference_loss(params, vae: VAE, batch: dict, state: dpmm.DPMMState, fitted: jax.Array, hp: MetaHParams, key: jax.Array):
     """``L_I = L_rec + beta_KL * KL`` on a batch of replay rows (``ctx, mask, action, obs,
-    next_obs, reward, task_id``, and ``target_unit`` for a target head)."""
-    (mean, logvar, _), pred = vae.apply(params, batch["ctx"], batch["mask"], batch["action"], batch["obs"], key)
-    rec, info = reconstruction_loss(pred, batch["next_obs"], batch["reward"], batch["task_id"], hp, batch.get("target_unit"))
+    next_obs, reward, task_id``, and ``target_unit`` for a target head).  With ``batch["episode"]``
+    (``MetaConfig.reconstruction = "episode"``: ``obs, action, reward, next_obs`` of shape
+    ``(B, k, ...)`` and their ``weight``, from :func:`remap_jax.meta.episode_rows`) each window's
+    ``z`` decodes those ``k`` transitions of its episode in place of the row's own."""
+    if "episode" not in batch:
+        (mean, logvar, _), pred = vae.apply(params, batch["ctx"], batch["mask"], batch["action"], batch["obs"], key)
+        rec, info = reconstruction_loss(pred, batch["next_obs"], batch["reward"], batch["task_id"], hp, batch.get("target_unit"))
+    else:
+        ep = batch["episode"]
+        mean, logvar = vae.apply(params, batch["ctx"], batch["mask"], method=VAE.encode)
+        z = sample_latent(mean, logvar, key)
+        shape = ep["reward"].shape  # (B, k)
+        pred = vae.apply(params, jnp.broadcast_to(z[:, None], (*shape, z.shape[-1])), ep["action"], ep["obs"], method=VAE.decode)
+        target = batch.get("target_unit")
+        target = None if target is None else jnp.broadcast_to(target[:, None], shape)
+        y = jnp.broadcast_to(batch["task_id"][:, None], shape)  # one task per episode
+        rec, info = reconstruction_loss(pred, ep["next_obs"], ep["reward"], y, hp, target, ep["weight"])
     kl = jnp.mean(prior_kl(mean, logvar, state, fitted))
     loss = rec + hp.beta_kl * kl
     return loss, {**info, "kl": kl, "inference_loss": loss}

@@ -263,3 +263,99 @@ def test_posterior_z_is_the_mean_or_a_reparameterised_sample_of_the_posterior():
     np.testing.assert_allclose(many.std(0), np.exp(0.5 * np.asarray(logvar)), rtol=0.03)
     with pytest.raises(ConfigError, match="policy_z"):
         validate(dataclasses.replace(cfg, policy_z="median"))
+
+
+def test_episode_rows_are_the_rows_own_episode_or_weighted_out():
+    """``reconstruction = "episode"``: collection writes 3 envs x 4 steps per episode into a ring
+    of 20 rows (not a multiple of 12, so episodes wrap and get overwritten part-way).  For every
+    filled row and every drawn step, a row of weight 1 is that row's own episode and env at the
+    drawn step; weight 0 falls exactly where a pure-Python model of the ring says the row was
+    overwritten by a later episode."""
+    from remap_jax import replay
+    from remap_jax.meta import episode_rows
+
+    n_env, horizon, cap = 3, 4, 20
+    ex = {"obs": jnp.zeros(2), "action": jnp.zeros(1), "reward": jnp.zeros(()), "next_obs": jnp.zeros(2), "t": jnp.zeros((), jnp.int32)}
+    buf = replay.init(ex, cap)
+    written = {}  # row -> (episode, step, env), as the ring holds it
+    pos = 0
+    for ep in range(3):  # 36 rows into 20: episode 0 is overwritten, episode 1 in part
+        for t in range(horizon):
+            tag = jnp.stack([jnp.full(n_env, ep), jnp.full(n_env, t), jnp.arange(n_env)], -1).astype(jnp.float32)
+            buf = replay.add(buf, {"obs": tag[:, :2], "action": tag[:, 2:], "reward": jnp.full(n_env, float(ep)), "next_obs": tag[:, :2],
+                                   "t": jnp.full(n_env, t, jnp.int32)})  # fmt: skip
+            for e in range(n_env):
+                written[pos % cap] = (ep, t, e)
+                pos += 1
+    idx = jnp.arange(cap)
+    rows = replay.gather(buf, idx)
+    out = episode_rows(buf, idx, rows["t"], jax.random.PRNGKey(0), n_env, horizon, 64)
+    steps = np.asarray(jax.random.randint(jax.random.PRNGKey(0), (cap, 64), 0, horizon))
+    w = np.asarray(out["weight"])
+    for i in range(cap):
+        ep, t, e = written[i]
+        for j in range(64):
+            want = [ep, steps[i, j], e]  # the row of its episode and env at the drawn step
+            held = any(v == (ep, steps[i, j], e) for v in written.values())
+            assert w[i, j] == float(held)
+            if held:
+                np.testing.assert_array_equal([*np.asarray(out["obs"][i, j]), float(out["action"][i, j, 0])], want)
+                assert float(out["reward"][i, j]) == ep
+    assert 0 < w.mean() < 1  # both cases occur
+
+
+def test_episode_reconstruction_decodes_each_drawn_step_from_the_windows_z():
+    """``inference_loss`` with ``batch["episode"]``: the window's ``z`` (the same reparameterised
+    sample as the plain loss draws) decodes each of the ``k`` transitions; the loss equals the
+    weighted mean of per-transition ``reconstruction_loss`` terms computed one at a time, and a
+    weight of 0 leaves a transition out."""
+    vae = V.VAE(hidden=8, latent_dim=3, decoder_hidden=8)
+    B, k, H = 2, 3, 5
+    ks = jax.random.split(jax.random.PRNGKey(0), 8)
+    ctx, mask = jax.random.normal(ks[0], (B, H, 5)), jnp.ones((B, H))
+    params = vae.init(ks[1], ctx, mask, jnp.zeros((B, 1)), jnp.zeros((B, 2)), ks[2])
+    ep = {"obs": jax.random.normal(ks[3], (B, k, 2)), "action": jax.random.uniform(ks[4], (B, k, 1), minval=-1),
+          "reward": jax.random.normal(ks[5], (B, k)), "next_obs": jax.random.normal(ks[6], (B, k, 2)),
+          "weight": jnp.array([[1.0, 0.0, 1.0], [1.0, 1.0, 1.0]])}  # fmt: skip
+    batch = {"ctx": ctx, "mask": mask, "action": jnp.zeros((B, 1)), "obs": jnp.zeros((B, 2)), "next_obs": jnp.zeros((B, 2)),
+             "reward": jnp.zeros(B), "task_id": jnp.array([1, 3]), "episode": ep}  # fmt: skip
+    prior = dpmm.init(ks[7], DPMMConfig(), jax.random.normal(ks[7], (64, 3)))
+    key = jax.random.PRNGKey(9)
+    loss, info = V.inference_loss(params, vae, batch, prior, jnp.array(False), HP, key)
+    mean, logvar = vae.apply(params, ctx, mask, method=V.VAE.encode)
+    z = V.sample_latent(mean, logvar, key)
+    terms, kept = [], []
+    for b in range(B):
+        for j in range(k):
+            pred = vae.apply(params, z[b : b + 1], ep["action"][b, j][None], ep["obs"][b, j][None], method=V.VAE.decode)
+            _, one = V.reconstruction_loss(pred, ep["next_obs"][b, j][None], ep["reward"][b, j][None], batch["task_id"][b : b + 1], HP)
+            terms.append([float(one[n]) for n in ("mse_state", "mse_reward", "ce_task")])
+            kept.append(float(ep["weight"][b, j]))
+    by_hand = np.average(np.asarray(terms), axis=0, weights=kept)
+    np.testing.assert_allclose([info["mse_state"], info["mse_reward"], info["ce_task"]], by_hand, rtol=1e-5)
+    kl = float(jnp.mean(V.kl_standard_normal(mean, logvar)))
+    np.testing.assert_allclose(loss, 0.5 * by_hand[0] + 0.25 * by_hand[1] + 0.1 * by_hand[2] + 0.01 * kl, rtol=1e-5)
+
+
+def test_episode_reconstruction_trains_and_validates():
+    """A `smoke` meta run with ``reconstruction = "episode"`` trains two epochs to finite losses;
+    its replay rows record their step, episode after episode (4 envs x 32 steps), and since the
+    ring (512 rows) holds whole episodes every drawn transition has weight 1; bad values are
+    named."""
+    from remap_jax.meta import episode_rows
+
+    cfg = dataclasses.replace(meta_preset("smoke"), reconstruction="episode", reconstruction_steps=4)
+    prog = make_meta(cfg)
+    hp = MetaStageHParams.default()
+    state = jax.jit(prog.init)(jax.random.PRNGKey(0), hp)
+    state, m = jax.jit(prog.run_epochs, static_argnums=2)(state, hp, 2)
+    assert all(np.isfinite(float(m[n])) for n in ("rec_loss", "inference_loss", "critic_loss"))
+    buf, n_env, horizon = state.buffer, cfg.sac.num_envs, cfg.env.horizon
+    rows = np.arange(int(buf.size))
+    np.testing.assert_array_equal(np.asarray(buf.data["t"])[rows], (rows // n_env) % horizon)  # whole episodes, step by step
+    idx = jnp.asarray(rows)
+    drawn = episode_rows(buf, idx, buf.data["t"][idx], jax.random.PRNGKey(1), n_env, horizon, 8)
+    np.testing.assert_array_equal(drawn["weight"], 1.0)
+    for bad in ({"reconstruction": "window"}, {"reconstruction_steps": 0}):
+        with pytest.raises(ConfigError, match="reconstruction"):
+            validate(dataclasses.replace(meta_preset("smoke"), **bad))

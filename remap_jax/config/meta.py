@@ -15,6 +15,8 @@ PolicyInput = Literal["latent", "latent_head", "oracle"]  # MetaConfig.policy_in
 POLICY_INPUTS: tuple[str, ...] = get_args(PolicyInput)
 PolicyZ = Literal["mean", "sample"]  # MetaConfig.policy_z
 POLICY_ZS: tuple[str, ...] = get_args(PolicyZ)
+Reconstruction = Literal["next", "episode"]  # MetaConfig.reconstruction
+RECONSTRUCTIONS: tuple[str, ...] = get_args(Reconstruction)
 
 
 @dataclass(frozen=True)
@@ -79,6 +81,13 @@ class MetaConfig:
     # range's largest magnitude, from z alone (weight MetaHParams.lambda_m), as it classifies the
     # task, so that the latent has to carry the magnitude (docs/results.md "A target head")
     target_head: bool = False
+    # what a window's latent reconstructs in L_rec (eq. `rec_loss`): "next", the transition right
+    # after the window; or "episode", `reconstruction_steps` transitions drawn uniformly from
+    # the window's whole episode (one version of the authors' buffer,
+    # stacked_replay_buffer.sample_random_few_step_batch with sample_episode, decodes every step
+    # of the episode from the window's z), so that z has to explain the task far from the window
+    reconstruction: Reconstruction = "next"
+    reconstruction_steps: int = 16
     # the prefill acts with the initial policy on (s, z) (meta_preset keeps it so in every preset)
     sac: SACConfig = field(default_factory=lambda: SACConfig(prefill_policy="initial"))
     # data shards (remap_jax.parallel): each runs sac.num_envs / D envs into its own replay
@@ -130,6 +139,8 @@ def validate_meta(cfg: MetaConfig, prefix: str = "meta") -> None:
         raise ConfigError(f"{prefix}.context_len", cfg.context_len, f"<= {prefix}.env.horizon={cfg.env.horizon}")
     _one_of(f"{prefix}.policy_input", cfg.policy_input, POLICY_INPUTS)
     _one_of(f"{prefix}.policy_z", cfg.policy_z, POLICY_ZS)
+    _one_of(f"{prefix}.reconstruction", cfg.reconstruction, RECONSTRUCTIONS)
+    _positive_ints(prefix, cfg, ("reconstruction_steps",))
     if cfg.policy_input == "latent_head" and not cfg.target_head:
         raise ConfigError(
             f"{prefix}.policy_input", cfg.policy_input, f"'latent' or 'oracle' without {prefix}.target_head (the head it reads)"
