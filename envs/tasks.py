@@ -68,8 +68,13 @@ def task_reward(task: Task, x: jax.Array, vx: jax.Array, relative_floor: float =
     """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`); with
     ``relative_floor > 0`` the relative form ``-|target - quantity| / max(|target|, relative_floor)``
     (:func:`reward_floor`)."""
-    err = jnp.abs(task.target - task_quantity(x, vx, task.task_id))
-    return -err / jnp.maximum(jnp.abs(task.target), relative_floor) if relative_floor > 0 else -err
+    return -jnp.abs(task.target - task_quantity(x, vx, task.task_id)) / reward_scale(task.target, relative_floor)
+
+
+def reward_scale(target: jax.Array, relative_floor: float = 0.0) -> jax.Array:
+    """What :func:`task_reward` divides the error by: ``max(|target|, relative_floor)``, or 1 for
+    the plain form (``relative_floor = 0``)."""
+    return jnp.maximum(jnp.abs(target), relative_floor) if relative_floor > 0 else jnp.ones_like(target)
 
 
 def reward_floor(cfg: EnvConfig) -> float:

@@ -167,8 +167,7 @@ def infer_target(ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: 
     q_prev = jnp.where(is_vel, ctx[..., -2, 4], ctx[..., -2, 3])
     d_last, d_prev = jnp.abs(ctx[..., -1, 2]), jnp.abs(ctx[..., -2, 2])
     cands, valid = target_candidates(q_last, d_last, relative_floor)
-    scale = jnp.maximum(jnp.abs(cands), relative_floor) if relative_floor > 0 else 1.0
-    fit = jnp.where(valid, jnp.abs(jnp.abs(q_prev[..., None] - cands) / scale - d_prev[..., None]), jnp.inf)
+    fit = jnp.where(valid, jnp.abs(jnp.abs(q_prev[..., None] - cands) / T.reward_scale(cands, relative_floor) - d_prev[..., None]), jnp.inf)
     two = jnp.take_along_axis(cands, jnp.argmin(fit, axis=-1)[..., None], axis=-1)[..., 0]
     forward = (channel == T.GOAL_FORWARD) | (channel == T.VELOCITY_FORWARD)
     one = jnp.where(forward, jnp.max(jnp.where(valid, cands, -jnp.inf), -1), jnp.min(jnp.where(valid, cands, jnp.inf), -1))
@@ -189,8 +188,7 @@ def target_candidates(q: jax.Array, d: jax.Array, relative_floor: float = 0.0) -
         return c, jnp.ones(c.shape, bool)
     f = relative_floor
     c = jnp.stack([q + d * f, q - d * f, q / (1.0 - d), q / (1.0 + d)], -1)  # q / 0 at d = 1: not finite, not kept
-    s = jnp.maximum(jnp.abs(c), f)
-    solves = jnp.isfinite(c) & (jnp.abs(jnp.abs(c - q[..., None]) / s - d[..., None]) <= 1e-4 * (1.0 + d[..., None]))
+    solves = jnp.isfinite(c) & (jnp.abs(jnp.abs(c - q[..., None]) / T.reward_scale(c, f) - d[..., None]) <= 1e-4 * (1.0 + d[..., None]))
     side = jnp.concatenate([jnp.abs(c[..., :2]) <= f, jnp.abs(c[..., 2:]) >= f], -1)  # at |m| = f both forms agree
     return jnp.nan_to_num(c), solves & side
 
