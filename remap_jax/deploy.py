@@ -414,7 +414,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             # the end of a stride: context, records, the stride predictor's transition
             sbar1 = abstract(s)
             q_true = stack.task_quantity(s, true_id)
-            r = T.task_reward(T.Task(true_id, true_target), sbar1[..., 0], sbar1[..., 1], floor)  # the meta stage's reward form
+            r = -jnp.abs(true_target - q_true) / T.reward_scale(true_target, floor)  # the meta stage's reward form (T.task_reward)
             ctx, mask = select(close, V.push(c.ctx, c.mask, V.context_row(c.sbar0, r, sbar1)), (c.ctx, c.mask))
 
             def put(name, v):
