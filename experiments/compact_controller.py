@@ -19,7 +19,6 @@ from pathlib import Path
 
 # only the command line's modules here (no JAX): --help answers before JAX loads
 from remap_jax.cli import main_guard
-from remap_jax.config import ConfigError, LowLevelConfig, from_dict
 
 
 def parse(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -32,22 +31,9 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> Path:
     ns = parse(argv)
-    from remap_jax.lowlevel import CONTROLLER, controller_record, load_controller, save_compact_controller
+    from remap_jax.runs.compact_controller import compact  # after the command line: JAX loads here
 
-    out = Path(ns.out)
-    if (out / CONTROLLER.record).exists():
-        raise ConfigError("out", ns.out, f"a folder without a {CONTROLLER.record} (nothing saved is overwritten)")
-    directory, record = controller_record(ns.low)
-    if record.get("with_critic", True) is False and not ns.no_critic:
-        raise ConfigError("no_critic", False, f"--no-critic: {directory} holds no critics to keep (an actor-only compact controller)")
-    cfg = from_dict(LowLevelConfig, record["config"])
-    state = load_controller(directory, cfg, int(record["obs_size"]), int(record["act_size"]))
-    meta = {k: v for k, v in record.items() if k not in ("config", "compact", "with_critic", "compacted_from")}
-    save_compact_controller(
-        out, cfg, state, with_critic=not ns.no_critic, compacted_from=record.get("compacted_from", str(directory)), **meta
-    )
-    print(f"{directory} -> {out} ({sum(f.stat().st_size for f in out.iterdir()) / 1e6:.2f} MB)")
-    return out
+    return compact(ns.low, Path(ns.out), ns.no_critic)
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ subsets of ``--points`` latents (the size of the buffer the meta loop fits on) a
 categories (each subset and their mean), the number of components, the fit's ELBO, and the ELBO
 of the split by true task under the same prior (hard assignments, so a lower bound for that
 split): when the fit's ELBO is the higher one while its ARI is low, the prior itself prefers
-merging the tasks and no better search would separate them (``docs/results.md``, "DPMM birth
+merging the tasks and no better search would separate them (``docs/results/dpmm-birth-targets-rotate-cpu-preset.md``, "DPMM birth
 targets rotate").  The rows go to ``OUT/dpmm_refit.json`` and a markdown table to stdout and
 ``OUT/dpmm_refit.md``.
 """

@@ -26,10 +26,6 @@ from pathlib import Path
 
 # only the command line's modules here (no JAX): --help answers before JAX loads
 from remap_jax.cli import main_guard
-from remap_jax.config import ConfigError, LowLevelConfig, from_dict
-from remap_jax.report import write_json
-
-RESULT = "eval_commands.json"
 
 
 def parse(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -46,46 +42,11 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     ns = parse(argv)
-    import jax
+    from remap_jax.lowlevel import parse_command
+    from remap_jax.runs.eval_controller import evaluate  # after the command line: JAX loads here
 
-    from remap_jax import plots
-    from remap_jax.lowlevel import (
-        TEST_COMMANDS,
-        controller_record,
-        evaluate_on_commands,
-        load_controller,
-        make_low_level_eval,
-        parse_command,
-    )
-    from remap_jax.runlog import device_name
-
-    commands = TEST_COMMANDS if ns.commands is None else tuple(parse_command(c) for c in ns.commands)
-    for name in ("steps", "episodes"):
-        if getattr(ns, name) <= 0:
-            raise ConfigError(name, getattr(ns, name), "an integer > 0")
-    if ns.switch_every < 0:
-        raise ConfigError("switch_every", ns.switch_every, "0 (held) or a number of steps > 0")
-    out = Path(ns.out)
-    if (out / RESULT).exists():
-        raise ConfigError("out", ns.out, f"a folder without {RESULT} (nothing saved is overwritten)")
-    directory, record = controller_record(ns.low)  # a missing controller is refused before anything is built
-    cfg = from_dict(LowLevelConfig, record["config"])
-    agent = load_controller(directory, cfg, int(record["obs_size"]), int(record["act_size"]))
-    prog = make_low_level_eval(cfg, len(commands) * ns.episodes, ns.steps)
-    report, rollout = evaluate_on_commands(prog, agent, commands, ns.steps, ns.episodes, ns.switch_every, jax.random.PRNGKey(ns.seed))
-    result = {"controller": str(directory), "agent": cfg.env.name, "env_steps": record.get("env_steps"), "epochs": record.get("epochs"),
-              "seed": ns.seed, "device": device_name(), **report}  # fmt: skip
-    write_json(out / RESULT, result)
-    dt = float(prog.stack.unwrapped.dt)
-    plots.command_tracking(
-        rollout, out / "command_tracking.png", dt=dt, title=f"{cfg.env.name}: {', '.join(f'{n}={t:g}' for n, t in commands[:4])}"
-    )
-    for name, row in report["commands"].items():
-        last = row["abs_error_last100"]
-        print(f"{name:24s} mean {row['abs_error_mean'] or float('nan'):7.3f}  last100 {last if last is not None else float('nan'):7.3f}"
-              f"  (bar {row['tolerance']})  fall {row['fall_rate']:.2f}")  # fmt: skip
-    print(f"within tolerance: {report['within_tolerance']}  score {report['score']:.2f}  -> {out / RESULT}")
-    return result
+    commands = None if ns.commands is None else tuple(parse_command(c) for c in ns.commands)
+    return evaluate(ns.low, Path(ns.out), commands, ns.switch_every, ns.steps, ns.episodes, ns.seed)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@
 Every member (grid point x seed) is one lane of ``jax.vmap`` over
 :func:`remap_jax.meta.make_meta`'s ``init`` and ``run_epochs``: one compile, and every jitted
 chunk runs all members' epochs together. Several processes on one GPU only take turns on it
-(``docs/results.md``). ``--devices N`` spreads the members over N devices, as ``sweep.py``
+(``docs/results/gpu-paper-preset-the-prior-ablation.md``). ``--devices N`` spreads the members over N devices, as ``sweep.py``
 does. Grid names are those of ``meta_train.py --hp`` (the loss weights of
 :class:`remap_jax.config.MetaHParams` and ``dpmm_alpha``). The DPMM prior and every other config
 field are static, so ``--meta.dpmm.prior`` takes one value per sweep. Seed ``s`` of the sweep

@@ -251,7 +251,7 @@ class Modules(NamedTuple):
 def episode_tasks(key: jax.Array, tasks: TaskConfig, per_task: int, targets: jax.Array | None = None) -> T.Task:
     """``per_task`` episodes of each of the four tasks (task-major), targets drawn from the task
     ranges or given as ``targets`` ``(4, per_task)``."""
-    ids = jnp.repeat(jnp.arange(4, dtype=jnp.int32), per_task)
+    ids = jnp.repeat(jnp.arange(T.NUM_TASKS, dtype=jnp.int32), per_task)
     if targets is None:
         targets = jax.vmap(lambda k, i: T.sample_target(k, i, tasks))(jax.random.split(key, ids.shape[0]), ids)
     return T.Task(ids, jnp.asarray(targets, jnp.float32).reshape(-1))
@@ -323,7 +323,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                "fall_step": jnp.full((n,), -1, jnp.int32)}  # fmt: skip
         zf, zi, none = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32), jnp.full((n,), -1, jnp.int32)
         tx = decoder_opt(mods.meta.vae_params)
-        c0 = StepCarry(s0, jnp.zeros((n, H, V.CONTEXT_WIDTH)), jnp.zeros((n, H)), zf, zi, zi, none, zi, jnp.zeros((n, 4)), none,
+        c0 = StepCarry(s0, jnp.zeros((n, H, V.CONTEXT_WIDTH)), jnp.zeros((n, H)), zf, zi, zi, none, zi, jnp.zeros((n, T.NUM_TASKS)), none,
                    mods.meta.vae_params, tx.init(mods.meta.vae_params) if adapt else optax.EmptyState(),
                    zi, zi, jnp.zeros((n, 2)), jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key,
                    jnp.int32(0), jnp.int32(0))  # fmt: skip

@@ -299,7 +299,7 @@ def evaluate_commands(prog: SACProgram, agent_state: AgentState, key: jax.Array,
 
 Command = tuple[str, float]  # (task name, target): a goal in m or a velocity in m/s
 
-# the fixed commands a controller is judged on (docs/results.md, "Fixed-command tracking"), and
+# the fixed commands a controller is judged on (docs/results/low-level-controller-halfcheetah-cpu-preset.md), and
 # validation commands apart from them, on which a group's member is chosen (never on the test ones)
 TEST_COMMANDS: tuple[Command, ...] = (
     ("goal_forward", 3.0), ("goal_backward", -3.0), ("goal_forward", 7.0), ("goal_backward", -7.0),

@@ -2,9 +2,10 @@
 
 On a GPU one update of a controller (4x300 networks, batch 256) is bound by kernel latency, not
 arithmetic (``docs/benchmarks.md``), and four bodies trained as four processes share the GPU
-no better than one after another (``docs/results.md``).  Here the bodies' updates are one
-``jax.vmap``: each layer of every body's networks is one batched matmul, so ``B`` bodies take
-about the kernel launches of one.
+no better than one after another
+(``docs/results/gpu-paper-preset-four-controllers-side-by-side-on-one-h100.md``).  Here the
+bodies' updates are one ``jax.vmap``: each layer of every body's networks is one batched
+matmul, so ``B`` bodies take about the kernel launches of one.
 
 To be stacked, every body's learner is padded to the widest observation and action of the
 group: observations get zeros at the end (normalised, still zeros), and the policy acts in

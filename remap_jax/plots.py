@@ -12,7 +12,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from envs.tasks import GOAL_IDS, VELOCITY_IDS
+from envs.tasks import GOAL_IDS, NUM_TASKS, VELOCITY_IDS
 from remap_jax.config import TASK_NAMES
 from remap_jax.report import read_metrics
 
@@ -70,8 +70,8 @@ def confusion(labels: np.ndarray, predicted: np.ndarray, out: str | Path, title:
         for j in range(len(TASK_NAMES)):
             ax.text(j, i, f"{norm[i, j]:.2f}", ha="center", va="center", color="white" if norm[i, j] > 0.5 else "black")
     short = [n.replace("velocity", "vel").replace("_forward", " fwd").replace("_backward", " bwd") for n in TASK_NAMES]
-    ax.set_xticks(range(4), short, rotation=30)
-    ax.set_yticks(range(4), short)
+    ax.set_xticks(range(NUM_TASKS), short, rotation=30)
+    ax.set_yticks(range(NUM_TASKS), short)
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     ax.set_title(title)

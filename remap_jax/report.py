@@ -40,6 +40,15 @@ def read_metrics(path: str | Path) -> list[dict]:
     return [json.loads(line) for line in p.read_text().splitlines() if line.strip()] if p.exists() else []
 
 
+DOCS = Path(__file__).resolve().parents[1] / "docs"  # the tracked docs the --docs flags write into
+BENCHMARKS = DOCS / "benchmarks.md"  # the benchmark scripts' tables
+
+
+def results_page(name: str) -> Path:
+    """The study page ``docs/results/<name>.md`` (one page per study; the index is its README)."""
+    return DOCS / "results" / f"{name}.md"
+
+
 def update_markdown_section(path: str | Path, section: str, body: str, title: str | None = None) -> None:
     """Replace (or append) the block between ``<!-- BEGIN section -->`` and ``<!-- END section -->``."""
     path = Path(path)

@@ -291,18 +291,26 @@ def test_overrides_never_read_the_config_classes_source(monkeypatch):
     assert cfg == want and cfg.sac.batch_size == 64 and cfg.env.horizon == 40 and cfg.sac.hidden == (8, 8)
 
 
-def test_no_program_imports_another_and_no_code_edits_sys_path():
-    """The experiment files are parse-and-call: none imports another (what they share lives in
-    ``remap_jax``), and neither they, the package nor the tests edit ``sys.path`` (pytest's
-    ``pythonpath`` setting puts experiments/ on it for the tests)."""
+def test_programs_are_parse_and_call_and_no_code_edits_the_import_path():
+    """The experiment files are parse-and-call: each calls its run, ``remap_jax/runs/<name>.py``,
+    and defines nothing but its command line (``main``, and ``parse*`` helpers that read it);
+    none imports another (what they share lives in ``remap_jax``); and neither they, the package
+    nor the tests edit the interpreter's import path (pytest's ``pythonpath`` setting puts
+    experiments/ on it for the tests)."""
     import ast
 
     programs = set(PROGRAMS)
     for path in sorted((ROOT / "experiments").glob("*.py")):
         tree = ast.parse(path.read_text())
         imported = {a.name.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
-        imported |= {n.module.split(".")[0] for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level}
+        froms = [n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module and not n.level]
+        modules = {n.module for n in froms} | {f"{n.module}.{a.name}" for n in froms for a in n.names}
+        imported |= {m.split(".")[0] for m in modules}
         assert not imported & programs, (path.name, imported & programs)
+        run = f"remap_jax.runs.{path.stem}"
+        assert (ROOT / "remap_jax" / "runs" / f"{path.stem}.py").is_file() and run in modules, (path.name, "calls no run of its name")
+        defs = [n.name for n in tree.body if isinstance(n, ast.FunctionDef | ast.ClassDef)]
+        assert all(d == "main" or d.startswith("parse") for d in defs), (path.name, defs)
     for folder in ("experiments", "remap_jax", "envs", "tests"):
         for path in (ROOT / folder).rglob("*.py"):
             uses = [n.lineno for n in ast.walk(ast.parse(path.read_text()))

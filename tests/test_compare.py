@@ -22,6 +22,8 @@ def _eval(agent: str, scale: float, protocol: str = "paper_text") -> dict:
 def test_compare_tables_each_body_beside_the_papers_rows_and_pools_the_curves(tmp_path):
     import compare
 
+    from remap_jax.runs import compare as compare_run
+
     a = tmp_path / "a.json"
     a.write_text(json.dumps(_eval("halfcheetah", 2.0, "authors")))
     (tmp_path / "runs" / "hopper" / "task").mkdir(parents=True)
@@ -37,8 +39,8 @@ def test_compare_tables_each_body_beside_the_papers_rows_and_pools_the_curves(tm
     assert "| paper: ReMAP (HalfCheetah) | 2.16 | 0.005 | 0.34 | 1.58 | 0.157 |" in md and "## hopper" in md
     assert (out / "mse_per_step.png").stat().st_size > 0
     # the goal curve pools goal forward (1 x) and backward (2 x): 1.5 x (5 - t) x scale
-    np.testing.assert_allclose(compare.pooled_curve(_eval("ant", 2.0), compare.GOAL_TASKS), [3.0 * (5 - t) for t in range(5)])
-    np.testing.assert_allclose(compare.pooled_curve(_eval("ant", 2.0), compare.VELOCITY_TASKS), [7.0 * (5 - t) for t in range(5)])
+    np.testing.assert_allclose(compare_run.pooled_curve(_eval("ant", 2.0), compare_run.GOAL_TASKS), [3.0 * (5 - t) for t in range(5)])
+    np.testing.assert_allclose(compare_run.pooled_curve(_eval("ant", 2.0), compare_run.VELOCITY_TASKS), [7.0 * (5 - t) for t in range(5)])
     with pytest.raises(RunDirError, match="already holds a comparison"):
         compare.main(["--out", str(out), "--eval", f"x={a}"])
     for bad, match in ((["--eval", "no_path"], "NAME=PATH"), (["--eval", f"x={tmp_path / 'none.json'}"], "an eval.json"),

@@ -637,7 +637,9 @@ def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path, monkeypatc
     assert got[0]["reward"] == [-1.5, -3.5, -5.5] and got[0]["grad_steps"] == 30 and got[0]["env_steps"] == 60
     assert got[0]["utd"] == 2 / 4 and got[0]["samples_per_env_step"] == 2 * 32 / 4  # the smoke preset's 4 envs
     assert json.loads((tmp_path / "utd_study.json").read_text()) == got
-    table = utd_study.write_docs(got, low_level_preset("smoke", "halfcheetah"), "smoke")
+    from remap_jax.runs.utd_study import write_docs
+
+    table = write_docs(got, low_level_preset("smoke", "halfcheetah"), "smoke")
     mean = next(line for line in table.splitlines() if "mean of 2" in line).split(" | ")
     assert mean[1:4] == ["1/2", "32", "16"] and mean[6:10] == ["3", "7", "11", "-5.5"] and mean[-1].rstrip(" |") == "4"
     with pytest.raises(ConfigError, match="UPDATES:BATCH"):
@@ -659,7 +661,7 @@ def test_utd_study_reads_finished_runs_and_averages_windows(tmp_path, monkeypatc
         "seed": 0,
         "diverged": "low-level halfcheetah: critic_loss is nan at step 10",
     }
-    assert "| 3:32 seed 0: diverged |" in utd_study.write_docs(got, low_level_preset("smoke", "halfcheetah"), "smoke")
+    assert "| 3:32 seed 0: diverged |" in write_docs(got, low_level_preset("smoke", "halfcheetah"), "smoke")
 
 
 def test_every_sweepable_hyperparameter_has_a_range_checked_before_anything_is_written(tmp_path):

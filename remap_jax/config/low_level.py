@@ -52,14 +52,15 @@ class LowLevelConfig:
     # when the command was given, each at least `relative_floor`: about -1 a step at a
     # command's start whatever its size.  Bodies that can fall add `healthy_bonus` per step
     # alive in every form (without it, ending the episode early would pay; with squared
-    # errors it still pays wherever (q - m)^2 exceeds the bonus: docs/results.md, "Falls on
-    # far goals")
+    # errors it still pays wherever (q - m)^2 exceeds the bonus: docs/results/
+    # gpu-the-fast-recipe-four-bodies-x-2-seeds-in-one-program-one.md, "Falls on far goals")
     reward: LowReward = "squared"
     relative_floor: float = 0.5  # the least span of the "relative" reward (m or m/s)
     action_cost: float = 0.05
     # 10, not 1: at 1 a Hopper learned to fall faster than random actions do (episodes of 12-16
-    # steps against about 25), since ending the episode ended the penalty (docs/results.md,
-    # "Healthy bonus"); with squared errors 10 keeps a step alive worth it within 3.2 of the command
+    # steps against about 25), since ending the episode ended the penalty
+    # (docs/results/healthy-bonus-at-1-falling-paid.md); with squared errors 10 keeps a step
+    # alive worth it within 3.2 of the command
     healthy_bonus: float = 10.0
     # near-target bonuses, as in the authors' present Hopper and Walker2d rewards: tiers of
     # (radius, bonus), each paying its bonus on a step ending within its radius of the command
@@ -80,7 +81,7 @@ class LowLevelConfig:
     # what the controller sees of the root's x position (lowlevel.controller_obs): "absolute" as
     # the body reports it; "hidden_on_velocity" 0 on velocity channels; "relative" 0 on velocity
     # channels and x - m on goal channels.  An absolute x leaves the range seen in training once
-    # a body runs far, and the controller then stops (docs/results.md, "x out of range")
+    # a body runs far, and the controller then stops (docs/results/x-out-of-range-why-the-halfcheetah-controller-stops.md)
     x_observation: XObservation = "absolute"
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks

@@ -74,12 +74,12 @@ class MetaConfig:
     # deployment stays the mean's
     policy_z: PolicyZ = "mean"
     # > 0: the high-level policy sees x clipped to +-policy_x_clip (in training and deployment;
-    # velocity episodes run far past the goal ranges, docs/results.md "What the high-level
-    # policy can do with a perfect latent"); 0: x as it is
+    # velocity episodes run far past the goal ranges:
+    # docs/results/what-the-high-level-policy-can-do-with-a-perfect-latent-an.md); 0: x as it is
     policy_x_clip: float = 0.0
     # an extension (not the paper's): the decoder also regresses the task's target, over its
     # range's largest magnitude, from z alone (weight MetaHParams.lambda_m), as it classifies the
-    # task, so that the latent has to carry the magnitude (docs/results.md "A target head")
+    # task, so that the latent has to carry the magnitude (docs/results/a-target-head-the-latent-carries-the-magnitude-and-the.md)
     target_head: bool = False
     # what a window's latent reconstructs in L_rec (eq. `rec_loss`): "next", the transition right
     # after the window; or "episode", `reconstruction_steps` transitions drawn uniformly from

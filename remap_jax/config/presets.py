@@ -65,7 +65,7 @@ FAST_ENV_STEPS = 10_240_000  # the `fast` preset's env-step budget per controlle
 CPU_LOW_LEVEL_ENV_STEPS = 300_000  # the `cpu` preset's env steps per body controller
 # the smoke, cpu and paper presets' view of x (fast: "relative"): hidden on velocity channels,
 # where a running body's x leaves the range seen in training and an "absolute" controller stops
-# (docs/results.md, "x out of range")
+# (docs/results/x-out-of-range-why-the-halfcheetah-controller-stops.md)
 PRESET_X_OBSERVATION = "hidden_on_velocity"
 
 
@@ -82,7 +82,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             # 256 envs x 256 updates of batch 256 per vectorized step: one update per env step,
             # the authors' update-to-data ratio.  Fewer updates learned far slower per env step,
             # also with a wider batch (1/16 at batch 256 and 1/4 at batch 1024, the earlier
-            # values of this preset: docs/results.md, "Update-to-data study"); at this
+            # values of this preset: docs/results/update-to-data-study-halfcheetah-cpu.md); at this
             # ratio the updates, not the MJX step, set the GPU time (docs/choices.md)
             sac=SACConfig(
                 hidden=(300, 300, 300, 300),
@@ -176,8 +176,9 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
         env=env_config(agent, horizon=max(horizons)),
         # an env-step budget ends every body's training (the epochs are a bound it reaches
         # first): counted in epochs of 4 finished episodes, bodies that fall in 13-36 steps were
-        # done after about 20k env steps and 1,000 updates, and did not learn (docs/results.md,
-        # "The pipeline on Hopper, Walker2d and Ant"); 300k is where a Hopper learned to stay up
+        # done after about 20k env steps and 1,000 updates, and did not learn
+        # (docs/results/the-pipeline-on-hopper-walker2d-and-ant-cpu-preset.md); 300k is where a
+        # Hopper learned to stay up
         epochs=100_000,
         max_env_steps=CPU_LOW_LEVEL_ENV_STEPS,
         rollouts_per_epoch=4,
@@ -217,7 +218,7 @@ def low_level_group_preset(preset: str, agents: Sequence[str]) -> LowLevelGroupC
 
 # The meta presets' Normal-Gamma prior on the latents: component variances near 4x the latent
 # buffer's (standardised) variance, with the weight of 10 pseudo-observations (why: docs/choices.md,
-# numbers: docs/results.md, "DPMM prior strength").
+# numbers: docs/results/dpmm-prior-strength-cpu-preset.md).
 META_DPMM_PRIOR = {"a0": 10.0, "sF": 4.0}
 
 

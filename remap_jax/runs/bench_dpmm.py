@@ -17,7 +17,7 @@ from remap_jax import dpmm
 from remap_jax.cli import RunArgs
 from remap_jax.config import DPMMConfig
 from remap_jax.hparams import DPMMHParams
-from remap_jax.report import markdown_table, update_markdown_section, write_json
+from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runlog import device_name
 
 # (N, D, K) per preset
@@ -26,7 +26,7 @@ GRIDS = {
     "cpu": [(4096, 4, 4), (65536, 4, 4), (65536, 8, 4), (65536, 8, 8), (1048576, 4, 4), (1048576, 8, 8)],
     "paper": [(4096, 4, 4), (65536, 4, 4), (65536, 8, 4), (65536, 8, 8), (1048576, 4, 4), (1048576, 8, 8), (4194304, 8, 8)],
 }
-DOCS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
+DOCS = BENCHMARKS
 COLUMNS = [
     "N",
     "D",

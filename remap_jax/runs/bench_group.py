@@ -17,10 +17,10 @@ from remap_jax.config import ConfigError, low_level_group_preset
 from remap_jax.hparams import SACHParams
 from remap_jax.lowlevel import make_low_level
 from remap_jax.lowlevel_group import make_low_level_group
-from remap_jax.report import markdown_table, update_markdown_section, write_json
+from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runlog import device_name, time_calls
 
-DOCS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
+DOCS = BENCHMARKS
 
 
 def time_chunks(init: Callable, chunk: Callable, steps: int, repeats: int, seed: int, *init_args) -> dict:

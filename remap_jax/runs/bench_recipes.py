@@ -16,13 +16,13 @@ from remap_jax.cli import RunArgs
 from remap_jax.config import low_level_preset
 from remap_jax.hparams import SACHParams
 from remap_jax.lowlevel import FINAL_STEPS, TEST_COMMANDS, evaluate_on_commands, make_low_level, make_low_level_eval
-from remap_jax.report import markdown_table, update_markdown_section, write_json
+from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runlog import device_name
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-DOCS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
+DOCS = BENCHMARKS
 
 
 def train_for(cfg, seconds: float, evals: int, seed: int, eval_steps: int, eval_episodes: int) -> dict:

@@ -19,10 +19,10 @@ from remap_jax.cli import RunArgs
 from remap_jax.config import ParallelConfig, Placement, SACConfig, env_config, low_level_preset
 from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
-from remap_jax.report import markdown_table, update_markdown_section, write_json
+from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runlog import device_name
 
-DOCS = Path(__file__).resolve().parents[2] / "docs" / "benchmarks.md"
+DOCS = BENCHMARKS
 SIZES = {"smoke": dict(prefill=8, num_envs=4, batch=32, env_steps=256, evals=2, horizon=16, updates=(1,), hidden=(16, 16)),
          "cpu": dict(prefill=16, num_envs=16, batch=128, env_steps=4096, evals=2, horizon=100, updates=(1,), hidden=(64, 64)),
          "paper": dict(prefill=64, num_envs=128, batch=512, env_steps=1_000_000, evals=5, horizon=1000, updates=(8, 64), hidden=(256, 256))}  # fmt: skip

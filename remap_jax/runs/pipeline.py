@@ -147,7 +147,7 @@ def module_sources(cfg: PipelineConfig, train: str, meta_dir: str | None, low_di
 
 
 # seconds per stage on the 2-core CPU with the `cpu` preset (measured;
-# docs/results.md): the start-of-run estimate of the main command
+# docs/results/): the start-of-run estimate of the main command
 CPU_SECONDS = {"envs_body": 25, "envs_simplified": 3, "meta": 1100, "low_level": 250, "deploy_quick": 185, "deploy_study": 480}
 
 

@@ -1,0 +1,89 @@
+"""Deployment results side by side, beside the paper's HalfCheetah rows, as
+``experiments/compare.py`` writes them: the table per body, its record and the per-step figure."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from envs.tasks import GOAL_IDS, VELOCITY_IDS
+from remap_jax.config import TASK_NAMES, ConfigError
+from remap_jax.paper import EVAL_METRICS, PAPER_HALFCHEETAH, PAPER_ROWS
+from remap_jax.report import markdown_table, write_json
+
+METRICS = tuple(PAPER_HALFCHEETAH)  # the numbers the paper reports
+COLUMNS = ("", *EVAL_METRICS, "protocol", "target_source", "seeds x episodes", "env_steps")
+GOAL_TASKS = tuple(TASK_NAMES[i] for i in GOAL_IDS)
+VELOCITY_TASKS = tuple(TASK_NAMES[i] for i in VELOCITY_IDS)
+
+
+def read_eval(path: str | Path) -> dict:
+    """The ``eval.json`` at ``path`` (a file, or a folder that holds one); a clear error names a
+    missing or unreadable one."""
+    p = Path(path)
+    p = p / "eval.json" if p.is_dir() else p
+    if not p.is_file():
+        raise ConfigError("eval", str(path), "an eval.json of deploy_eval.py, or a folder that holds one")
+    try:
+        ev = json.loads(p.read_text())
+    except ValueError as e:
+        raise ConfigError("eval", str(p), f"a readable eval.json ({e})") from None
+    missing = [k for k in ("agent", "per_task", *METRICS) if k not in ev]
+    if missing:
+        raise ConfigError("eval", str(p), f"an eval.json of deploy_eval.py (it lacks {missing})")
+    return ev
+
+
+def pooled_curve(ev: dict, tasks: Sequence[str]) -> np.ndarray:
+    """The per-step squared error pooled over ``tasks`` (each has as many episodes, so the mean
+    of their per-task curves), as ``goal_mse_*`` / ``vel_mse_*`` pool them."""
+    return np.mean([ev["per_task"][t]["mse_per_step"] for t in tasks], axis=0)
+
+
+def row(name: str, ev: dict) -> dict:
+    """A table row of ``ev``: its scalars, protocol and size, and its total env steps."""
+    steps = ev.get("env_steps", {})
+    return {
+        "": name,
+        **{k: ev[k] for k in EVAL_METRICS if k in ev},
+        "protocol": ev.get("protocol", "paper_text"),
+        "target_source": ev.get("target_source"),
+        "seeds x episodes": f"{ev.get('seeds')} x {ev.get('episodes_per_task')}",
+        "env_steps": int(sum(steps.values())) if isinstance(steps, dict) else None,
+    }
+
+
+def compare(rows: dict[str, dict], out: Path) -> dict:
+    """``OUT/compare.md``, ``compare.json`` and ``mse_per_step.png`` of the named eval records."""
+    bodies = sorted({ev["agent"] for ev in rows.values()})
+    paper = [{"": f"paper: {m} (HalfCheetah)", **vals, "env_steps": vals.get("env_steps")} for m, vals in PAPER_ROWS.items()]
+    lines = ["# Deployment comparison", "", "Squared tracking error per high-level step; the paper's rows are its HalfCheetah numbers. "
+             "env_steps: ours, the meta stage, this body's controller and its adaptation; the paper's, all four bodies (its cost figure).", ""]  # fmt: skip
+    record: dict = {"paper": PAPER_ROWS, "bodies": {}}
+    for body in bodies:
+        mine = [row(n, ev) for n, ev in rows.items() if ev["agent"] == body]
+        record["bodies"][body] = mine
+        lines += [f"## {body}", "", markdown_table([*paper, *mine], list(COLUMNS)), ""]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    remap = PAPER_ROWS["ReMAP"]
+    for ax, tasks, kind in ((axes[0], GOAL_TASKS, "goal"), (axes[1], VELOCITY_TASKS, "vel")):
+        for name, ev in rows.items():
+            ax.plot(pooled_curve(ev, tasks), label=name)
+        ax.axhline(remap[f"{kind}_mse_mean"], ls="--", color="k", lw=1, label="paper: ReMAP mean")
+        last = len(pooled_curve(next(iter(rows.values())), tasks)) - 1
+        ax.plot([last], [remap[f"{kind}_mse_final"]], "k*", label="paper: ReMAP final")
+        ax.set_yscale("log")
+        ax.set_xlabel("high-level step")
+        ax.set_title(f"{'goal' if kind == 'goal' else 'velocity'} tasks")
+    axes[0].set_ylabel("squared error")
+    axes[1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(out / "mse_per_step.png", dpi=110)
+    plt.close(fig)
+    (out / "compare.md").write_text("\n".join(lines))
+    write_json(out / "compare.json", record)
+    return record
