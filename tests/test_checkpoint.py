@@ -246,8 +246,8 @@ def test_run_chunks_counts_wall_time_over_a_resumed_run(tmp_path):
     budget of this process."""
     import json
 
-    from remap_jax.driver import resume_state, run_chunks
-    from remap_jax.runlog import RunDir
+    from remap_jax.runs.driver import resume_state, run_chunks
+    from remap_jax.runs.runlog import RunDir
 
     ck = Checkpointer(tmp_path / "ck")
     ck.save(2, _state(), config={"a": 1}, wall_s=1000.0)
@@ -293,8 +293,8 @@ def test_errors_a_user_causes_are_one_line_and_exit_code_2(tmp_path, capsys, mon
     from remap_jax.checkpoint import CheckpointCorruptError
     from remap_jax.cli import DEBUG_ENV, main_guard
     from remap_jax.config import ConfigError
-    from remap_jax.driver import DivergedError
-    from remap_jax.runlog import RunDir, RunDirError
+    from remap_jax.runs.driver import DivergedError
+    from remap_jax.runs.runlog import RunDir, RunDirError
 
     monkeypatch.delenv(DEBUG_ENV, raising=False)
     long_spec = "x" * 5000
@@ -330,8 +330,8 @@ def test_a_resumed_run_logs_each_step_once(tmp_path):
     hides the dropped steps by its writer's ``purge_step``)."""
     import json
 
-    from remap_jax.driver import run_chunks
-    from remap_jax.runlog import RunDir
+    from remap_jax.runs.driver import run_chunks
+    from remap_jax.runs.runlog import RunDir
 
     with RunDir(tmp_path / "run", {"a": 1}) as rd:
         for s in (2, 4, 6, 8):
@@ -352,9 +352,9 @@ def test_after_runs_only_for_chunks_whose_losses_are_finite(tmp_path):
     """``run_chunks(after=...)`` (where a run exports its modules) runs after each chunk whose
     ``finite_keys`` values are finite, and not for the chunk that diverges: the run raises
     DivergedError naming the key and step, and the last export stays the one of chunk 1."""
-    from remap_jax.driver import run_chunks
     from remap_jax.errors import DivergedError
-    from remap_jax.runlog import RunDir
+    from remap_jax.runs.driver import run_chunks
+    from remap_jax.runs.runlog import RunDir
 
     losses, exported = [1.0, 0.5, float("nan"), 0.2], []
 
@@ -371,8 +371,8 @@ def test_progress_lines_name_the_metrics_one_line_per_chunk_in_a_log(tmp_path, c
     """Output that is not a terminal (pytest's capture, a log file) gets one plain line per
     chunk as it happens, with the chunk's reward and tracking error (a group's: the mean over
     its members)."""
-    from remap_jax.driver import progress_summary, run_chunks
-    from remap_jax.runlog import RunDir
+    from remap_jax.runs.driver import progress_summary, run_chunks
+    from remap_jax.runs.runlog import RunDir
 
     group = {"a_s0/reward": -1.0, "a_s1/reward": -2.0, "a_s0/tracking_error": 0.5, "a_s1/tracking_error": 0.25, "a_s0/alpha": 0.1}
     assert progress_summary(group) == "reward -1.5 (mean of 2)  tracking_error 0.375 (mean of 2)"

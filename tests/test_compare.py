@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from remap_jax.config import TASK_NAMES, ConfigError
-from remap_jax.runlog import RunDirError
+from remap_jax.runs.runlog import RunDirError
 
 
 def _eval(agent: str, scale: float, protocol: str = "paper_text") -> dict:

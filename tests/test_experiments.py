@@ -15,10 +15,10 @@ import pytest
 from remap_jax.checkpoint import CheckpointNotFoundError, ConfigMismatchError
 from remap_jax.config import PRESET_X_OBSERVATION, ConfigError, low_level_preset
 from remap_jax.report import markdown_table, update_markdown_section
-from remap_jax.runlog import RunDirError
 from remap_jax.runs import low_level_group as group_run
 from remap_jax.runs import low_level_train as low_run
 from remap_jax.runs import pipeline as pipe
+from remap_jax.runs.runlog import RunDirError
 
 
 def test_bench_envs_smoke(tmp_path):

@@ -18,7 +18,7 @@ from remap_jax.cli import RunArgs
 from remap_jax.config import DPMMConfig
 from remap_jax.hparams import DPMMHParams
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
-from remap_jax.runlog import device_name
+from remap_jax.runs.runlog import device_name
 
 # (N, D, K) per preset
 GRIDS = {

@@ -17,7 +17,7 @@ from envs.wrappers import random_action_scan
 from remap_jax.cli import RunArgs
 from remap_jax.config import ALL_ENVS, ConfigError
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
-from remap_jax.runlog import device_name, time_calls
+from remap_jax.runs.runlog import device_name, time_calls
 
 SIZES = {"smoke": (("simplified", "halfcheetah"), 2, 5), "cpu": (ALL_ENVS, 64, 100), "paper": (ALL_ENVS, 4096, 1000)}
 DOCS = BENCHMARKS

@@ -18,7 +18,7 @@ from remap_jax.hparams import SACHParams
 from remap_jax.lowlevel import make_low_level
 from remap_jax.lowlevel_group import make_low_level_group
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
-from remap_jax.runlog import device_name, time_calls
+from remap_jax.runs.runlog import device_name, time_calls
 
 DOCS = BENCHMARKS
 

@@ -20,7 +20,7 @@ from remap_jax.config import ParallelConfig, Placement, SACConfig, env_config, l
 from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
-from remap_jax.runlog import device_name
+from remap_jax.runs.runlog import device_name
 
 DOCS = BENCHMARKS
 SIZES = {"smoke": dict(prefill=8, num_envs=4, batch=32, env_steps=256, evals=2, horizon=16, updates=(1,), hidden=(16, 16)),

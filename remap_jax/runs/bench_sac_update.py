@@ -20,7 +20,7 @@ from remap_jax import replay
 from remap_jax.config import ConfigError, SACConfig
 from remap_jax.hparams import SACHParams
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section
-from remap_jax.runlog import device_name, time_calls
+from remap_jax.runs.runlog import device_name, time_calls
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import make_agent
 from remap_jax.sac.train import update_scan

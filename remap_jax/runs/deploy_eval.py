@@ -42,7 +42,7 @@ from remap_jax.lowlevel import controller_record, load_controller
 from remap_jax.meta import load_module, module_record
 from remap_jax.paper import PAPER_TARGETS
 from remap_jax.report import write_json
-from remap_jax.runlog import RunDir, device_name
+from remap_jax.runs.runlog import RunDir, device_name
 
 
 def parse_targets(values: Sequence[str] | None) -> tuple[tuple[float, ...], ...] | None:

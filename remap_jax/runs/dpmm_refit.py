@@ -17,8 +17,8 @@ from remap_jax import dpmm
 from remap_jax.config import ConfigError, DPMMConfig, MetaConfig, from_dict
 from remap_jax.meta import load_module, make_meta, module_record
 from remap_jax.report import markdown_table, write_json
-from remap_jax.runlog import device_name
 from remap_jax.runs.meta_train import evaluate
+from remap_jax.runs.runlog import device_name
 
 
 def refit(cfg: DPMMConfig, z: np.ndarray, y: np.ndarray, points: int, subsamples: int, priors: Sequence[tuple[float, float]], seed: int) -> list[dict]:  # fmt: skip

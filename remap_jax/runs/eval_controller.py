@@ -13,7 +13,7 @@ from remap_jax import plots
 from remap_jax.config import ConfigError, LowLevelConfig, from_dict
 from remap_jax.lowlevel import TEST_COMMANDS, controller_record, evaluate_on_commands, load_controller, make_low_level_eval
 from remap_jax.report import write_json
-from remap_jax.runlog import device_name
+from remap_jax.runs.runlog import device_name
 
 RESULT = "eval_commands.json"
 

@@ -27,7 +27,6 @@ from remap_jax.config import (
     to_dict,
     validate,
 )
-from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.hparams import SACHParams
 from remap_jax.lowlevel import (
     CONTROLLER,
@@ -41,8 +40,9 @@ from remap_jax.lowlevel import (
 )
 from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, member_hparams, member_names, pad, unpad
 from remap_jax.report import write_json
-from remap_jax.runlog import RunDir
+from remap_jax.runs.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.runs.low_level_train import continued_env, finish, max_chunks, outcome
+from remap_jax.runs.runlog import RunDir
 
 
 def group_config(preset: str, agents: Sequence[str], first, seeds: int = 1) -> LowLevelGroupConfig:

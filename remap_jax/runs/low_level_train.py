@@ -16,7 +16,6 @@ import numpy as np
 from remap_jax import plots
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, to_dict
-from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.hparams import SACHParams
 from remap_jax.lowlevel import (
     CONTROLLER,
@@ -30,7 +29,8 @@ from remap_jax.lowlevel import (
     training_done,
 )
 from remap_jax.report import write_json
-from remap_jax.runlog import RunDir
+from remap_jax.runs.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
+from remap_jax.runs.runlog import RunDir
 from remap_jax.sac.agent import AgentState
 from remap_jax.sac.train import SACProgram, SACState
 

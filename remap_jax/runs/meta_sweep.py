@@ -14,11 +14,11 @@ import numpy as np
 from remap_jax import parallel
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import TASK_NAMES, ConfigError, MetaSweepConfig, to_dict
-from remap_jax.driver import resume_state, run_chunks
 from remap_jax.meta import make_meta
 from remap_jax.report import write_json
-from remap_jax.runlog import RunDir, device_name
+from remap_jax.runs.driver import resume_state, run_chunks
 from remap_jax.runs.meta_train import HP_NAMES, make_hparams, write_module_outputs
+from remap_jax.runs.runlog import RunDir, device_name
 from remap_jax.runs.sweep import members, write_report
 
 SHORT = {"goal_forward": "gf", "goal_backward": "gb", "velocity_forward": "vf", "velocity_backward": "vb"}

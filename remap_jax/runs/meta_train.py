@@ -28,7 +28,6 @@ from remap_jax.config import (
     MetaConfig,
     to_dict,
 )
-from remap_jax.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.hparams import DPMMHParams, MetaHParams, MetaStageHParams, SACHParams
 from remap_jax.meta import (
     MODULE,
@@ -46,7 +45,8 @@ from remap_jax.meta import (
     target_scale,
 )
 from remap_jax.report import write_json
-from remap_jax.runlog import RunDir
+from remap_jax.runs.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
+from remap_jax.runs.runlog import RunDir
 
 
 def evaluate(prog: MetaProgram, cfg: MetaConfig, module: MetaModule, key: jax.Array) -> dict:
@@ -153,7 +153,7 @@ def make_hparams(given: dict[str, float], cfg: MetaConfig) -> MetaStageHParams:
 
 def check_continue(directory: str | Path, record: dict, cfg: MetaConfig, hparams: dict) -> None:
     """Refuse to go on from the module in ``directory`` (``record``: its ``meta_module.json``)
-    under another config (:func:`~remap_jax.driver.check_continuation`), other ``hparams``, or
+    under another config (:func:`~remap_jax.runs.driver.check_continuation`), other ``hparams``, or
     from an epoch inside a chunk."""
     check_continuation(directory, record, cfg)
     if "hparams" in record and record["hparams"] != hparams:

@@ -29,11 +29,11 @@ from remap_jax.lowlevel import CONTROLLER, controller_record
 from remap_jax.meta import MODULE, module_record
 from remap_jax.paper import EVAL_METRICS, PAPER_HALFCHEETAH
 from remap_jax.report import markdown_table, write_json
-from remap_jax.runlog import RunDir, device_name
 from remap_jax.runs import deploy_eval as deploy_run
 from remap_jax.runs import low_level_group as group_run
 from remap_jax.runs import low_level_train as low_run
 from remap_jax.runs import meta_train as meta_run
+from remap_jax.runs.runlog import RunDir, device_name
 
 CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 

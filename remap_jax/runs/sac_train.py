@@ -11,11 +11,11 @@ import numpy as np
 
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import SACRunConfig, to_dict
-from remap_jax.driver import resume_state, run_chunks
 from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import write_json
-from remap_jax.runlog import RunDir
+from remap_jax.runs.driver import resume_state, run_chunks
+from remap_jax.runs.runlog import RunDir
 
 
 def train(

@@ -18,11 +18,11 @@ from remap_jax import parallel
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.cli import parse_grid
 from remap_jax.config import SAC_HP_NAMES, ConfigError, SweepConfig, to_dict
-from remap_jax.driver import resume_state, run_chunks
 from remap_jax.env_train import make_env_train
 from remap_jax.hparams import SACHParams
 from remap_jax.report import markdown_table, write_json
-from remap_jax.runlog import RunDir, device_name
+from remap_jax.runs.driver import resume_state, run_chunks
+from remap_jax.runs.runlog import RunDir, device_name
 
 
 def members(cfg, names: Sequence[str] = SAC_HP_NAMES) -> tuple[list[dict[str, float]], list[int]]:

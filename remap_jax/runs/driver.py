@@ -22,7 +22,7 @@ from remap_jax.checkpoint import Checkpointer, check_config, config_diff
 from remap_jax.config import CONTINUE_MAY_DIFFER, normalized, to_dict
 from remap_jax.errors import DivergedError
 from remap_jax.report import json_ready, write_json
-from remap_jax.runlog import RunDir
+from remap_jax.runs.runlog import RunDir
 
 
 class Resumed(NamedTuple):
