@@ -1,5 +1,5 @@
-"""Bodies' controllers trained as one program (:mod:`remap_jax.lowlevel_group`) against each
-body trained alone (:func:`remap_jax.lowlevel.make_low_level`), in one process.
+"""Bodies' controllers trained as one program (:mod:`remap_jax.low_level_group`) against each
+body trained alone (:func:`remap_jax.low_level.make_low_level`), in one process.
 
     python experiments/bench_group.py --preset paper --agents halfcheetah ant walker2d hopper --out runs/bench_group
 

@@ -1,7 +1,7 @@
 """Low-level recipes side by side at equal wall seconds on one device, in one process: for each
 body, each recipe's controller trained alone for ``--seconds`` (compilation and prefill
 included, as a user's run spends them), its training tracking error logged against the
-seconds, and the fixed test commands (:data:`remap_jax.lowlevel.TEST_COMMANDS`, 400 steps) scored
+seconds, and the fixed test commands (:data:`remap_jax.low_level.TEST_COMMANDS`, 400 steps) scored
 at ``--evals`` points along the way.
 
     python experiments/bench_recipes.py --agents halfcheetah hopper --recipes paper fast --seconds 240 --out runs/bench_recipes

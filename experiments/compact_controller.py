@@ -1,4 +1,4 @@
-"""A saved controller in its compact form (:func:`remap_jax.lowlevel.save_compact_controller`):
+"""A saved controller in its compact form (:func:`remap_jax.low_level.save_compact_controller`):
 its networks and observation statistics as one ``compact.npz`` beside its ``controller.json``,
 without the optimiser state and the target critics (a few MB instead of tens; ``--no-critic``:
 the actor and statistics alone, what deployment needs, well under 1 MB).

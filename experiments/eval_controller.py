@@ -5,7 +5,7 @@
         --switch-every 100 --steps 400 --out runs/eval_hopper_switch
 
 Each command (``TASK=TARGET``; a goal in m from the start, a velocity in m/s; default: the test
-commands, :data:`remap_jax.lowlevel.TEST_COMMANDS`, goal +-3 and +-7 m, velocity +-1, +-2 and
+commands, :data:`remap_jax.low_level.TEST_COMMANDS`, goal +-3 and +-7 m, velocity +-1, +-2 and
 +-3 m/s) runs ``--episodes`` deterministic episodes of ``--steps`` steps from the body's reset
 distribution.  Held (the default), every episode keeps its command; with ``--switch-every N``
 every episode cycles through the commands, one every ``N`` steps (episode ``e`` of command
@@ -42,7 +42,7 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> dict:
     ns = parse(argv)
-    from remap_jax.lowlevel import parse_command
+    from remap_jax.low_level import parse_command
     from remap_jax.runs.eval_controller import evaluate  # after the command line: JAX loads here
 
     commands = None if ns.commands is None else tuple(parse_command(c) for c in ns.commands)

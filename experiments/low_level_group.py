@@ -1,5 +1,5 @@
 """Train several bodies' SMAI controllers side by side as one jitted program (paper section
-`lowlevelpretrain`, :mod:`remap_jax.lowlevel_group`).
+`lowlevelpretrain`, :mod:`remap_jax.low_level_group`).
 
     python experiments/low_level_group.py --agents halfcheetah ant walker2d hopper --preset paper --out runs/low_group
     python experiments/low_level_group.py --agents halfcheetah ant walker2d hopper --preset paper --out runs/low_group --resume
@@ -23,9 +23,9 @@ also after a stop by ``--max-wall-s``, each body's folder ``OUT/<agent>/`` as
 ``--seeds N`` trains ``N`` learners per body in the same program (the members are bodies x
 seeds, named ``<agent>_s<k>``; each writes ``OUT/<agent>_s<k>/`` as above). Each body's member
 kept is the one with the best score on validation commands
-(:data:`remap_jax.lowlevel.VALIDATION_COMMANDS`, never the test ones): ``OUT/<agent>/`` is a copy
+(:data:`remap_jax.low_level.VALIDATION_COMMANDS`, never the test ones): ``OUT/<agent>/`` is a copy
 of it, with ``selection.json`` (every member's validation report) and ``test_commands.json``
-(the kept member on :data:`remap_jax.lowlevel.TEST_COMMANDS`).
+(the kept member on :data:`remap_jax.low_level.TEST_COMMANDS`).
 
 ``--export-every K`` also saves every member's controller (``OUT/<member>/controller/``: actor,
 critics, Adam moments, statistics, the curriculum's epoch and the counters; a few MB) every
@@ -82,7 +82,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if getattr(ns, name) <= 0:
             raise ConfigError(name, getattr(ns, name), "an integer > 0")
     shared, per_seed = parse_hparams(ns.hp, SAC_HP_NAMES), parse_grid(ns.seed_hp, SAC_HP_NAMES, "seed_hp")
-    from remap_jax.lowlevel_group import member_hparams  # after the command line: JAX loads here
+    from remap_jax.low_level_group import member_hparams  # after the command line: JAX loads here
     from remap_jax.runs.low_level_group import continue_sources, group_config, train
 
     hp = member_hparams(len(ns.agents), ns.seeds, shared, per_seed)  # refused before anything is built

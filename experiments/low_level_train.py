@@ -3,7 +3,7 @@
     python experiments/low_level_train.py --agent halfcheetah --preset paper --out runs/low_halfcheetah
     python experiments/low_level_train.py --agent halfcheetah --preset paper --out runs/low_halfcheetah --resume
 
-The program is :func:`remap_jax.lowlevel.make_low_level` (SAC on the SMAI-wrapped, vmapped MJX
+The program is :func:`remap_jax.low_level.make_low_level` (SAC on the SMAI-wrapped, vmapped MJX
 body), run in jitted chunks of ``chunk_steps`` vectorized env steps until the curriculum has
 run ``epochs`` epochs, or until ``--max-env-steps`` (a budget, prefill included; checked
 between chunks; ``--paper-budget``: the paper's env steps for the body) is spent, whichever

@@ -221,7 +221,7 @@ class Checkpointer:
 class FrozenSpec(NamedTuple):
     """Where a kind of trained module lives in a run dir and what its errors call it: the meta
     module (:data:`remap_jax.meta.MODULE`) and a body's controller
-    (:data:`remap_jax.lowlevel.CONTROLLER`) are saved, found and restored by one set of functions."""
+    (:data:`remap_jax.low_level.CONTROLLER`) are saved, found and restored by one set of functions."""
 
     folder: str  # the module's folder in the run dir that saved it, e.g. "controller"
     record: str  # its JSON record (config and metadata), e.g. "controller.json"

@@ -79,7 +79,7 @@ from remap_jax.config import (
     validate_deployable_meta,
 )
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import controller_obs, smai
+from remap_jax.low_level import controller_obs, smai
 from remap_jax.meta import MetaModule, policy_latent, policy_latent_size, policy_state, posterior_z
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
@@ -279,7 +279,7 @@ def controller_x(low_cfg: LowLevelConfig, cfg: DeployConfig) -> str:
 @functools.lru_cache(maxsize=16)
 def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig) -> DeployProgram:
     """The closed loop of a body (module docstring).  One program per config triple (frozen,
-    hashable) in a process, as for :func:`remap_jax.lowlevel.make_low_level`."""
+    hashable) in a process, as for :func:`remap_jax.low_level.make_low_level`."""
     validate(cfg)
     validate_deployable_meta(meta_cfg)
     x_mode = controller_x(low_cfg, cfg)

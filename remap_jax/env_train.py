@@ -1,7 +1,7 @@
 """SAC on a task env given by its config: the stacks :func:`remap_jax.sac.train.make_train`
 takes, built from :mod:`envs` (the batched training stack of ``envs.wrap`` and the evaluation
 stack without auto-reset), with an optional wrapper around both (the low-level controllers put
-the SMAI command and the curriculum there, :func:`remap_jax.lowlevel.make_low_level`)."""
+the SMAI command and the curriculum there, :func:`remap_jax.low_level.make_low_level`)."""
 
 from __future__ import annotations
 

@@ -76,7 +76,7 @@ class MetaProgram(NamedTuple):
 @functools.lru_cache(maxsize=16)
 def make_meta(cfg: MetaConfig) -> MetaProgram:
     """The acquisition program for ``cfg``; one per config in a process, as for
-    :func:`remap_jax.lowlevel.make_low_level`."""
+    :func:`remap_jax.low_level.make_low_level`."""
     validate(cfg)
     env = envs.make_from_config(cfg.env)
     n_env, horizon, H = cfg.sac.num_envs, cfg.env.horizon, cfg.context_len

@@ -151,7 +151,7 @@ def test_low_level_budget_covers_the_one_prefill_step_of_a_zero_prefill():
 def test_low_level_training_ends_at_epochs_or_budget():
     import numpy as np
 
-    from remap_jax.lowlevel import training_done
+    from remap_jax.low_level import training_done
 
     cfg = low_level_preset("smoke", "hopper")  # epochs 2, no budget
     assert [training_done(cfg, e, 10**9) for e in (1, 2)] == [False, True]

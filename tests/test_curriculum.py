@@ -11,7 +11,7 @@ import envs
 from envs import tasks as T
 from remap_jax import curriculum as C
 from remap_jax.config import ConfigError, CurriculumConfig, LowLevelConfig, env_config, validate
-from remap_jax.lowlevel import SMAIWrapper, command_span, goal_progress, near_bonus, smai, tracking_reward
+from remap_jax.low_level import SMAIWrapper, command_span, goal_progress, near_bonus, smai, tracking_reward
 
 # Walker2d's schedule from the authors' code (SPEC section 7)
 WALKER = CurriculumConfig(horizons=(300, 500, 700), horizon_epochs=(350, 700), vel_half_until=200, switches=(0, 2, 4),
@@ -217,7 +217,7 @@ def test_staggered_starts_spread_the_first_episodes():
 
 def test_controller_obs_x_modes_by_hand():
     """x (entry 0) as is, hidden on velocity channels, or relative to the goal; then ``g``."""
-    from remap_jax.lowlevel import controller_obs
+    from remap_jax.low_level import controller_obs
 
     body, ids, m = jnp.array([[5.0, 1.0], [5.0, 1.0]]), jnp.array([0, 2]), jnp.array([7.0, 2.0])
     g = [[7.0, 0, 0, 0], [0, 0, 2.0, 0]]

@@ -386,7 +386,7 @@ def test_sweep_isolates_a_nan_member(tmp_path, monkeypatch):
 def test_low_level_train_smoke_writes_outputs_and_resumes(tmp_path):
     import low_level_train
 
-    from remap_jax.lowlevel import load_controller
+    from remap_jax.low_level import load_controller
 
     out = tmp_path / "low"
     argv = ["--agent", "halfcheetah", "--preset", "smoke", "--out", str(out)]

@@ -19,7 +19,7 @@ import pytest
 
 from remap_jax.config import ConfigError, LowLevelConfig, from_dict, low_level_preset
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import (
+from remap_jax.low_level import (
     TEST_COMMANDS,
     VALIDATION_COMMANDS,
     command_report,
@@ -73,7 +73,7 @@ def test_a_non_finite_controller_is_refused_and_the_saved_one_is_kept(tmp_path):
     its saved parts (DivergedError naming the leaf) before writing: the controller exported
     there before stays as it was, and loads."""
     from remap_jax.errors import DivergedError
-    from remap_jax.lowlevel import save_controller
+    from remap_jax.low_level import save_controller
 
     cfg = low_level_preset("smoke", "hopper")
     agent = make_agent(16, 3, cfg.sac)

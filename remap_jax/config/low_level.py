@@ -78,7 +78,7 @@ class LowLevelConfig:
     # first episode of each training env cut at a random length in [1, H]: episodes then end
     # spread over time rather than in waves of num_envs, so the epoch advances smoothly
     stagger_starts: bool = False
-    # what the controller sees of the root's x position (lowlevel.controller_obs): "absolute" as
+    # what the controller sees of the root's x position (low_level.controller_obs): "absolute" as
     # the body reports it; "hidden_on_velocity" 0 on velocity channels; "relative" 0 on velocity
     # channels and x - m on goal channels.  An absolute x leaves the range seen in training once
     # a body runs far, and the controller then stops (docs/results/x-out-of-range-why-the-halfcheetah-controller-stops.md)
@@ -86,7 +86,7 @@ class LowLevelConfig:
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks
     # env-step budget (prefill included; 0: none): training ends at ``epochs`` or here, whichever
-    # comes first (:func:`remap_jax.lowlevel.training_done`), e.g. the paper's per-body env steps
+    # comes first (:func:`remap_jax.low_level.training_done`), e.g. the paper's per-body env steps
     max_env_steps: int = 0
     sac: SACConfig = field(default_factory=lambda: SACConfig(hidden=(300, 300, 300, 300)))
     # data shards (remap_jax.parallel) of the SAC program; the curriculum's epoch counts the
@@ -98,7 +98,7 @@ class LowLevelConfig:
 @dataclass(frozen=True)
 class LowLevelGroupConfig:
     """Several bodies' controllers trained side by side in one jitted program
-    (:mod:`remap_jax.lowlevel_group`): each body keeps its own env, reward and curriculum; the
+    (:mod:`remap_jax.low_level_group`): each body keeps its own env, reward and curriculum; the
     SAC settings and the chunking must be the same for all, since their updates are one vmap.
     ``seeds`` independent learners per body (different initial parameters and env draws) train
     in the same program: the group's members are bodies x seeds."""
@@ -166,7 +166,7 @@ def validate_low_level(cfg: LowLevelConfig, prefix: str = "low_level") -> None:
 LOW_LEVEL_SHARED = ("sac", "parallel", "chunk_steps", "checkpoint_every")
 # ... and those one command sets for every body although each body has its own (a budget, the
 # reward's form and terms, the controller's view of x): every preset gives all bodies the same
-# values of these (tests/test_lowlevel_group.py), so broadcasting the first body's loses nothing
+# values of these (tests/test_low_level_group.py), so broadcasting the first body's loses nothing
 LOW_LEVEL_BROADCAST = (*LOW_LEVEL_SHARED, "max_env_steps", "reward", "relative_floor", "action_cost", "healthy_bonus", "goal_near_bonus",
                        "velocity_near_bonus", "goal_progress", "goal_progress_cap", "x_observation", "stagger_starts")  # fmt: skip
 

@@ -17,7 +17,7 @@ class PipelineConfig:
     agent's controller config; its ``sac``, ``parallel``, ``chunk_steps``, ``checkpoint_every``
     and ``max_env_steps`` (with their overrides, :data:`LOW_LEVEL_BROADCAST`) apply to every body
     (:func:`pipeline_low_level`).  ``low_level_group``: train the bodies' controllers side by
-    side as one program (:mod:`remap_jax.lowlevel_group`) instead of one after another."""
+    side as one program (:mod:`remap_jax.low_level_group`) instead of one after another."""
 
     preset: str = "cpu"
     agents: tuple[str, ...] = BODIES

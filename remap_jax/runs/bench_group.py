@@ -15,8 +15,8 @@ import numpy as np
 from remap_jax.cli import RunArgs
 from remap_jax.config import ConfigError, low_level_group_preset
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import make_low_level
-from remap_jax.lowlevel_group import make_low_level_group
+from remap_jax.low_level import make_low_level
+from remap_jax.low_level_group import make_low_level_group
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runs.runlog import device_name, time_calls
 

@@ -15,7 +15,7 @@ import numpy as np
 from remap_jax.cli import RunArgs
 from remap_jax.config import low_level_preset
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import FINAL_STEPS, TEST_COMMANDS, evaluate_on_commands, make_low_level, make_low_level_eval
+from remap_jax.low_level import FINAL_STEPS, TEST_COMMANDS, evaluate_on_commands, make_low_level, make_low_level_eval
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runs.runlog import device_name
 

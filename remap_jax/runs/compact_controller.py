@@ -1,12 +1,12 @@
 """A saved controller in its compact form, as ``experiments/compact_controller.py`` makes it
-(:func:`remap_jax.lowlevel.save_compact_controller`)."""
+(:func:`remap_jax.low_level.save_compact_controller`)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from remap_jax.config import ConfigError, LowLevelConfig, from_dict
-from remap_jax.lowlevel import CONTROLLER, controller_record, load_controller, save_compact_controller
+from remap_jax.low_level import CONTROLLER, controller_record, load_controller, save_compact_controller
 
 
 def compact(low: str | Path, out: Path, no_critic: bool = False) -> Path:

@@ -38,7 +38,7 @@ from remap_jax.deploy import (
     summarize,
     target_table,
 )
-from remap_jax.lowlevel import controller_record, load_controller
+from remap_jax.low_level import controller_record, load_controller
 from remap_jax.meta import load_module, module_record
 from remap_jax.paper import PAPER_TARGETS
 from remap_jax.report import write_json

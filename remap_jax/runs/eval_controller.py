@@ -1,5 +1,5 @@
 """A saved controller on explicit commands, as ``experiments/eval_controller.py`` runs it: the
-fixed-command test (:func:`remap_jax.lowlevel.evaluate_on_commands`) held or switching,
+fixed-command test (:func:`remap_jax.low_level.evaluate_on_commands`) held or switching,
 ``eval_commands.json`` and the tracking plot."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import jax
 
 from remap_jax import plots
 from remap_jax.config import ConfigError, LowLevelConfig, from_dict
-from remap_jax.lowlevel import TEST_COMMANDS, controller_record, evaluate_on_commands, load_controller, make_low_level_eval
+from remap_jax.low_level import TEST_COMMANDS, controller_record, evaluate_on_commands, load_controller, make_low_level_eval
 from remap_jax.report import write_json
 from remap_jax.runs.runlog import device_name
 

@@ -1,5 +1,5 @@
 """Several bodies' SMAI controllers trained side by side as one jitted program, as
-``experiments/low_level_group.py`` runs it (:mod:`remap_jax.lowlevel_group`): the group's
+``experiments/low_level_group.py`` runs it (:mod:`remap_jax.low_level_group`): the group's
 config from the command line's, continuation of members from saved controllers, the chunks,
 exports, each member's folder as a body trained alone writes one, and with several seeds the
 member kept per body on validation commands."""
@@ -28,7 +28,7 @@ from remap_jax.config import (
     validate,
 )
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import (
+from remap_jax.low_level import (
     CONTROLLER,
     TEST_COMMANDS,
     VALIDATION_COMMANDS,
@@ -38,7 +38,7 @@ from remap_jax.lowlevel import (
     make_low_level_eval,
     save_controller,
 )
-from remap_jax.lowlevel_group import GroupProgram, GroupState, make_low_level_group, member_hparams, member_names, pad, unpad
+from remap_jax.low_level_group import GroupProgram, GroupState, make_low_level_group, member_hparams, member_names, pad, unpad
 from remap_jax.report import write_json
 from remap_jax.runs.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.runs.low_level_train import continued_env, finish, max_chunks, outcome
@@ -100,7 +100,7 @@ def train(
     ``continue_dirs``: ``{member: saved controller}`` to start those members from;
     ``selection``: the validation episodes' ``(steps, episodes per command)``; ``resume_step``:
     ``--resume-step``; ``hparams``: the members' SAC hyperparameters
-    (:func:`~remap_jax.lowlevel_group.member_hparams`; the defaults when ``None``)."""
+    (:func:`~remap_jax.low_level_group.member_hparams`; the defaults when ``None``)."""
     return run(group, out, seed, resume, max_wall_s, continue_dirs, export_every, selection, resume_step, hparams)[0]
 
 
@@ -142,7 +142,7 @@ def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, m:
 def select_members(
     prog: GroupProgram, group: LowLevelGroupConfig, state: GroupState, out: Path, seed: int, steps: int = 400, per: int = 10
 ) -> dict:
-    """Each body's member with the best :func:`~remap_jax.lowlevel.command_report` score on the
+    """Each body's member with the best :func:`~remap_jax.low_level.command_report` score on the
     validation commands (``per`` episodes of ``steps`` steps each), copied to ``out/<agent>/``
     with ``selection.json`` and the kept member's report on the test commands
     (``test_commands.json``: each command held, and under ``switching`` the commands cycling

@@ -1,5 +1,5 @@
 """One body's SMAI controller trained under the curriculum, as ``experiments/low_level_train.py``
-runs it (paper section `lowlevelpretrain`): :func:`remap_jax.lowlevel.make_low_level` in jitted
+runs it (paper section `lowlevelpretrain`): :func:`remap_jax.low_level.make_low_level` in jitted
 chunks until the curriculum has run its epochs or the env-step budget is spent, checkpoints and
 resume, ``--continue-from`` a saved controller, and the end of a run (:func:`finish`: the
 controller, its command evaluation and plots), which a group's members share."""
@@ -17,7 +17,7 @@ from remap_jax import plots
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import CONTINUE_MAY_DIFFER, TASK_NAMES, LowLevelConfig, to_dict
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import (
+from remap_jax.low_level import (
     CONTROLLER,
     CommandSchedule,
     budget_spent,

@@ -25,7 +25,7 @@ from remap_jax.config import (
     PipelineConfig,
     pipeline_low_level,
 )
-from remap_jax.lowlevel import CONTROLLER, controller_record
+from remap_jax.low_level import CONTROLLER, controller_record
 from remap_jax.meta import MODULE, module_record
 from remap_jax.paper import EVAL_METRICS, PAPER_HALFCHEETAH
 from remap_jax.report import markdown_table, write_json

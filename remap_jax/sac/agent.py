@@ -84,7 +84,7 @@ def make_agent(
     ``act_size`` dimensions as one over the unmasked ones: masked dimensions are 0 in every
     action and absent from the log-probabilities, and the target entropy counts only the
     unmasked ones (:func:`~remap_jax.sac.networks.sample_action`).  Several bodies'
-    controllers share one vmapped update that way (:mod:`remap_jax.lowlevel_group`)."""
+    controllers share one vmapped update that way (:mod:`remap_jax.low_level_group`)."""
     actor = Actor(cfg.hidden, act_size, cfg.std_head, cfg.compute_dtype)
     critic = TwinCritic(cfg.critic_hidden or cfg.hidden, cfg.stacked_critics, cfg.critic_layer_norm, cfg.num_atoms, cfg.v_min, cfg.v_max,
                         cfg.compute_dtype)  # fmt: skip

@@ -143,7 +143,7 @@ def sample_action(
 
     ``action_mask`` (0/1 per action dimension) makes the masked dimensions absent: they are 0
     in the action and left out of the log-probability, so a policy padded to a wider action
-    space (:mod:`remap_jax.lowlevel_group`) is the policy over the unmasked dimensions."""
+    space (:mod:`remap_jax.low_level_group`) is the policy over the unmasked dimensions."""
     mean, log_std = actor.apply(params, obs)
     if action_mask is None:
         return squashed_gaussian(mean, log_std).sample_and_log_prob(seed=key)

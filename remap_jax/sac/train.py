@@ -28,7 +28,7 @@ so drivers and checkpoints do not change.  The training stacks then hold one sha
 (``make_stack`` is called with the per-shard count).
 
 The pieces, :func:`transition` (a replay row) and :func:`update_scan` (a step's gradient
-updates), are also those of the body group (:mod:`remap_jax.lowlevel_group`).
+updates), are also those of the body group (:mod:`remap_jax.low_level_group`).
 """
 
 from __future__ import annotations

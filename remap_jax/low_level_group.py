@@ -12,12 +12,12 @@ group: observations get zeros at the end (normalised, still zeros), and the poli
 ``act_max`` dimensions under its body's ``action_mask`` (:func:`remap_jax.sac.agent.make_agent`),
 so the padded dimensions are 0 in every action, absent from the log-probabilities and from the
 target entropy: the same SAC as the body's own.  Each body keeps its own env stack, reward,
-curriculum (:class:`remap_jax.lowlevel.SMAIWrapper`), replay rows (padded) and counters; a body
+curriculum (:class:`remap_jax.low_level.SMAIWrapper`), replay rows (padded) and counters; a body
 whose training is done (its epochs or its env-step budget, kept as data so that any budgets
-share one program, :func:`remap_jax.lowlevel.training_done`, checked after every step) stops stepping
+share one program, :func:`remap_jax.low_level.training_done`, checked after every step) stops stepping
 (``lax.cond``) and its learner is frozen while the others go on.  :func:`unpad` gives a body's
-controller at its own sizes, the same functions (``tests/test_lowlevel_group.py``), which
-:func:`remap_jax.lowlevel.save_controller` saves as any other.
+controller at its own sizes, the same functions (``tests/test_low_level_group.py``), which
+:func:`remap_jax.low_level.save_controller` saves as any other.
 
 With ``LowLevelGroupConfig.seeds = S`` every body has ``S`` independent learners (members
 ``b * S + k``): the body's env stack steps its seeds as one ``vmap``, and the members' updates
@@ -41,7 +41,7 @@ import optax
 from remap_jax import replay
 from remap_jax.config import ConfigError, LowLevelConfig, LowLevelGroupConfig, validate
 from remap_jax.hparams import SACHParams
-from remap_jax.lowlevel import make_low_level, training_done
+from remap_jax.low_level import make_low_level, training_done
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
 from remap_jax.sac.train import SACProgram, transition, update_scan
@@ -107,10 +107,10 @@ def member_hparams(n_bodies: int, seeds: int, shared: Mapping[str, float] | None
 @functools.lru_cache(maxsize=8)
 def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
     """The program for ``group.bodies`` x ``group.seeds`` (see the module docstring); every
-    body's config as for :func:`remap_jax.lowlevel.make_low_level`, the SAC settings shared.
+    body's config as for :func:`remap_jax.low_level.make_low_level`, the SAC settings shared.
     A body's seeds step their envs as one ``vmap`` of its stack, every member's learner is a
     slice of one ``vmap``.  One program per config in a process, as for
-    :func:`remap_jax.lowlevel.make_low_level`."""
+    :func:`remap_jax.low_level.make_low_level`."""
     validate(group)
     cfgs: tuple[LowLevelConfig, ...] = group.bodies
     sac, n_seeds = cfgs[0].sac, group.seeds

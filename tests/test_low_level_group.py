@@ -1,4 +1,4 @@
-"""Several bodies' controllers as one program (remap_jax.lowlevel_group, experiments/low_level_group.py)."""
+"""Several bodies' controllers as one program (remap_jax.low_level_group, experiments/low_level_group.py)."""
 
 from __future__ import annotations
 
@@ -82,8 +82,8 @@ def test_masked_agent_counts_only_the_kept_dimensions_in_the_target_entropy():
 def test_low_level_group_smoke_trains_each_body_as_alone_writes_its_run_and_resumes(tmp_path):
     import low_level_group
 
-    from remap_jax.lowlevel import controller_record, load_controller
-    from remap_jax.lowlevel_group import action_masks, make_low_level_group, pad, param_slicers, unpad
+    from remap_jax.low_level import controller_record, load_controller
+    from remap_jax.low_level_group import action_masks, make_low_level_group, pad, param_slicers, unpad
 
     out = tmp_path / "group"
     argv = ["--agents", *AGENTS, "--preset", "smoke", "--out", str(out)]
@@ -241,7 +241,7 @@ def test_seed_hparams_each_member_learns_as_with_its_value_for_all_and_the_run_r
     a count that is not one per seed before anything is written."""
     import low_level_group
 
-    from remap_jax.lowlevel_group import make_low_level_group, member_hparams
+    from remap_jax.low_level_group import make_low_level_group, member_hparams
 
     group = LowLevelGroupConfig((low_level_preset("smoke", "hopper"),), seeds=2)
     prog = make_low_level_group(group)

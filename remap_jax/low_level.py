@@ -80,7 +80,7 @@ def controller_obs(mode: str, body_obs: jax.Array, task_id: jax.Array, magnitude
 def budget_spent(budget, env_steps):
     """Whether ``env_steps`` has reached the env-step budget ``budget`` (``cfg.max_env_steps``;
     0: none, never reached).  Elementwise on Python numbers, numpy or traced arrays, the budget
-    as well (the group keeps its bodies' budgets as data, :mod:`remap_jax.lowlevel_group`)."""
+    as well (the group keeps its bodies' budgets as data, :mod:`remap_jax.low_level_group`)."""
     return (budget > 0) & (env_steps >= budget)
 
 
