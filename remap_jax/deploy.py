@@ -193,32 +193,51 @@ def target_candidates(q: jax.Array, d: jax.Array, relative_floor: float = 0.0) -
     return jnp.nan_to_num(c), solves & side
 
 
+class Decision(NamedTuple):
+    """The high-level decision an episode holds until its stride ends (one entry per episode)."""
+
+    magnitude: jax.Array  # m_t, the command's magnitude (the residual update, paper eq. `residual`)
+    channel: jax.Array  # u, the command's SMAI channel
+    steps_left: jax.Array  # low-level steps left in the stride k_t
+    sbar_start: jax.Array  # (n, 2) the abstract state (x, vx) where the stride began
+    stride_obs: jax.Array  # the stride predictor's input at the decision
+    stride_act: jax.Array  # and its action (the stride it chose)
+
+
+class TaskFilter(NamedTuple):
+    """The authors' heuristics on the decoded task ("hysteresis", "goal_lock")."""
+
+    executed: jax.Array  # the executed task (the decoded one after hysteresis and lock)
+    candidate: jax.Array  # hysteresis: the task waiting to be executed (-1: none)
+    count: jax.Array  # hysteresis: decisions in a row that decoded the candidate
+    task_counts: jax.Array  # goal lock: (n, NUM_TASKS) executed tasks so far
+    locked: jax.Array  # goal lock: the locked task (-1: none)
+
+
+class Decoder(NamedTuple):
+    """The meta module's VAE parameters the episodes decode with: fine-tuned by
+    "finetune_decoder" during adaptation, else the frozen module's."""
+
+    params: dict
+    opt: optax.OptState
+
+
 class StepCarry(NamedTuple):
     """The deployment scan's state after each low-level step (one episode per env)."""
 
     s: State  # body env state (batched)
-    ctx: jax.Array
-    mask: jax.Array
-    m: jax.Array
-    u: jax.Array  # the command's channel
-    executed: jax.Array  # the executed task (the decoded one after hysteresis and lock)
-    candidate: jax.Array  # hysteresis: the task waiting to be executed (-1: none)
-    count: jax.Array  # hysteresis: decisions in a row that decoded the candidate
-    task_counts: jax.Array  # goal lock: (n, 4) executed tasks so far
-    locked: jax.Array  # goal lock: the locked task (-1: none)
-    vae_params: dict  # the decoder fine-tuned by "finetune_decoder" (else the frozen module's)
-    vae_opt: optax.OptState
-    k_left: jax.Array
-    hl: jax.Array
-    sbar0: jax.Array
-    p_obs: jax.Array
-    p_act: jax.Array
-    alive: jax.Array
-    records: dict
-    stride: AgentState
-    buffer: replay.ReplayState
+    ctx: jax.Array  # (n, H, CONTEXT_WIDTH) the context window of (s_bar, r, s_bar') rows
+    mask: jax.Array  # (n, H) its filled rows
+    decision: Decision
+    tasks: TaskFilter
+    decoder: Decoder
+    hl_step: jax.Array  # high-level decisions made so far per episode
+    alive: jax.Array  # 1 until the body falls
+    records: dict  # per high-level step: squared error, latent, stride, command, channel, ...
+    stride: AgentState  # the stride predictor (the only part that learns, while adapting)
+    buffer: replay.ReplayState  # its replay
     key: jax.Array
-    t: jax.Array
+    t: jax.Array  # low-level steps so far
     env_steps: jax.Array
 
 
@@ -323,10 +342,13 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                "fall_step": jnp.full((n,), -1, jnp.int32)}  # fmt: skip
         zf, zi, none = jnp.zeros((n,)), jnp.zeros((n,), jnp.int32), jnp.full((n,), -1, jnp.int32)
         tx = decoder_opt(mods.meta.vae_params)
-        c0 = StepCarry(s0, jnp.zeros((n, H, V.CONTEXT_WIDTH)), jnp.zeros((n, H)), zf, zi, zi, none, zi, jnp.zeros((n, T.NUM_TASKS)), none,
-                   mods.meta.vae_params, tx.init(mods.meta.vae_params) if adapt else optax.EmptyState(),
-                   zi, zi, jnp.zeros((n, 2)), jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1)), jnp.ones((n,)), rec, st, buf, key,
-                   jnp.int32(0), jnp.int32(0))  # fmt: skip
+        c0 = StepCarry(
+            s=s0, ctx=jnp.zeros((n, H, V.CONTEXT_WIDTH)), mask=jnp.zeros((n, H)),
+            decision=Decision(zf, zi, zi, jnp.zeros((n, 2)), jnp.zeros((n, STRIDE_OBS)), jnp.zeros((n, 1))),
+            tasks=TaskFilter(zi, none, zi, jnp.zeros((n, T.NUM_TASKS)), none),
+            decoder=Decoder(mods.meta.vae_params, tx.init(mods.meta.vae_params) if adapt else optax.EmptyState()),
+            hl_step=zi, alive=jnp.ones((n,)), records=rec, stride=st, buffer=buf, key=key, t=jnp.int32(0), env_steps=jnp.int32(0),
+        )  # fmt: skip
         true_id, true_target = task.task_id, task.target
 
         def write(table, hl, mask, v):
@@ -347,51 +369,49 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                 ce = -jnp.take_along_axis(jax.nn.log_softmax(logits), true_id[:, None], -1)[:, 0]
                 return jnp.sum(ce * need) / jnp.maximum(jnp.sum(need), 1)
 
-            grads = jax.grad(loss)(c.vae_params)
-            updates, opt = tx.update(grads, c.vae_opt, c.vae_params)
-            new = (optax.apply_updates(c.vae_params, updates), opt)
-            params, opt = jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.any(need), a, b), new, (c.vae_params, c.vae_opt))
-            return c._replace(vae_params=params, vae_opt=opt)
+            grads = jax.grad(loss)(c.decoder.params)
+            updates, opt = tx.update(grads, c.decoder.opt, c.decoder.params)
+            new = Decoder(optax.apply_updates(c.decoder.params, updates), opt)
+            return c._replace(decoder=jax.tree_util.tree_map(lambda a, b: jnp.where(jnp.any(need), a, b), new, c.decoder))
 
         def decide(c: StepCarry, k_act) -> StepCarry:
             sbar = abstract(c.s)
-            z, z_policy = posterior_z(vae, c.vae_params, c.ctx, c.mask, meta_cfg, jax.random.fold_in(k_act, 1))
-            seen = jnp.concatenate([policy_state(sbar, meta_cfg), policy_latent(vae, c.vae_params, z_policy, meta_cfg)], -1)
+            params, f, d = c.decoder.params, c.tasks, c.decision
+            z, z_policy = posterior_z(vae, params, c.ctx, c.mask, meta_cfg, jax.random.fold_in(k_act, 1))
+            seen = jnp.concatenate([policy_state(sbar, meta_cfg), policy_latent(vae, params, z_policy, meta_cfg)], -1)
             a_high = policy.act_deterministic(mods.meta.policy, seen)
-            logits = vae.apply(c.vae_params, z, a_high, sbar, method=V.VAE.decode)[2]
+            logits = vae.apply(params, z, a_high, sbar, method=V.VAE.decode)[2]
             decoded = jnp.argmax(logits, -1).astype(jnp.int32)
-            need = (c.k_left == 0) & (c.hl < HL)
-            held = hysteresis_step(decoded, c.executed, c.candidate, c.count, cfg.task_switch_threshold, c.hl == 0)
+            need = (d.steps_left == 0) & (c.hl_step < HL)
+            held = hysteresis_step(decoded, f.executed, f.candidate, f.count, cfg.task_switch_threshold, c.hl_step == 0)
             executed, candidate, count = jax.tree_util.tree_map(
-                lambda h, o: jnp.where(on("hysteresis"), h, o), held, (decoded, c.candidate, c.count)
+                lambda h, o: jnp.where(on("hysteresis"), h, o), held, (decoded, f.candidate, f.count)
             )
-            lock = goal_lock_step(executed, c.task_counts, c.locked, c.hl, cfg.lock_start_step, cfg.lock_ratio)
+            lock = goal_lock_step(executed, f.task_counts, f.locked, c.hl_step, cfg.lock_start_step, cfg.lock_ratio)
             executed, counts, locked = jax.tree_util.tree_map(
-                lambda h, o: jnp.where(on("goal_lock"), h, o), lock, (executed, c.task_counts, c.locked)
+                lambda h, o: jnp.where(on("goal_lock"), h, o), lock, (executed, f.task_counts, f.locked)
             )
             u = executed if cfg.channel_source == "model" else true_id
             goal_executed = ~T.IS_VELOCITY[u]  # the magnitude is a position (no velocity clip) when the executed task is a goal
             u = jnp.where(on("route_goal") & goal_executed, true_id, u)
             q_u = stack.task_quantity(c.s, u)
-            m_prev = jnp.where((c.hl == 0) | (u != c.u), q_u, c.m)
+            m_prev = jnp.where((c.hl_step == 0) | (u != d.channel), q_u, d.magnitude)
             m_star = jnp.where(inferred, infer_target(c.ctx, c.mask, u, q_u, floor), true_target)
             m = residual_magnitude(m_prev, m_star, a_high[:, 0], ~goal_executed, v_lim)
             g = smai(u, m)
             p_obs = jnp.concatenate([g, q_u[:, None], (m - q_u)[:, None]], -1)
             p_act = stride.act(c.stride, p_obs, k_act) if adapt else stride.act_deterministic(c.stride, p_obs)
             k = stride_of(p_act, K)
-            new = (m, u, k, sbar, p_obs, p_act, executed, candidate, count, counts, locked)
-            old = (c.m, c.u, c.k_left, c.sbar0, c.p_obs, c.p_act, c.executed, c.candidate, c.count, c.task_counts, c.locked)
-            m, u, k, sbar, p_obs, p_act, executed, candidate, count, counts, locked = select(need, new, old)
+            new = (Decision(m, u, k, sbar, p_obs, p_act), TaskFilter(executed, candidate, count, counts, locked))
+            decision, tasks = select(need, new, (d, f))
             # the decoder's reading is scored in both channel sources (with "oracle" it is not acted on)
             rec = {
                 **c.records,
-                "z": write(c.records["z"], c.hl, need, z),
-                "decoded": write(c.records["decoded"], c.hl, need, decoded),
-                "executed": write(c.records["executed"], c.hl, need, executed),
+                "z": write(c.records["z"], c.hl_step, need, z),
+                "decoded": write(c.records["decoded"], c.hl_step, need, decoded),
+                "executed": write(c.records["executed"], c.hl_step, need, tasks.executed),
             }
-            c = c._replace(m=m, u=u, k_left=k, sbar0=sbar, p_obs=p_obs, p_act=p_act, records=rec, executed=executed,
-                           candidate=candidate, count=count, task_counts=counts, locked=locked)  # fmt: skip
+            c = c._replace(decision=decision, tasks=tasks, records=rec)
             if not adapt:
                 return c
             return jax.lax.cond(on("finetune_decoder"), lambda c: finetune_step(c, z, a_high, sbar, need & (c.alive > 0)), lambda c: c, c)
@@ -399,8 +419,9 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
         def body_fn(c: StepCarry) -> StepCarry:
             key, k_act, k_upd, k_ctl = jax.random.split(c.key, 4)
             c = decide(c._replace(key=key), k_act)
-            running = c.hl < HL
-            obs = controller_obs(x_mode, c.s.obs, c.u, c.m)  # (s, g = smai(u, m)), x as x_mode says
+            d = c.decision
+            running = c.hl_step < HL
+            obs = controller_obs(x_mode, c.s.obs, d.channel, d.magnitude)  # (s, g = smai(u, m)), x as x_mode says
             action = jnp.where(
                 on("stochastic_controller"), controller.act(mods.controller, obs, k_ctl), controller.act_deterministic(mods.controller, obs)
             )
@@ -409,28 +430,28 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             s = select(move, ns, c.s)
             fell = move & (ns.done > 0) & (ns.info["truncation"] == 0)
             alive = jnp.where(fell, 0.0, c.alive)
-            k_left = jnp.where(running, c.k_left - 1, c.k_left)
+            k_left = jnp.where(running, d.steps_left - 1, d.steps_left)
             close = running & (k_left == 0)
             # the end of a stride: context, records, the stride predictor's transition
             sbar1 = abstract(s)
             q_true = stack.task_quantity(s, true_id)
             r = -jnp.abs(true_target - q_true) / T.reward_scale(true_target, floor)  # the meta stage's reward form (T.task_reward)
-            ctx, mask = select(close, V.push(c.ctx, c.mask, V.context_row(c.sbar0, r, sbar1)), (c.ctx, c.mask))
+            ctx, mask = select(close, V.push(c.ctx, c.mask, V.context_row(d.sbar_start, r, sbar1)), (c.ctx, c.mask))
 
             def put(name, v):
-                return write(c.records[name], c.hl, close, v)
+                return write(c.records[name], c.hl_step, close, v)
 
-            k_used = stride_of(c.p_act, K)  # the stride that just ended
+            k_used = stride_of(d.stride_act, K)  # the stride that just ended
 
             rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2),
                    "stride": put("stride", k_used), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
-                   "command": put("command", c.m), "channel": put("channel", c.u),
+                   "command": put("command", d.magnitude), "channel": put("channel", d.channel),
                    "fall_step": jnp.where(fell, c.t + 1, c.records["fall_step"])}  # fmt: skip
-            q_u = stack.task_quantity(s, c.u)
-            p_rew = -jnp.abs(c.m - q_u) - cfg.stride_cost * k_used
+            q_u = stack.task_quantity(s, d.channel)
+            p_rew = -jnp.abs(d.magnitude - q_u) - cfg.stride_cost * k_used
             st, buf = c.stride, c.buffer
             if adapt:
-                tr = L.Transition(c.p_obs, c.p_act, p_rew, c.p_obs, jnp.ones((n,)), jnp.zeros((n,)))
+                tr = L.Transition(d.stride_obs, d.stride_act, p_rew, d.stride_obs, jnp.ones((n,)), jnp.zeros((n,)))
                 buf = replay.add_masked(buf, tr, close)
 
                 def upd(st):
@@ -438,11 +459,12 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
                     return stride.update(st, replay.sample(buf, k_s, cfg.stride_batch), s_hp, k_u)[0]
 
                 st = jax.lax.cond(jnp.any(close) & (buf.size >= cfg.stride_batch), upd, lambda st: st, st)
-            return c._replace(s=s, ctx=ctx, mask=mask, k_left=k_left, hl=c.hl + close, alive=alive, records=rec, stride=st,
+            return c._replace(s=s, ctx=ctx, mask=mask, decision=d._replace(steps_left=k_left), hl_step=c.hl_step + close, alive=alive,
+                              records=rec, stride=st,
                               buffer=buf, t=c.t + 1, env_steps=c.env_steps + jnp.sum(move).astype(jnp.int32))  # fmt: skip
 
-        c = jax.lax.while_loop(lambda c: jnp.any(c.hl < HL) & (c.t < max_low), body_fn, c0)
-        return RunResult(c.stride, c.buffer, {**c.records, "task_id": true_id, "target": true_target}, c.env_steps, c.vae_params)
+        c = jax.lax.while_loop(lambda c: jnp.any(c.hl_step < HL) & (c.t < max_low), body_fn, c0)
+        return RunResult(c.stride, c.buffer, {**c.records, "task_id": true_id, "target": true_target}, c.env_steps, c.decoder.params)
 
     return DeployProgram(init_stride, run)
 
