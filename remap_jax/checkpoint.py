@@ -231,11 +231,17 @@ class FrozenSpec(NamedTuple):
 def save_frozen(directory: str | Path, spec: FrozenSpec, state: Any, config: Any, **meta: Any) -> Path:
     """A trained module as later stages load it: ``directory/params`` (orbax, a new step each
     save, the last two kept) and ``directory/<spec.record>`` (JSON: its config and ``meta``)."""
-    record = spec.record
     d = Path(directory)
     with Checkpointer(d / "params", max_to_keep=2) as ck:
         ck.save((ck.latest_step() or 0) + 1, state, config=to_dict(config))
-    write_json(d / record, {"config": to_dict(config), **meta})
+    return write_record(d, spec, config, **meta)
+
+
+def write_record(directory: str | Path, spec: FrozenSpec, config: Any, **meta: Any) -> Path:
+    """``directory/<spec.record>``: the module's config and ``meta`` as JSON, what
+    :func:`read_record` reads (every saved form of a module writes it, the compact one too)."""
+    d = Path(directory)
+    write_json(d / spec.record, {"config": to_dict(config), **meta})
     return d
 
 

@@ -48,12 +48,11 @@ from envs import tasks as T
 from envs.wrappers import select
 from remap_jax import curriculum as C
 from remap_jax import parallel
-from remap_jax.checkpoint import FrozenSpec, check_config, find_record, read_record, restore_frozen, save_frozen
+from remap_jax.checkpoint import FrozenSpec, check_config, find_record, read_record, restore_frozen, save_frozen, write_record
 from remap_jax.config import TASK_NAMES, ConfigError, LowLevelConfig, to_dict, validate
 from remap_jax.env_train import make_env_train
 from remap_jax.errors import DivergedError
 from remap_jax.hparams import SACHParams
-from remap_jax.report import write_json
 from remap_jax.sac.agent import AgentState, make_agent, optimizers
 from remap_jax.sac.train import SACProgram
 
@@ -497,5 +496,5 @@ def save_compact_controller(directory: str | Path, cfg: LowLevelConfig, agent_st
     with open(tmp, "wb") as f:
         np.savez_compressed(f, **compact_arrays(agent_state, with_critic))
     tmp.replace(d / COMPACT_FILE)
-    write_json(d / CONTROLLER.record, {"config": to_dict(cfg), "compact": True, "with_critic": with_critic, **meta})
+    write_record(d, CONTROLLER, cfg, compact=True, with_critic=with_critic, **meta)
     return d
