@@ -7,13 +7,20 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from brax.envs.base import Env
+import jax
+from brax.envs.base import Env, State
 
 import envs
 from remap_jax.config import UNSHARDED, EnvConfig, ParallelConfig, SACConfig, validate
 from remap_jax.sac.train import SACProgram, make_train
 
 TRACKED = "tracking_error"  # the task envs' per-step |target - Phi_u(s)| (envs.base), which the loop logs
+
+
+def tracking_metrics(state: State) -> dict[str, jax.Array]:
+    """The per-env metrics the off-policy loop logs for a task env (its ``step_metrics``): the
+    tracking error ``|target - Phi_u(s)|``."""
+    return {TRACKED: state.metrics[TRACKED]}
 
 
 def make_env_train(
@@ -25,4 +32,6 @@ def make_env_train(
     validate(env_cfg)
     env = envs.make_from_config(env_cfg)
     wrap = wrap_stack or (lambda s, training: s)
-    return make_train(lambda n, training: wrap(envs.wrap(env, n, auto_reset=training), training), cfg, env_cfg.horizon, TRACKED, parallel)
+    return make_train(
+        lambda n, training: wrap(envs.wrap(env, n, auto_reset=training), training), cfg, env_cfg.horizon, tracking_metrics, parallel
+    )

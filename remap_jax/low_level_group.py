@@ -40,11 +40,12 @@ import optax
 
 from remap_jax import replay
 from remap_jax.config import ConfigError, LowLevelConfig, LowLevelGroupConfig, validate
+from remap_jax.env_train import tracking_metrics
 from remap_jax.hparams import SACHParams
 from remap_jax.low_level import make_low_level, training_done
 from remap_jax.sac import losses as L
 from remap_jax.sac.agent import AgentState, make_agent
-from remap_jax.sac.train import SACProgram, transition, update_scan
+from remap_jax.sac.train import SACProgram, chunk_scan, prefill_scan, transition, update_scan
 
 
 class GroupState(NamedTuple):
@@ -176,8 +177,10 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
             env_states.append(ns)
             rows.append(per_seed(lambda s, a, ns, b=b: padded_row(b, s, a, ns), s, a, ns))
             stats.append(per_seed(agent_b.observe, ag, obs).obs_stats)
-            metrics.append({"reward": jnp.mean(ns.reward, axis=-1), "tracking_error": jnp.mean(ns.metrics["tracking_error"], axis=-1),
-                            "episodes_done": jnp.sum(ns.done, axis=-1).astype(jnp.int32) * on})  # fmt: skip
+            logged = jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=-1), tracking_metrics(ns))  # (seeds, envs) -> (seeds,)
+            metrics.append(
+                {"reward": jnp.mean(ns.reward, axis=-1), **logged, "episodes_done": jnp.sum(ns.done, axis=-1).astype(jnp.int32) * on}
+            )
         m = stacked(metrics)
         agent = state.agent._replace(obs_stats=freeze(active, stacked(stats), state.agent.obs_stats))
         buffer = jax.vmap(replay.add)(state.buffer, stacked(rows))
@@ -207,8 +210,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         buffer = jax.tree_util.tree_map(lambda x: jnp.stack([x] * n), replay.init(example, sac.replay_size))
         zeros = jnp.zeros(n, jnp.int32)
         state = GroupState(agents, env_states, buffer, key, zeros, zeros, jnp.asarray(budget, jnp.int32).reshape(n))
-        state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(sac.prefill_steps, 1)))
-        return state
+        return prefill_scan(env_step, state, k_pre, sac.prefill_steps)
 
     def update(state: GroupState, hp: SACHParams, key: jax.Array) -> tuple[AgentState, dict]:
         def one(ag, buf, mask, k, h):
@@ -221,13 +223,7 @@ def make_low_level_group(group: LowLevelGroupConfig) -> GroupProgram:
         """``n_steps`` vectorized steps of every member, each followed by the members' updates;
         the metrics are per member (leading axis), means over the chunk."""
 
-        def one(state, _):
-            key, k_env, k_up = jax.random.split(state.key, 3)
-            state, m_env = env_step(state._replace(key=key), k_env, False)
-            agent, m_up = update(state, hp, k_up)
-            return state._replace(agent=agent), {**m_env, **m_up}
-
-        state, metrics = jax.lax.scan(one, state, None, length=n_steps)
+        state, metrics = chunk_scan(env_step, lambda st, k: update(st, hp, k), state, n_steps)
         return state, jax.tree_util.tree_map(lambda x: jnp.mean(x, axis=0), metrics)
 
     budgets = np.asarray([c.max_env_steps for c in member_cfgs], np.int32)

@@ -1,4 +1,4 @@
-"""The off-policy loop: ``make_train(make_stack, cfg, horizon, tracked) -> SACProgram(init,
+"""The off-policy loop: ``make_train(make_stack, cfg, horizon, step_metrics) -> SACProgram(init,
 run_chunk, train, evaluate)``, SAC on any batched brax-style stack, as brax's
 ``train(environment, ...)`` takes its env: this package imports no env code
 (:func:`remap_jax.env_train.make_env_train` builds the stacks from an env config).
@@ -6,8 +6,10 @@ run_chunk, train, evaluate)``, SAC on any batched brax-style stack, as brax's
 ``make_stack(num_envs, training)`` returns the batched stack of ``num_envs`` envs: with
 ``training`` the auto-resetting training stack (its ``info["last_obs"]`` is the observation
 before a reset), without it the evaluation stack (no auto-reset).  Both keep
-``info["truncation"]`` and the per-env metric ``metrics[tracked]`` (e.g. the tracking error),
-which the loop logs per step and per evaluation step.
+``info["truncation"]``.  ``step_metrics(state)`` reads the per-env metrics the loop logs from
+a stack's state (``{name: (num_envs,) array}``, e.g. the task envs' tracking error,
+:func:`remap_jax.env_train.tracking_metrics`): their means per step in training, and per
+evaluation step.
 
 ``init(key, hp) -> SACState`` builds the learner (:func:`remap_jax.sac.agent.make_agent`), the
 vmapped envs and the replay buffer, and fills the buffer with ``prefill_steps`` steps per env
@@ -27,14 +29,16 @@ averaged; the state keeps the global layout (full env batch and buffer, one copy
 so drivers and checkpoints do not change.  The training stacks then hold one shard's envs
 (``make_stack`` is called with the per-shard count).
 
-The pieces, :func:`transition` (a replay row) and :func:`update_scan` (a step's gradient
-updates), are also those of the body group (:mod:`remap_jax.low_level_group`).
+The pieces, :func:`transition` (a replay row), :func:`update_scan` (a step's gradient
+updates), :func:`prefill_scan` (the buffer's first steps) and :func:`chunk_scan` (env steps,
+each followed by its updates), are also those of the body group
+(:mod:`remap_jax.low_level_group`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypeVar
 
 import jax
 import jax.numpy as jnp
@@ -97,12 +101,40 @@ def update_scan(
     return agent_state, jax.tree_util.tree_map(jnp.mean, m)
 
 
+S = TypeVar("S")  # a loop's state: a NamedTuple with ``agent`` and ``key`` (SACState, GroupState)
+EnvStep = Callable[[S, jax.Array, bool], tuple[S, dict]]  # (state, key, prefill) -> (state, metrics)
+
+
+def prefill_scan(env_step: EnvStep, state: S, key: jax.Array, steps: int) -> S:
+    """``state`` after ``steps`` (at least one) prefill env steps: the replay's first rows,
+    acted by ``env_step``'s prefill actions (``cfg.prefill_policy``)."""
+    return jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(key, max(steps, 1)))[0]
+
+
+def chunk_scan(env_step: EnvStep, update: Callable[[S, jax.Array], tuple[AgentState, dict]], state: S, n_steps: int) -> tuple[S, dict]:
+    """``n_steps`` env steps, each followed by ``update(state, key)`` (the step's gradient
+    updates, e.g. :func:`update_scan`), as one ``lax.scan``; each step draws its keys from
+    ``state.key``.  The metrics are stacked per step (the env step's and the update's)."""
+
+    def one(state, _):
+        key, k_env, k_up = jax.random.split(state.key, 3)
+        state, m_env = env_step(state._replace(key=key), k_env, False)
+        agent, m_up = update(state, k_up)
+        return state._replace(agent=agent), {**m_env, **m_up}
+
+    return jax.lax.scan(one, state, None, length=n_steps)
+
+
 def make_train(
-    make_stack: Callable[[int, bool], Env], cfg: SACConfig, horizon: int, tracked: str, parallel: ParallelConfig = UNSHARDED
+    make_stack: Callable[[int, bool], Env],
+    cfg: SACConfig,
+    horizon: int,
+    step_metrics: Callable[[State], dict[str, jax.Array]],
+    parallel: ParallelConfig = UNSHARDED,
 ) -> SACProgram:
     """SAC on the stacks ``make_stack`` builds (see the module docstring); ``horizon``: the
-    evaluation episode's steps; ``tracked``: the stacks' per-env metric that the loop logs;
-    ``parallel``: the data shards it runs in (the default: unsharded)."""
+    evaluation episode's steps; ``step_metrics``: the per-env metrics of a stack's state that
+    the loop logs; ``parallel``: the data shards it runs in (the default: unsharded)."""
     validate(cfg)
     validate(parallel)
     validate_sac_split(cfg, parallel)
@@ -123,7 +155,7 @@ def make_train(
         ns = stack.step(s, a)
         buf = replay.add(state.buffer, transition(s, a, ns))
         n_done = data_parallel.total(jnp.sum(ns.done).astype(jnp.int32), parallel)
-        metrics = {"reward": jnp.mean(ns.reward), "episodes_done": n_done, tracked: jnp.mean(ns.metrics[tracked])}
+        metrics = {"reward": jnp.mean(ns.reward), "episodes_done": n_done, **jax.tree_util.tree_map(jnp.mean, step_metrics(ns))}
         state = state._replace(
             agent=agent.observe(state.agent, s.obs), env_state=ns, buffer=buf,
             env_steps=state.env_steps + cfg.num_envs, episodes=state.episodes + n_done,
@@ -136,17 +168,16 @@ def make_train(
         env_state = stack.reset(k_env)
         example = jax.tree_util.tree_map(lambda x: x[0], transition(env_state, jnp.zeros((local.num_envs, act_size)), env_state))
         state = SACState(agent.init(k_agent, hp), env_state, replay.init(example, local.replay_size), key, jnp.int32(0), jnp.int32(0))
-        state, _ = jax.lax.scan(lambda st, k: env_step(st, k, True), state, jax.random.split(k_pre, max(cfg.prefill_steps, 1)))
-        return state
+        return prefill_scan(env_step, state, k_pre, cfg.prefill_steps)
 
     def run_chunk_shard(state: SACState, hp: SACHParams, n_steps: int) -> tuple[SACState, dict]:
-        def one(state, _):
-            key, k_env, k_up = jax.random.split(state.key, 3)
-            state, m_env = env_step(state._replace(key=key), data_parallel.shard_key(k_env, parallel), False)
-            ag, m_up = update_scan(agent, local, state.agent, state.buffer, hp, data_parallel.shard_key(k_up, parallel))
-            return state._replace(agent=ag), {**m_env, **m_up}
+        def shard_step(state, key, prefill):
+            return env_step(state, data_parallel.shard_key(key, parallel), prefill)
 
-        state, metrics = jax.lax.scan(one, state, None, length=n_steps)
+        def update(state, key):
+            return update_scan(agent, local, state.agent, state.buffer, hp, data_parallel.shard_key(key, parallel))
+
+        state, metrics = chunk_scan(shard_step, update, state, n_steps)
         return state, data_parallel.mean(jax.tree_util.tree_map(jnp.mean, metrics), parallel)
 
     init = data_parallel.map_shards(init_shard, parallel, (False, False), layout)
@@ -159,31 +190,33 @@ def make_train(
         def one(s, _):
             ns = shard_eval_stack.step(s, agent.act_deterministic(state.agent, s.obs))
             alive = 1.0 - s.done
-            return ns, (ns.reward * alive, jnp.where(alive > 0, ns.metrics[tracked], s.metrics[tracked]))
+            kept = jax.tree_util.tree_map(lambda new, old: jnp.where(alive > 0, new, old), step_metrics(ns), step_metrics(s))
+            return ns, (ns.reward * alive, kept)
 
-        _, (rew, err) = jax.lax.scan(one, shard_eval_stack.reset(data_parallel.shard_key(key, parallel)), None, length=horizon)
-        return data_parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), f"{tracked}_per_step": jnp.mean(err, axis=1)}, parallel)
+        _, (rew, per_step) = jax.lax.scan(one, shard_eval_stack.reset(data_parallel.shard_key(key, parallel)), None, length=horizon)
+        per_step = {f"{k}_per_step": jnp.mean(v, axis=1) for k, v in per_step.items()}
+        return data_parallel.mean({"return": jnp.mean(jnp.sum(rew, axis=0)), **per_step}, parallel)
 
     def evaluate(state: SACState, key: jax.Array) -> dict:
-        """One deterministic episode per env (mean action) on fresh tasks: the return and the
-        tracked metric per step (``<tracked>_per_step``, e.g. the tracking error ``|target -
+        """One deterministic episode per env (mean action) on fresh tasks: the return and each
+        of ``step_metrics`` per step (``<name>_per_step``, e.g. the tracking error ``|target -
         Phi_u(s)|``), averaged over envs (shape (horizon,)).  A body that falls keeps its last
         value and collects no more reward."""
         return data_parallel.map_shards(evaluate_shard, parallel, (layout, False), False)(state, key)
 
     def train(key: jax.Array, hp: SACHParams, n_evals: int, eval_every: int) -> tuple[SACState, dict]:
         """``n_evals`` rounds of ``eval_every`` env steps, each followed by an evaluation; the
-        metrics are stacked per round (``eval_return``, ``eval_<tracked>`` and the means of
-        the training metrics)."""
+        metrics are stacked per round (``eval_return``, ``eval_<name>`` of each of
+        ``step_metrics`` and the means of the training metrics)."""
         k_init, k_eval = jax.random.split(key)
         return jax.lax.scan(lambda st, k: run_round(st, hp, k, eval_every), init(k_init, hp), jax.random.split(k_eval, n_evals))
 
     def run_round(state: SACState, hp: SACHParams, key: jax.Array, n_steps: int) -> tuple[SACState, dict]:
         """``run_chunk`` then ``evaluate``: the training metrics' means plus ``eval_return``,
-        ``eval_<tracked>`` (last step of the episode) and ``env_steps``."""
+        ``eval_<name>`` of each of ``step_metrics`` (last step of the episode) and ``env_steps``."""
         state, m = run_chunk(state, hp, n_steps)
         ev = evaluate(state, key)
-        return state, {**m, "eval_return": ev["return"], f"eval_{tracked}": ev[f"{tracked}_per_step"][-1],
-                       "env_steps": state.env_steps}  # fmt: skip
+        last = {f"eval_{k[: -len('_per_step')]}": v[-1] for k, v in ev.items() if k.endswith("_per_step")}
+        return state, {**m, "eval_return": ev["return"], **last, "env_steps": state.env_steps}
 
     return SACProgram(init, run_chunk, run_round, train, evaluate, agent, stack, eval_stack)
