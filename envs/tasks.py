@@ -68,7 +68,14 @@ def task_reward(task: Task, x: jax.Array, vx: jax.Array, relative_floor: float =
     """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`); with
     ``relative_floor > 0`` the relative form ``-|target - quantity| / max(|target|, relative_floor)``
     (:func:`reward_floor`)."""
-    return -jnp.abs(task.target - task_quantity(x, vx, task.task_id)) / reward_scale(task.target, relative_floor)
+    return -scaled_error(task.target, task_quantity(x, vx, task.task_id), relative_floor)
+
+
+def scaled_error(target: jax.Array, quantity: jax.Array, relative_floor: float = 0.0) -> jax.Array:
+    """``|target - quantity| / reward_scale(target)``: the task reward's cost, minus the reward of
+    :func:`task_reward` for a quantity already read (deployment's contexts and its target
+    inference, which inverts it)."""
+    return jnp.abs(target - quantity) / reward_scale(target, relative_floor)
 
 
 def reward_scale(target: jax.Array, relative_floor: float = 0.0) -> jax.Array:

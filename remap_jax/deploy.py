@@ -167,7 +167,7 @@ def infer_target(ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: 
     q_prev = jnp.where(is_vel, ctx[..., -2, 4], ctx[..., -2, 3])
     d_last, d_prev = jnp.abs(ctx[..., -1, 2]), jnp.abs(ctx[..., -2, 2])
     cands, valid = target_candidates(q_last, d_last, relative_floor)
-    fit = jnp.where(valid, jnp.abs(jnp.abs(q_prev[..., None] - cands) / T.reward_scale(cands, relative_floor) - d_prev[..., None]), jnp.inf)
+    fit = jnp.where(valid, jnp.abs(T.scaled_error(cands, q_prev[..., None], relative_floor) - d_prev[..., None]), jnp.inf)
     two = jnp.take_along_axis(cands, jnp.argmin(fit, axis=-1)[..., None], axis=-1)[..., 0]
     forward = (channel == T.GOAL_FORWARD) | (channel == T.VELOCITY_FORWARD)
     one = jnp.where(forward, jnp.max(jnp.where(valid, cands, -jnp.inf), -1), jnp.min(jnp.where(valid, cands, jnp.inf), -1))
@@ -188,7 +188,7 @@ def target_candidates(q: jax.Array, d: jax.Array, relative_floor: float = 0.0) -
         return c, jnp.ones(c.shape, bool)
     f = relative_floor
     c = jnp.stack([q + d * f, q - d * f, q / (1.0 - d), q / (1.0 + d)], -1)  # q / 0 at d = 1: not finite, not kept
-    solves = jnp.isfinite(c) & (jnp.abs(jnp.abs(c - q[..., None]) / T.reward_scale(c, f) - d[..., None]) <= 1e-4 * (1.0 + d[..., None]))
+    solves = jnp.isfinite(c) & (jnp.abs(T.scaled_error(c, q[..., None], f) - d[..., None]) <= 1e-4 * (1.0 + d[..., None]))
     side = jnp.concatenate([jnp.abs(c[..., :2]) <= f, jnp.abs(c[..., 2:]) >= f], -1)  # at |m| = f both forms agree
     return jnp.nan_to_num(c), solves & side
 
@@ -435,7 +435,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             # the end of a stride: context, records, the stride predictor's transition
             sbar1 = abstract(s)
             q_true = stack.task_quantity(s, true_id)
-            r = -jnp.abs(true_target - q_true) / T.reward_scale(true_target, floor)  # the meta stage's reward form (T.task_reward)
+            r = -T.scaled_error(true_target, q_true, floor)  # the meta stage's reward form (T.task_reward)
             ctx, mask = select(close, V.push(c.ctx, c.mask, V.context_row(d.sbar_start, r, sbar1)), (c.ctx, c.mask))
 
             def put(name, v):
