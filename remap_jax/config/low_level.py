@@ -51,28 +51,21 @@ class LowLevelConfig:
     # on velocity channels and, on goal channels, the distance |m - x| from where the body was
     # when the command was given, each at least `relative_floor`: about -1 a step at a
     # command's start whatever its size.  Bodies that can fall add `healthy_bonus` per step
-    # alive in every form (without it, ending the episode early would pay; with squared
-    # errors it still pays wherever (q - m)^2 exceeds the bonus: docs/results/
-    # gpu-the-fast-recipe-four-bodies-x-2-seeds-in-one-program-one.md, "Falls on far goals")
+    # alive in every form (docs/choices.md, "Reward default")
     reward: LowReward = "squared"
     relative_floor: float = 0.5  # the least span of the "relative" reward (m or m/s)
     action_cost: float = 0.05
-    # 10, not 1: at 1 a Hopper learned to fall faster than random actions do (episodes of 12-16
-    # steps against about 25), since ending the episode ended the penalty
-    # (docs/results/healthy-bonus-at-1-falling-paid.md); with squared errors 10 keeps a step
-    # alive worth it within 3.2 of the command
-    healthy_bonus: float = 10.0
+    healthy_bonus: float = 10.0  # per step alive, bodies that can fall only (docs/choices.md, "Reward default")
     # near-target bonuses, as in the authors' present Hopper and Walker2d rewards: tiers of
     # (radius, bonus), each paying its bonus on a step ending within its radius of the command
     # (|Phi_u(s) - m| < radius: m on goal channels, m/s on velocity channels), added to any
-    # tracking form.  Arriving then pays more than standing off the target, however far the
-    # target was; theirs: AUTHORS_GOAL_NEAR_BONUS and AUTHORS_VELOCITY_NEAR_BONUS.  () pays none
+    # tracking form; the authors' tiers: AUTHORS_GOAL_NEAR_BONUS and AUTHORS_VELOCITY_NEAR_BONUS.
+    # () pays none
     goal_near_bonus: tuple[tuple[float, float], ...] = ()
     velocity_near_bonus: tuple[tuple[float, float], ...] = ()
     # progress toward the goal on goal channels: `goal_progress` x the body's speed toward m
-    # ((|x - m| - |x' - m|) / dt over the step, m/s), clipped to +-`goal_progress_cap` m/s.  It
-    # pays each metre alike however far the goal is, where the relative error's gain per metre
-    # shrinks as 1 / span and a near bonus pays only on arrival; 0 pays none
+    # ((|x - m| - |x' - m|) / dt over the step, m/s), clipped to +-`goal_progress_cap` m/s;
+    # 0 pays none (docs/choices.md, "Reward default")
     goal_progress: float = 0.0
     goal_progress_cap: float = 1.0
     # first episode of each training env cut at a random length in [1, H]: episodes then end
@@ -80,8 +73,7 @@ class LowLevelConfig:
     stagger_starts: bool = False
     # what the controller sees of the root's x position (low_level.controller_obs): "absolute" as
     # the body reports it; "hidden_on_velocity" 0 on velocity channels; "relative" 0 on velocity
-    # channels and x - m on goal channels.  An absolute x leaves the range seen in training once
-    # a body runs far, and the controller then stops (docs/results/x-out-of-range-why-the-halfcheetah-controller-stops.md)
+    # channels and x - m on goal channels (docs/choices.md, "What the controller sees of x")
     x_observation: XObservation = "absolute"
     chunk_steps: int = 100  # vectorized env steps per jitted chunk (one log line, checkpoint unit)
     checkpoint_every: int = 10  # chunks
