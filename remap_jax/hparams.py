@@ -76,6 +76,31 @@ class MetaStageHParams(NamedTuple):
         return cls(MetaHParams.default(), SACHParams.default(), DPMMHParams.default())
 
 
+@struct.dataclass
+class PearlHParams:
+    """Sweepable settings of PEARL's task inference (:mod:`remap_jax.baselines.pearl`)."""
+
+    lr_encoder: jnp.ndarray
+    kl_weight: jnp.ndarray  # the KL to N(0, I) beside the critic loss (PEARL's kl_lambda)
+
+    @classmethod
+    def default(cls, **kw: float) -> PearlHParams:
+        vals = dict(lr_encoder=3e-4, kl_weight=0.1)  # PEARL's context_lr and kl_lambda
+        vals.update(kw)
+        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+
+
+class PearlStageHParams(NamedTuple):
+    """PEARL's sweepable hyperparameters: its task inference's and its SAC's."""
+
+    pearl: PearlHParams
+    sac: SACHParams
+
+    @classmethod
+    def default(cls) -> PearlStageHParams:
+        return cls(PearlHParams.default(), SACHParams.default())
+
+
 if tuple(f.name for f in fields(SACHParams)) != SAC_HP_NAMES:
     raise ImportError(f"config.SAC_HP_NAMES {SAC_HP_NAMES} differs from SACHParams' fields")
 if (*(f.name for f in fields(MetaHParams)), "dpmm_alpha") != META_HP_NAMES:

@@ -1,0 +1,157 @@
+"""The baselines' own parts (remap_jax/baselines/): PEARL's product of Gaussians and context
+encoder, RL2's trial clock and recurrent core."""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from remap_jax import vae as V
+from remap_jax.baselines import pearl, rl2
+
+
+def test_product_of_gaussians_is_the_hand_computed_posterior_and_masked_factors_are_none():
+    """Factors N(1, 1), N(3, 1) and N(0, 0.5) in one dimension: precision 1 + 1 + 2 = 4, so
+    variance 1/4 and mean (1 + 3 + 0) / 4 = 1; in a second dimension N(2, 4) and N(-2, 4/3) and
+    a third factor masked out: precision 1/4 + 3/4 = 1, mean 2/4 - 6/4 = -1.  An empty context is
+    the prior N(0, 1)."""
+    mean = jnp.array([[1.0, 2.0], [3.0, -2.0], [0.0, 100.0]])
+    var = jnp.array([[1.0, 4.0], [1.0, 4.0 / 3.0], [0.5, 1e-3]])
+    m, v = pearl.product_of_gaussians(mean[:, :1], var[:, :1], jnp.ones(3))
+    np.testing.assert_allclose([m[0], v[0]], [1.0, 0.25], rtol=1e-6)
+    m, v = pearl.product_of_gaussians(mean[:, 1:], var[:, 1:], jnp.array([1.0, 1.0, 0.0]))
+    np.testing.assert_allclose([m[0], v[0]], [-1.0, 1.0], rtol=1e-6)
+    m, v = pearl.product_of_gaussians(mean, var, jnp.zeros(3))
+    np.testing.assert_array_equal(np.asarray(m), [0.0, 0.0]) and np.testing.assert_array_equal(np.asarray(v), [1.0, 1.0])
+    # the KL of the loss to N(0, I), by hand for N(1, 1/4): (1/4 + 1 - 1 - ln 1/4) / 2
+    np.testing.assert_allclose(V.kl_standard_normal(jnp.array([1.0]), jnp.log(jnp.array([0.25]))), (0.25 - np.log(0.25)) / 2, rtol=1e-6)
+
+
+def test_context_encoder_ignores_order_and_padding_and_sharpens_with_more_transitions():
+    """The encoder's posterior of a context is that of any permutation of it (to float
+    rounding), padded rows (any values) change nothing, and each further transition can only
+    shrink the posterior variance (a product of more Gaussian factors)."""
+    obs, act = 5, 2
+    enc = pearl.ContextEncoder(latent_dim=3, hidden=(16, 16))
+    keys = jax.random.split(jax.random.PRNGKey(0), 5)
+    rows = pearl.transition_rows(
+        jax.random.normal(keys[0], (6, obs)), jax.random.normal(keys[1], (6, act)), jax.random.normal(keys[2], (6,)),
+        jax.random.normal(keys[3], (6, obs)),
+    )  # fmt: skip
+    assert rows.shape == (6, 2 * obs + act + 1)
+    params = enc.init(keys[4], rows, jnp.ones(6))
+    mask = jnp.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+    m, v = enc.apply(params, rows, mask)
+    perm = jnp.array([2, 0, 3, 1, 5, 4])
+    mp, vp = enc.apply(params, rows[perm], mask[perm])
+    np.testing.assert_allclose(np.asarray(mp), np.asarray(m), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(vp), np.asarray(v), rtol=1e-5)
+    junk = rows.at[4:].set(1e6)
+    mj, vj = enc.apply(params, junk, mask)
+    np.testing.assert_array_equal(np.asarray(mj), np.asarray(m)) and np.testing.assert_array_equal(np.asarray(vj), np.asarray(v))
+    variances = [np.asarray(enc.apply(params, rows, (jnp.arange(6) < n).astype(jnp.float32))[1]) for n in range(7)]
+    np.testing.assert_array_equal(variances[0], np.ones(3))  # no transition: the prior
+    assert all(np.all(b < a) for a, b in itertools.pairwise(variances))
+
+
+def test_rl2_trial_clock_counts_episodes_and_starts_a_trial_after_the_last():
+    """Two episodes a trial: after episode 0 ends the next is episode 1 of the same trial;
+    after episode 1 ends a new trial starts at episode 0; a step that ends nothing changes
+    nothing."""
+    episode = jnp.array([0, 0, 1, 1])
+    done = jnp.array([0.0, 1.0, 0.0, 1.0])
+    nxt, new_trial = rl2.trial_clock(episode, done, 2)
+    assert nxt.tolist() == [0, 1, 1, 0] and new_trial.tolist() == [False, False, False, True]
+    nxt, new_trial = rl2.trial_clock(jnp.array([0]), jnp.array([1.0]), 1)  # one episode a trial: every end starts one
+    assert nxt.tolist() == [0] and new_trial.tolist() == [True]
+
+
+def test_rl2_hidden_state_resets_exactly_at_trial_boundaries_and_carries_across_episodes():
+    """A sequence of two trials of two 3-step episodes: the features after the trial boundary
+    are exactly those of the second trial run alone from a fresh hidden state (and from any
+    other hidden state), whatever the first trial's inputs were; within the first trial, the
+    second episode's features depend on the first episode's inputs (the hidden state carries
+    across the episode boundary)."""
+    obs, act, hidden, T = 4, 2, 8, 12
+    keys = jax.random.split(jax.random.PRNGKey(1), 5)
+    done = jnp.zeros(T).at[jnp.array([2, 5, 8, 11])].set(1.0)
+    trial_start = jnp.zeros(T, bool).at[jnp.array([0, 6])].set(True)
+    episode, starts = jnp.zeros((), jnp.int32), [True]
+    for t in range(T - 1):  # the clock gives the same boundaries
+        episode, new = rl2.trial_clock(episode, done[t], 2)
+        starts.append(bool(new))
+    assert starts == trial_start.tolist()
+
+    def inputs(o, a, r):
+        prev = lambda x: jnp.concatenate([jnp.zeros_like(x[:1]), x[:-1]])  # noqa: E731
+        return rl2.StepInput(o, prev(a), prev(r), prev(done), trial_start)
+
+    o, a, r = jax.random.normal(keys[0], (T, obs)), jax.random.normal(keys[1], (T, act)), jax.random.normal(keys[2], (T,))
+    core = rl2.RecurrentCore(hidden)
+    params = core.init(keys[3], rl2.initial_hidden((), hidden), jax.tree_util.tree_map(lambda x: x[0], inputs(o, a, r)))
+    h0 = rl2.initial_hidden((), hidden)
+    _, y = rl2.unroll(core, params, h0, inputs(o, a, r))
+    second = jax.tree_util.tree_map(lambda x: x[6:], inputs(o, a, r))
+    for start in (h0, jax.random.normal(keys[4], (hidden,))):
+        _, alone = rl2.unroll(core, params, start, second)
+        np.testing.assert_array_equal(np.asarray(y[6:]), np.asarray(alone))
+    # other inputs in the first trial (its episode 0 and 1 alike) leave the second trial exactly as it was
+    o2, a2, r2 = o.at[:6].add(1.0), a.at[:6].add(1.0), r.at[:6].add(1.0)
+    _, y2 = rl2.unroll(core, params, h0, inputs(o2, a2, r2))
+    np.testing.assert_array_equal(np.asarray(y2[6:]), np.asarray(y[6:]))
+    # but other inputs in its first episode change its second episode's features
+    _, y3 = rl2.unroll(core, params, h0, inputs(o.at[:3].add(1.0), a, r))
+    np.testing.assert_array_equal(np.asarray(y3[6:]), np.asarray(y[6:]))
+    assert np.min(np.abs(np.asarray(y3[3:6]) - np.asarray(y[3:6]))) > 0.0
+
+
+def test_pearl_learns_a_task_it_can_only_infer_from_its_context():
+    """A one-step problem whose reward ``-|a - t|`` hides the task ``t`` (+-0.6): only the
+    context (four random actions and their rewards in the same task) tells the two apart, so
+    the encoder must learn, from the critic's loss alone, a latent that does.  After 1,500
+    updates the deterministic action given a fresh context's posterior mean is within 0.1 of
+    ``t`` for both tasks (0.02-0.04 for seeds 0 and 1; a policy blind to the context is 0.6 off
+    on average), and the two tasks' posterior means lie apart."""
+    from remap_jax.config import SACConfig
+    from remap_jax.hparams import PearlHParams, PearlStageHParams, SACHParams
+
+    learner = pearl.make_learner(1, 1, 2, SACConfig(hidden=(32, 32)), encoder_hidden=(32, 32))
+    hp = PearlStageHParams(PearlHParams.default(lr_encoder=1e-3), SACHParams.default(lr_actor=1e-3, lr_critic=1e-3, init_alpha=0.05))
+    B, N = 128, 4
+
+    def contexts(key, t):  # (B,) tasks -> (B, N, 4) contexts of random actions
+        a = jax.random.uniform(key, (*t.shape, N, 1), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros_like(a)
+        return pearl.transition_rows(zero, a, -jnp.abs(a[..., 0] - t[:, None]), zero)
+
+    def batch(key):
+        k_t, k_c, k_a = jax.random.split(key, 3)
+        t = jnp.where(jax.random.bernoulli(k_t, 0.5, (B,)), 0.6, -0.6)
+        a = jax.random.uniform(k_a, (B, 1), minval=-1.0, maxval=1.0)
+        zero, one = jnp.zeros((B, 1)), jnp.ones(B)
+        return pearl.ContextBatch(contexts(k_c, t), jnp.ones((B, N)), zero, a, -jnp.abs(a[:, 0] - t), zero, one, 0.0 * one)
+
+    @jax.jit
+    def train(key):
+        k_init, k_run = jax.random.split(key)
+        state = learner.init(k_init, hp)
+
+        def step(st, k):
+            k_b, k_u = jax.random.split(k)
+            return learner.update(st, batch(k_b), hp, k_u)[0], None
+
+        return jax.lax.scan(step, state, jax.random.split(k_run, 1500))[0]
+
+    state = train(jax.random.PRNGKey(0))
+    errors, means = [], []
+    for i, t in enumerate((-0.6, 0.6)):
+        ctx = contexts(jax.random.PRNGKey(10 + i), jnp.full((64,), t))
+        mean, _ = learner.posterior(state, ctx, jnp.ones((64, N)))
+        a = learner.act_deterministic(state, jnp.zeros((64, 1)), mean)
+        errors.append(float(jnp.mean(jnp.abs(a[:, 0] - t))))
+        means.append(np.asarray(mean))
+    assert max(errors) < 0.1, errors
+    assert np.linalg.norm(means[0].mean(0) - means[1].mean(0)) > 3 * max(means[0].std(0).max(), means[1].std(0).max())
