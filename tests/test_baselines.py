@@ -155,3 +155,61 @@ def test_pearl_learns_a_task_it_can_only_infer_from_its_context():
         means.append(np.asarray(mean))
     assert max(errors) < 0.1, errors
     assert np.linalg.norm(means[0].mean(0) - means[1].mean(0)) > 3 * max(means[0].std(0).max(), means[1].std(0).max())
+
+
+def _pearl_program(num_envs=4, context_len=5, horizon=7, **sac):
+    import envs
+    from remap_jax.config import PearlConfig, SACConfig, env_config
+    from remap_jax.env_train import tracking_metrics
+
+    env_cfg = env_config("simplified", horizon=horizon)
+    sac_cfg = SACConfig(
+        **{"hidden": (16, 16), "num_envs": num_envs, "batch_size": 8, "replay_size": 64 * num_envs, "prefill_steps": 20, **sac}
+    )
+    cfg = PearlConfig(env=env_cfg, sac=sac_cfg, latent_dim=2, context_len=context_len, encoder_hidden=(16,))
+    env = envs.make_from_config(env_cfg)
+    return cfg, pearl.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), cfg, tracking_metrics)
+
+
+def test_pearl_replay_gives_back_the_window_each_env_acted_on():
+    """The context the update reads for a replay row (the rows of its env before it, in its
+    episode) is exactly the window the env acted on: after 20 prefill steps and across episode
+    ends (horizon 7, window 5) and the ring's wrap-around (capacity 8 steps), the newest step's
+    rows give back the windows before that step, value for value and mask for mask."""
+    from remap_jax import replay
+    from remap_jax.hparams import PearlStageHParams
+
+    _, prog = _pearl_program(replay_size=4 * 8)
+    hp = PearlStageHParams.default()
+    state = jax.jit(prog.init)(jax.random.PRNGKey(0), hp)
+    assert int(state.buffer.size) == replay.capacity(state.buffer) == 32 and int(state.env_steps) == 80
+    fill = []
+    for _ in range(9):  # one step at a time: the windows before each step against the rows it wrote
+        before_ctx, before_mask = state.ctx, state.mask
+        fill.append(int(jnp.sum(before_mask)))
+        state, _ = jax.jit(prog.run_chunk, static_argnums=2)(state, hp, 1)
+        newest = (state.buffer.insert_pos - 4 + jnp.arange(4)) % 32
+        ctx, mask = prog.context_of(state.buffer, newest)
+        np.testing.assert_array_equal(np.asarray(mask), np.asarray(before_mask))
+        np.testing.assert_array_equal(np.asarray(ctx), np.asarray(before_ctx))
+    assert 0 in fill and before_mask.size in fill and any(0 < f < before_mask.size for f in fill)  # empty, partly filled, full
+    assert int(state.episodes) > 4  # every env ended episodes along the way
+
+
+def test_pearl_trains_on_a_task_env_and_evaluates():
+    """Chunks of env steps and updates on the simplified agent: every metric finite, the env
+    steps and updates counted, the learner's parameters moved, and the evaluation's return and
+    per-step tracking error finite, one value per step of the horizon."""
+    from remap_jax.hparams import PearlStageHParams
+
+    cfg, prog = _pearl_program(grad_updates_per_step=2)
+    hp = PearlStageHParams.default()
+    state = jax.jit(prog.init)(jax.random.PRNGKey(1), hp)
+    first = state.agent
+    state, m = jax.jit(prog.run_chunk, static_argnums=2)(state, hp, 10)
+    assert int(state.env_steps) == 4 * (20 + 10) and int(state.agent.agent.grad_steps) == 20
+    assert all(np.isfinite(float(v)) for v in m.values()) and {"critic_loss", "kl", "encoder_loss", "tracking_error"} <= set(m)
+    for a, b in zip(jax.tree_util.tree_leaves(first.encoder), jax.tree_util.tree_leaves(state.agent.encoder), strict=True):
+        assert np.max(np.abs(np.asarray(a) - np.asarray(b))) > 0
+    ev = jax.jit(prog.evaluate)(state, jax.random.PRNGKey(2))
+    assert np.isfinite(float(ev["return"])) and ev["tracking_error_per_step"].shape == (cfg.env.horizon,)

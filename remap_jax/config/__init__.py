@@ -7,7 +7,7 @@ passed to the jitted program as an argument, so a sweep is a ``jax.vmap`` over i
 imports no JAX: a command line's ``--help`` and its checks run before JAX loads.
 
 One module per stage, each config beside its validator (:mod:`.sac`, :mod:`.meta`,
-:mod:`.low_level`, :mod:`.deploy`, :mod:`.pipeline`; :mod:`.runs` for SAC alone and the sweeps;
+:mod:`.low_level`, :mod:`.deploy`, :mod:`.pipeline`, :mod:`.baselines`; :mod:`.runs` for SAC alone and the sweeps;
 :mod:`.parallel` for the data-parallel config every stage that shards holds as ``parallel``),
 the hyperparameters' ranges (:mod:`.ranges`), the shared names (:mod:`.common`), the presets
 (:mod:`.presets`), JSON (:mod:`.serialize`) and :func:`validate` (:mod:`.validation`); every
@@ -48,6 +48,7 @@ from envs.config import (  # noqa: F401  (the env configs' home is envs; the pro
     validate_env,
     validate_tasks,
 )
+from remap_jax.config.baselines import PearlConfig, validate_pearl  # noqa: F401
 from remap_jax.config.common import (  # noqa: F401
     CONTINUE_MAY_DIFFER,
     PAPER_ENV_STEPS,
