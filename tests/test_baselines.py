@@ -213,3 +213,29 @@ def test_pearl_trains_on_a_task_env_and_evaluates():
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) > 0
     ev = jax.jit(prog.evaluate)(state, jax.random.PRNGKey(2))
     assert np.isfinite(float(ev["return"])) and ev["tracking_error_per_step"].shape == (cfg.env.horizon,)
+
+
+def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(tmp_path):
+    """``baseline_train.py --method pearl --preset smoke`` on the simplified agent: a run stopped
+    after its first chunk (``--max-wall-s``) and resumed writes one metrics row per chunk and
+    ends with the evaluation of the run that was never stopped, number for number; bad input
+    is refused before anything is written."""
+    import json
+
+    import baseline_train
+    import pytest
+
+    from remap_jax.config import ConfigError
+
+    argv = ["--method", "pearl", "--agent", "simplified", "--preset", "smoke"]
+    whole = baseline_train.main([*argv, "--out", str(tmp_path / "whole")])
+    baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--max-wall-s", "1e-6"])
+    rows = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
+    assert len(rows) == 1
+    resumed = baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--resume"])
+    assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * (8 + 20)
+    rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [10, 20] and json.loads((tmp_path / "cut" / "result.json").read_text()) == whole
+    with pytest.raises(ConfigError, match="context_len"):
+        baseline_train.main([*argv, "--out", str(tmp_path / "bad"), "--pearl.context-len", "0"])
+    assert not (tmp_path / "bad").exists()

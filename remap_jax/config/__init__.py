@@ -48,7 +48,7 @@ from envs.config import (  # noqa: F401  (the env configs' home is envs; the pro
     validate_env,
     validate_tasks,
 )
-from remap_jax.config.baselines import PearlConfig, validate_pearl  # noqa: F401
+from remap_jax.config.baselines import BASELINE_METHODS, BaselineRunConfig, PearlConfig, validate_pearl  # noqa: F401
 from remap_jax.config.common import (  # noqa: F401
     CONTINUE_MAY_DIFFER,
     PAPER_ENV_STEPS,
@@ -116,6 +116,7 @@ from remap_jax.config.presets import (  # noqa: F401
     META_DPMM_PRIOR,
     PRESET_X_OBSERVATION,
     QUICK_DEPLOY,
+    baseline_preset,
     deploy_preset,
     get_preset,
     low_level_group_preset,

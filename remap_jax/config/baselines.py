@@ -31,3 +31,17 @@ def validate_pearl(cfg: PearlConfig, prefix: str = "pearl") -> None:
     if cfg.sac.replay_size % cfg.sac.num_envs:
         # a row's context is read from the rows of its env before it, num_envs rows apart
         raise ConfigError(f"{prefix}.sac.replay_size", cfg.sac.replay_size, f"a multiple of sac.num_envs ({cfg.sac.num_envs})")
+
+
+BASELINE_METHODS: tuple[str, ...] = ("pearl",)  # built so far; RL2, CEMRL and MELTS are to come (docs/choices.md, "Baselines")
+
+
+@dataclass(frozen=True)
+class BaselineRunConfig:
+    """A baseline trained on one body (``baseline_train.py``): the method's config, how long."""
+
+    pearl: PearlConfig
+    total_steps: int  # vectorized env steps after the prefill
+    chunk_steps: int
+    checkpoint_every: int = 10  # chunks
+    method: str = "pearl"  # one of BASELINE_METHODS

@@ -1,0 +1,44 @@
+"""Train one of the paper's baselines on a body, with the body's own observation and the task
+reward ``-|target - Phi_u(s)|`` (task inference and control learned jointly on the body).
+
+    python experiments/baseline_train.py --method pearl --agent halfcheetah --preset cpu --out runs/pearl_halfcheetah
+    python experiments/baseline_train.py --method pearl --agent hopper --preset paper --out runs/pearl_hopper --resume
+
+Methods built so far: PEARL (:mod:`remap_jax.baselines.pearl`: a permutation-invariant
+product-of-Gaussians context encoder, SAC on ``(s, z)``).  The loop runs in jitted chunks,
+writing ``metrics.jsonl`` / TensorBoard and a deterministic evaluation after each, an orbax
+checkpoint every ``--checkpoint-every`` chunks and before ``--max-wall-s`` runs out, and
+``result.json`` at the end; ``--resume`` continues from the newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+# only the command line's modules here (no JAX): --help and bad input answer before JAX loads
+from remap_jax.cli import main_guard, parse, print_summary
+from remap_jax.config import ALL_ENVS, BASELINE_METHODS, ConfigError, baseline_preset
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    def add(p):
+        p.add_argument("--method", default="pearl", choices=BASELINE_METHODS)
+        p.add_argument("--agent", default="halfcheetah", choices=ALL_ENVS, help="the body (or the simplified agent) it trains on")
+
+    run, cfg, _ = parse(argv, "baseline_train.py", lambda ns: baseline_preset(ns.preset, ns.method, ns.agent), add, checkpoints=True)
+    if cfg.total_steps % cfg.chunk_steps:
+        raise ConfigError("total_steps", cfg.total_steps, f"a multiple of chunk_steps={cfg.chunk_steps}")
+    from remap_jax.runs.baseline_train import train  # after the command line: JAX loads here
+
+    result = train(cfg, run.out, run.seed, run.resume, run.max_wall_s, run.resume_step)
+    err = result["eval_tracking_error"]
+    print_summary(
+        "baseline_train.py", {**result, "of_steps": cfg.total_steps, "eval_tracking_error_final": err[-1] if err else None}, run.out
+    )
+    return result
+
+
+if __name__ == "__main__":
+    main_guard(main)
+    sys.exit(0)
