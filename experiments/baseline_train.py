@@ -8,7 +8,10 @@ Methods built so far: PEARL (:mod:`remap_jax.baselines.pearl`: a permutation-inv
 product-of-Gaussians context encoder, SAC on ``(s, z)``).  The loop runs in jitted chunks,
 writing ``metrics.jsonl`` / TensorBoard and a deterministic evaluation after each, an orbax
 checkpoint every ``--checkpoint-every`` chunks and before ``--max-wall-s`` runs out, and
-``result.json`` at the end; ``--resume`` continues from the newest checkpoint.
+``result.json`` at the end; ``--resume`` continues from the newest checkpoint.  A finished run
+is then scored as the deployment protocol scores ReMAP (``eval.json``: the same task and target
+draws, ``--targets paper`` the paper's 12, seeds and episodes per task of ``--deploy.*``), for
+``compare.py``.
 """
 
 from __future__ import annotations
@@ -25,13 +28,17 @@ def main(argv: Sequence[str] | None = None) -> dict:
     def add(p):
         p.add_argument("--method", default="pearl", choices=BASELINE_METHODS)
         p.add_argument("--agent", default="halfcheetah", choices=ALL_ENVS, help="the body (or the simplified agent) it trains on")
+        p.add_argument(
+            "--targets", nargs="+", default=None, help="the scoring's targets: 'paper' (its 12) or 4 k numbers (default: sampled)"
+        )
 
-    run, cfg, _ = parse(argv, "baseline_train.py", lambda ns: baseline_preset(ns.preset, ns.method, ns.agent), add, checkpoints=True)
+    run, cfg, ns = parse(argv, "baseline_train.py", lambda ns: baseline_preset(ns.preset, ns.method, ns.agent), add, checkpoints=True)
     if cfg.total_steps % cfg.chunk_steps:
         raise ConfigError("total_steps", cfg.total_steps, f"a multiple of chunk_steps={cfg.chunk_steps}")
     from remap_jax.runs.baseline_train import train  # after the command line: JAX loads here
+    from remap_jax.runs.deploy_eval import parse_targets
 
-    result = train(cfg, run.out, run.seed, run.resume, run.max_wall_s, run.resume_step)
+    result = train(cfg, run.out, run.seed, run.resume, run.max_wall_s, run.resume_step, parse_targets(ns.targets))
     err = result["eval_tracking_error"]
     print_summary(
         "baseline_train.py", {**result, "of_steps": cfg.total_steps, "eval_tracking_error_final": err[-1] if err else None}, run.out

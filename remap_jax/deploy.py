@@ -475,11 +475,13 @@ def summarize(records: dict) -> dict:
     ``fall_step (S, E)`` (the low-level step at which an episode fell, -1 if it did not),
     ``task_id (S, E)``, ``target (S, E)``.  Scalars: means over episodes per
     seed, then mean (and ``*_std``) over seeds; per-task curves (MSE mean and std, the decoder's
-    accuracy): over all episodes of all seeds."""
+    accuracy): over all episodes of all seeds.  Records without ``decoded`` (a method with no
+    task decoder, :mod:`remap_jax.baselines`) give no accuracy."""
     sq = np.asarray(records["sq_error"], np.float64)
     tid = np.asarray(records["task_id"])
     fall = np.asarray(records["fall_step"])
-    cor = (np.asarray(records["decoded"]) == tid[..., None]).astype(np.float64)  # the decoder read the true task
+    decoded = "decoded" in records
+    cor = (np.asarray(records["decoded"]) == tid[..., None]).astype(np.float64) if decoded else None  # the decoder read the true task
     out: dict = {}
 
     def pooled(ids):
@@ -490,7 +492,7 @@ def summarize(records: dict) -> dict:
     per_seed = {
         "goal_mse_mean": goal.mean(axis=1), "goal_mse_final": goal[:, -1],
         "vel_mse_mean": vel.mean(axis=1), "vel_mse_first10": vel[:, :10].mean(axis=1), "vel_mse_final": vel[:, -1],
-        "task_accuracy": cor.mean(axis=(1, 2)), "fall_rate": (fall > 0).mean(axis=1),
+        "fall_rate": (fall > 0).mean(axis=1), **({"task_accuracy": cor.mean(axis=(1, 2))} if decoded else {}),
     }  # fmt: skip
     for k, v in per_seed.items():
         out[k], out[f"{k}_std"] = float(v.mean()), float(v.std())
@@ -501,8 +503,9 @@ def summarize(records: dict) -> dict:
     for i, name in enumerate(TASK_NAMES):
         m = tid[0] == i
         eps = sq[:, m, :].reshape(-1, sq.shape[-1])  # every episode of every seed
-        acc = cor[:, m, :].reshape(-1, cor.shape[-1])
         out["per_task"][name] = {"targets": np.asarray(records["target"])[0, m].tolist(), "mse_per_step": eps.mean(axis=0).tolist(),
-                                 "mse_std_per_step": eps.std(axis=0).tolist(), "accuracy": float(acc.mean()),
-                                 "accuracy_per_step": acc.mean(axis=0).tolist()}  # fmt: skip
+                                 "mse_std_per_step": eps.std(axis=0).tolist()}  # fmt: skip
+        if decoded:
+            acc = cor[:, m, :].reshape(-1, cor.shape[-1])
+            out["per_task"][name] |= {"accuracy": float(acc.mean()), "accuracy_per_step": acc.mean(axis=0).tolist()}
     return out

@@ -3,6 +3,7 @@ encoder, RL2's trial clock and recurrent core."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
@@ -235,7 +236,56 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(tmp_pa
     resumed = baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--resume"])
     assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * (8 + 20)
     rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [10, 20] and json.loads((tmp_path / "cut" / "result.json").read_text()) == whole
+    assert [r["step"] for r in rows] == [10, 20]
+    assert json.loads((tmp_path / "cut" / "result.json").read_text()) == {k: v for k, v in whole.items() if k != "eval"}
+    ev = json.loads((tmp_path / "cut" / "eval.json").read_text())  # the protocol's numbers of the finished run
+    assert ev == whole["eval"]
+    assert (
+        ev["method"] == "pearl" and ev["seeds"] == 2 and ev["horizon"] == 8 and len(ev["per_task"]["velocity_forward"]["mse_per_step"]) == 8
+    )
+    assert all(np.isfinite(ev[k]) for k in ("goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final"))
+    from remap_jax.runs import compare
+
+    (tmp_path / "cmp").mkdir()
+    compare.compare({"PEARL (smoke)": compare.read_eval(tmp_path / "cut")}, tmp_path / "cmp")
+    assert "| PEARL (smoke) |" in (tmp_path / "cmp" / "compare.md").read_text()
     with pytest.raises(ConfigError, match="context_len"):
         baseline_train.main([*argv, "--out", str(tmp_path / "bad"), "--pearl.context-len", "0"])
     assert not (tmp_path / "bad").exists()
+
+
+def test_pearl_protocol_records_are_the_squared_errors_of_a_plain_loop():
+    """``make_eval``'s records against a plain Python loop over the same episodes (the simplified
+    agent, a trained-for-a-chunk learner, 4 episodes with given tasks, 3 records of 2 env steps):
+    each record is ``(target - Phi_u(s))^2`` after its env steps, acting on the posterior mean of
+    the window so far; nothing fell; ``summarize`` reads them without a decoder's accuracy."""
+    import envs
+    from envs import tasks as T
+    from remap_jax.deploy import summarize
+    from remap_jax.hparams import PearlStageHParams
+
+    cfg, prog = _pearl_program()
+    state = jax.jit(prog.run_chunk, static_argnums=2)(jax.jit(prog.init)(jax.random.PRNGKey(3), PearlStageHParams.default()),
+                                                      PearlStageHParams.default(), 5)[0]  # fmt: skip
+    task = T.Task(jnp.arange(4, dtype=jnp.int32), jnp.array([2.0, -3.0, 1.5, -1.0]))
+    rec = pearl.make_eval(cfg, 4, 3, 2)(state.agent, jax.random.PRNGKey(4), task)
+    assert rec["sq_error"].shape == (4, 3) and rec["fall_step"].tolist() == [-1] * 4
+
+    stack = envs.wrap(envs.make_from_config(dataclasses.replace(cfg.env, horizon=7)), 4, horizon=7, auto_reset=False)
+    s = stack.reset_with_task(jax.random.PRNGKey(4), task)
+    width = 2 * stack.observation_size + stack.action_size + 1
+    ctx, mask, errors = jnp.zeros((4, cfg.context_len, width)), jnp.zeros((4, cfg.context_len)), []
+    for t in range(6):
+        z, _ = prog.learner.posterior(state.agent, ctx, mask)
+        a = prog.learner.act_deterministic(state.agent, s.obs, z)
+        ns = stack.step(s, a)
+        ctx, mask = V.push(ctx, mask, pearl.transition_rows(s.obs, a, ns.reward, ns.obs))
+        s = ns
+        x, vx = stack.abstract_state(s)
+        if t % 2 == 1:
+            errors.append(np.asarray((task.target - jnp.where(jnp.arange(4) >= 2, vx, x)) ** 2))
+    np.testing.assert_allclose(np.asarray(rec["sq_error"]), np.stack(errors, axis=1), rtol=1e-5, atol=1e-6)
+    ev = summarize(jax.tree_util.tree_map(lambda v: np.asarray(v)[None], rec))
+    assert "task_accuracy" not in ev and "accuracy" not in ev["per_task"]["goal_forward"]
+    np.testing.assert_allclose(ev["goal_mse_final"], np.mean(errors[-1][:2]), rtol=1e-6)
+    np.testing.assert_allclose(ev["vel_mse_mean"], np.mean([e[2:] for e in errors]), rtol=1e-6)

@@ -23,6 +23,7 @@ without a gradient into the encoder.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -32,6 +33,8 @@ import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
 
+import envs
+from envs import tasks as T
 from remap_jax import replay
 from remap_jax import vae as V
 from remap_jax.config import PearlConfig, SACConfig, validate
@@ -281,3 +284,45 @@ def make_train(
         return {"return": jnp.mean(jnp.sum(rew, axis=0)), **{f"{k}_per_step": jnp.mean(v, axis=1) for k, v in per_step.items()}}
 
     return PearlProgram(init, run_chunk, evaluate, context_of, learner, stack)
+
+
+def make_eval(cfg: PearlConfig, episodes: int, records: int, record_every: int) -> Callable[[PearlState, jax.Array, T.Task], dict]:
+    """PEARL scored as the deployment protocol scores ReMAP: ``run(state, key, task)`` plays one
+    episode per task of ``task`` (``episodes`` of them, :func:`remap_jax.deploy.episode_tasks`)
+    with the deterministic action on the posterior mean of the episode's window, and records
+    the squared error ``(target - Phi_u(s))^2`` every ``record_every`` env steps, ``records``
+    times (the shared time axis: ``record_every`` env steps of simulated time a record, where a
+    ReMAP record is one stride).  An episode that falls stays where it fell (its error is held)
+    and its low-level step is recorded.  Returns :func:`remap_jax.deploy.summarize`'s records:
+    ``sq_error (E, records)``, ``fall_step (E,)`` (-1: it did not fall), ``task_id``, ``target``."""
+    validate(cfg)
+    steps = records * record_every
+    body = envs.make_from_config(dataclasses.replace(cfg.env, horizon=steps + 1))
+    stack = envs.wrap(body, episodes, horizon=steps + 1, auto_reset=False)
+    learner = make_learner(body.observation_size, body.action_size, cfg.latent_dim, cfg.sac, cfg.encoder_hidden)
+    width = 2 * body.observation_size + body.action_size + 1
+
+    def run(state: PearlState, key: jax.Array, task: T.Task) -> dict:
+        s0 = stack.reset_with_task(key, task)
+
+        def one(carry, t):
+            s, ctx, mask, alive, fall_step = carry
+            z, _ = learner.posterior(state, ctx, mask)
+            a = learner.act_deterministic(state, s.obs, z)
+            ns = stack.step(s, a)
+            moving = alive > 0
+            fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
+            s = jax.tree_util.tree_map(lambda new, old: jnp.where(moving.reshape(-1, *[1] * (new.ndim - 1)), new, old), ns, s)
+            ctx, mask = V.push(ctx, mask, transition_rows(carry[0].obs, a, ns.reward, ns.obs))
+            x, vx = stack.abstract_state(s)
+            q = T.task_quantity(x, vx, task.task_id)
+            carry = (s, ctx, mask, jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall_step))
+            return carry, (task.target - q) ** 2
+
+        carry = (s0, jnp.zeros((episodes, cfg.context_len, width)), jnp.zeros((episodes, cfg.context_len)), jnp.ones(episodes),
+                 jnp.full((episodes,), -1, jnp.int32))  # fmt: skip
+        (_, _, _, _, fall_step), sq = jax.lax.scan(one, carry, jnp.arange(steps))
+        sq = sq[record_every - 1 :: record_every].T  # (E, records): the error at the end of each record's env steps
+        return {"sq_error": sq, "fall_step": fall_step, "task_id": task.task_id, "target": task.target}
+
+    return run

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from envs.config import ConfigError, EnvConfig, env_config, validate_env
+from remap_jax.config.deploy import DeployConfig
 from remap_jax.config.sac import SACConfig, validate_sac
 
 
@@ -38,10 +39,15 @@ BASELINE_METHODS: tuple[str, ...] = ("pearl",)  # built so far; RL2, CEMRL and M
 
 @dataclass(frozen=True)
 class BaselineRunConfig:
-    """A baseline trained on one body (``baseline_train.py``): the method's config, how long."""
+    """A baseline trained on one body (``baseline_train.py``): the method's config, how long, and
+    how it is scored: ``deploy``'s seeds, episodes per task and records (its high-level steps),
+    a record every ``record_every`` env steps (the shared time axis: a ReMAP record is a stride
+    of the deployment, about 8 env steps)."""
 
     pearl: PearlConfig
     total_steps: int  # vectorized env steps after the prefill
     chunk_steps: int
+    deploy: DeployConfig = field(default_factory=DeployConfig)
+    record_every: int = 8
     checkpoint_every: int = 10  # chunks
     method: str = "pearl"  # one of BASELINE_METHODS

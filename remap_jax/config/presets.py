@@ -324,14 +324,15 @@ def sac_run_preset(name: str, env: str, reward: str = "task") -> SACRunConfig:
 def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
     """``baseline_train.py``'s config for a preset, a method and a body (or the simplified
     agent): the env and learner of :func:`sac_run_preset` at ``smoke`` and ``cpu``; at ``paper``
-    PEARL's own settings (three hidden layers of 300, batch 256, a latent of 5) on 128 envs."""
+    PEARL's own settings (three hidden layers of 300, batch 256, a latent of 5) on 128 envs;
+    scored at :func:`deploy_preset`'s size."""
     _one_of("method", method, BASELINE_METHODS)
     base = sac_run_preset(name, env)
     sac, ctx = {
         "smoke": (base.sac, dict(latent_dim=2, context_len=8, encoder_hidden=(32,))),
         "cpu": (base.sac, dict(latent_dim=5, context_len=32, encoder_hidden=(64, 64))),
     }.get(name, (dataclasses.replace(base.sac, hidden=(300, 300, 300), batch_size=256), dict(latent_dim=5, context_len=32)))
-    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), base.total_steps, base.chunk_steps, method=method)
+    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), base.total_steps, base.chunk_steps, deploy_preset(name), method=method)
 
 
 def sweep_preset(name: str, env: str) -> SweepConfig:
