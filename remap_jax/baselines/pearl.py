@@ -23,6 +23,10 @@ without a gradient into the encoder.
 
 from __future__ import annotations
 
+import envs._quiet  # noqa: F401  (before brax: its and mujoco.mjx's import-time noise)
+
+# isort: split
+
 import dataclasses
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
