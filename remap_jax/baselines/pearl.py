@@ -23,7 +23,7 @@ without a gradient into the encoder.
 
 from __future__ import annotations
 
-import envs._quiet  # noqa: F401  (before brax: its and mujoco.mjx's import-time noise)
+import envs._quiet  # (before brax: its and mujoco.mjx's import-time noise)
 
 # isort: split
 
