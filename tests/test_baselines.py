@@ -289,3 +289,28 @@ def test_pearl_protocol_records_are_the_squared_errors_of_a_plain_loop():
     assert "task_accuracy" not in ev and "accuracy" not in ev["per_task"]["goal_forward"]
     np.testing.assert_allclose(ev["goal_mse_final"], np.mean(errors[-1][:2]), rtol=1e-6)
     np.testing.assert_allclose(ev["vel_mse_mean"], np.mean([e[2:] for e in errors]), rtol=1e-6)
+
+
+def test_rl2_advantages_run_across_episode_ends_and_stop_at_trial_ends_by_hand():
+    """Three steps, gamma 0.5, lambda 0.5, values (1, 2, 3) and 4 after: with no trial end,
+    delta = (1 + 1 - 1, 0 + 1.5 - 2, 2 + 2 - 3) = (1, -0.5, 1) and A = (1 - 0.125 + 0.0625,
+    -0.5 + 0.25, 1) = (0.9375, -0.25, 1); with the trial ending at step 1, delta_1 = 0 - 2 and
+    A = (1 - 0.5, -2, 1) = (0.5, -2, 1).  Returns are A + V."""
+    r, v, last = jnp.array([1.0, 0.0, 2.0]), jnp.array([1.0, 2.0, 3.0]), jnp.array(4.0)
+    adv, ret = rl2.trial_advantages(r, v, last, jnp.array([0, 0, 0]), 0.5, 0.5)
+    np.testing.assert_allclose(np.asarray(adv), [0.9375, -0.25, 1.0], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(ret), [1.9375, 1.75, 4.0], rtol=1e-6)
+    adv, _ = rl2.trial_advantages(r, v, last, jnp.array([0, 1, 0]), 0.5, 0.5)
+    np.testing.assert_allclose(np.asarray(adv), [0.5, -2.0, 1.0], rtol=1e-6)
+
+
+def test_ppo_loss_clips_the_ratio_by_hand():
+    """Ratios e^0.5 = 1.65 (advantage +1: clipped to 1.2) and e^-0.5 = 0.61 (advantage -2: the
+    clip at 0.8 gives -1.6, below -1.21, so -1.6 is kept): policy loss -(1.2 - 1.6) / 2 = 0.2;
+    value loss ((1 - 0)^2 + (2 - 4)^2) / 2 = 2.5; entropy 0.3: loss 0.2 + 0.5 * 2.5 - 0.1 * 0.3."""
+    loss, info = rl2.ppo_loss(jnp.array([0.5, -0.5]), jnp.zeros(2), jnp.array([1.0, -2.0]), jnp.array([1.0, 2.0]), jnp.array([0.0, 4.0]),
+                              jnp.array([0.3, 0.3]), 0.2, 0.5, 0.1)  # fmt: skip
+    np.testing.assert_allclose(float(info["policy_loss"]), 0.2, rtol=1e-6)
+    np.testing.assert_allclose(float(info["value_loss"]), 2.5, rtol=1e-6)
+    np.testing.assert_allclose(float(loss), 0.2 + 1.25 - 0.03, rtol=1e-6)
+    assert float(info["clip_fraction"]) == 1.0

@@ -9,7 +9,9 @@ task variable; the policy and value heads read the core's features.
 
 :func:`trial_clock` is the bookkeeping of the vmapped envs (which episode of its trial each env
 is in, and where a new trial, with a new task, starts); :func:`unroll` runs the core over a
-time-major sequence, for the rollout and for the loss over stored sequences alike.
+time-major sequence, for the rollout and for the loss over stored sequences alike.  RL2 learns
+by recurrent PPO (``docs/choices.md``, "Baselines"): :func:`trial_advantages` (GAE whose return
+is the trial's) and :func:`ppo_loss`.
 """
 
 from __future__ import annotations
@@ -67,3 +69,35 @@ def unroll(core: RecurrentCore, params: dict, h0: jax.Array, inputs: StepInput) 
         return h, y
 
     return jax.lax.scan(step, h0, inputs)
+
+
+def trial_advantages(reward: jax.Array, value: jax.Array, last_value: jax.Array, trial_end: jax.Array, gamma: float, lam: float
+                     ) -> tuple[jax.Array, jax.Array]:  # fmt: skip
+    """Generalised advantage estimates over a time-major rollout (``(T, ...)``) whose return is
+    the trial's: ``delta_t = r_t + gamma V_{t+1} (1 - e_t) - V_t`` and ``A_t = delta_t + gamma
+    lam (1 - e_t) A_{t+1}``, ``e_t`` 1 where step ``t`` ended a trial (an episode that ends
+    inside a trial does not end the return: the next episode's start is the next state of the
+    same trial).  ``last_value``: ``V`` of the state after the rollout.  Returns ``(A, A + V)``."""
+    next_value = jnp.concatenate([value[1:], last_value[None]], axis=0)
+    keep = 1.0 - trial_end.astype(jnp.float32)
+    delta = reward + gamma * next_value * keep - value
+
+    def back(adv, x):
+        d, k = x
+        adv = d + gamma * lam * k * adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(back, jnp.zeros_like(last_value), (delta, keep), reverse=True)
+    return adv, adv + value
+
+
+def ppo_loss(logp: jax.Array, old_logp: jax.Array, advantage: jax.Array, value: jax.Array, ret: jax.Array, entropy: jax.Array,
+             clip: float, value_coef: float, entropy_coef: float) -> tuple[jax.Array, dict]:  # fmt: skip
+    """PPO's clipped objective (Schulman et al. 2017, eq. 7) with a value loss and an entropy
+    bonus: ``-E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)] + c_v E[(V - R)^2] - c_e E[H]``,
+    ``rho = exp(logp - old_logp)``."""
+    ratio = jnp.exp(logp - old_logp)
+    surrogate = jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * advantage)
+    policy, value_loss, ent = -jnp.mean(surrogate), jnp.mean((value - ret) ** 2), jnp.mean(entropy)
+    loss = policy + value_coef * value_loss - entropy_coef * ent
+    return loss, {"policy_loss": policy, "value_loss": value_loss, "entropy": ent, "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > clip)}
