@@ -314,3 +314,57 @@ def test_ppo_loss_clips_the_ratio_by_hand():
     np.testing.assert_allclose(float(info["value_loss"]), 2.5, rtol=1e-6)
     np.testing.assert_allclose(float(loss), 0.2 + 1.25 - 0.03, rtol=1e-6)
     assert float(info["clip_fraction"]) == 1.0
+
+
+def _rl2_program(**kw):
+    import envs
+    from remap_jax.config import RL2Config, env_config
+    from remap_jax.env_train import tracking_metrics
+
+    env_cfg = env_config("simplified", horizon=5)
+    cfg = RL2Config(
+        **{"env": env_cfg, "num_envs": 4, "hidden": 8, "head_hidden": (8,), "rollout_len": 24, "epochs": 2, "minibatches": 2, **kw}
+    )
+    env = envs.make_from_config(env_cfg)
+    return cfg, rl2.make_train(lambda n: envs.wrap(env, n, auto_reset=False), cfg, tracking_metrics)
+
+
+def test_rl2_rollout_keeps_a_task_for_a_trial_and_replays_to_its_own_values():
+    """24 steps of 4 envs, episodes of 5 steps, trials of 2 episodes: a trial ends at every
+    second episode end (steps 9 and 19), the task changes only right after one and holds
+    across the episode end inside a trial, and the env runs the trial's task; the rollout's
+    values and log-probabilities are those of the network unrolled again from the rollout's
+    first hidden state over the stored inputs (what the PPO loss recomputes)."""
+    _, prog = _rl2_program()
+    st = jax.jit(prog.init)(jax.random.PRNGKey(0))
+    h0 = st.h
+    st, traj = jax.jit(prog.rollout)(st)
+    ends = np.asarray(traj["trial_end"])
+    assert [t for t in range(24) if ends[t].all()] == [9, 19] and not ends[[t for t in range(24) if t not in (9, 19)]].any()
+    target = np.asarray(traj["target"])
+    changed = [t for t in range(1, 24) if (target[t] != target[t - 1]).any()]
+    assert changed and set(changed) <= {10, 20} and (target[4] == target[5]).all() and (target[14] == target[15]).all()
+    np.testing.assert_array_equal(np.asarray(st.env_state.info["target"]), np.asarray(st.task.target))
+    _, (mean, log_std, value) = jax.lax.scan(lambda h, inp: prog.net.apply(st.params, h, inp), h0, traj["inp"])
+    np.testing.assert_allclose(np.asarray(value), np.asarray(traj["value"]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(rl2.gaussian_logp(traj["action"], mean, log_std)), np.asarray(traj["logp"]), rtol=1e-5, atol=1e-5)
+    assert np.asarray(traj["inp"].trial_start)[[0, 10, 20]].all()
+
+
+def test_rl2_update_steps_ppo_and_counts():
+    """Two updates: every metric finite, every parameter moved (the core, both heads, the
+    log-std), env steps and updates counted (2 x 24 x 4)."""
+    _, prog = _rl2_program()
+    st = jax.jit(prog.init)(jax.random.PRNGKey(1))
+    first = st.params
+    update = jax.jit(prog.update)
+    for _ in range(2):
+        st, m = update(st)
+    assert int(st.env_steps) == 2 * 24 * 4 and int(st.updates) == 2
+    assert all(np.isfinite(float(v)) for v in m.values()) and {"policy_loss", "value_loss", "tracking_error", "reward"} <= set(m)
+    assert 0.0 <= float(m["clip_fraction"]) <= 1.0
+    moved = [
+        np.max(np.abs(np.asarray(a) - np.asarray(b)))
+        for a, b in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(st.params), strict=True)
+    ]
+    assert min(moved) > 0

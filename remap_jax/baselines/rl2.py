@@ -16,11 +16,22 @@ is the trial's) and :func:`ppo_loss`.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
+
+import envs._quiet  # noqa: F401  (before brax: its and mujoco.mjx's import-time noise)
+
+# isort: split
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import optax
+from brax.envs.base import Env, State
+
+from envs import tasks as T
+from remap_jax.config import RL2Config, validate
+from remap_jax.sac.networks import MLP
 
 
 class StepInput(NamedTuple):
@@ -101,3 +112,140 @@ def ppo_loss(logp: jax.Array, old_logp: jax.Array, advantage: jax.Array, value: 
     policy, value_loss, ent = -jnp.mean(surrogate), jnp.mean((value - ret) ** 2), jnp.mean(entropy)
     loss = policy + value_coef * value_loss - entropy_coef * ent
     return loss, {"policy_loss": policy, "value_loss": value_loss, "entropy": ent, "clip_fraction": jnp.mean(jnp.abs(ratio - 1.0) > clip)}
+
+
+class RL2Net(nn.Module):
+    """The core and its heads: ``(h, StepInput) -> (h', (mean, log_std, value))``, a diagonal
+    Gaussian policy (a learned state-independent log-std; actions clipped to [-1, 1] by the
+    loop) and a value over the core's features."""
+
+    hidden: int
+    act_size: int
+    head_hidden: Sequence[int] = (256,)
+
+    @nn.compact
+    def __call__(self, h: jax.Array, inp: StepInput) -> tuple[jax.Array, tuple[jax.Array, jax.Array, jax.Array]]:
+        h, y = RecurrentCore(self.hidden)(h, inp)
+        mean = MLP(tuple(self.head_hidden), self.act_size)(y)
+        value = MLP(tuple(self.head_hidden), 1)(y)[..., 0]
+        log_std = self.param("log_std", nn.initializers.zeros, (self.act_size,))
+        return h, (mean, jnp.broadcast_to(log_std, mean.shape), value)
+
+
+def gaussian_logp(a: jax.Array, mean: jax.Array, log_std: jax.Array) -> jax.Array:
+    return jnp.sum(-0.5 * ((a - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_entropy(log_std: jax.Array) -> jax.Array:
+    return jnp.sum(log_std + 0.5 * jnp.log(2.0 * jnp.pi * jnp.e), axis=-1)
+
+
+class RL2State(NamedTuple):
+    params: dict
+    opt: optax.OptState
+    env_state: State
+    h: jax.Array  # (E, hidden)
+    prev_action: jax.Array  # (E, act)
+    prev_reward: jax.Array  # (E,)
+    prev_done: jax.Array  # (E,)
+    trial_start: jax.Array  # (E,) bool: the next step starts a trial
+    episode: jax.Array  # (E,) the episode of its trial the next step is in
+    task: T.Task  # (E,) each env's trial's task
+    key: jax.Array
+    env_steps: jax.Array
+    updates: jax.Array
+
+
+class RL2Program(NamedTuple):
+    init: Callable[[jax.Array], RL2State]
+    rollout: Callable[[RL2State], tuple[RL2State, dict]]
+    update: Callable[[RL2State], tuple[RL2State, dict]]
+    net: RL2Net
+
+
+def make_train(make_stack: Callable[[int], Env], cfg: RL2Config, step_metrics: Callable[[State], dict[str, jax.Array]]) -> RL2Program:
+    """RL2 by recurrent PPO on the stack ``make_stack(num_envs)`` builds (a task env's batched
+    stack without auto-reset: this loop resets, with the trial's task inside a trial and a new
+    task at a trial's start).  ``update(state)``: a rollout of ``rollout_len`` steps per env, its
+    trial-return advantages, then ``epochs`` x ``minibatches`` PPO steps, each minibatch a set of
+    envs whose sequences are unrolled again from the rollout's first hidden state."""
+    validate(cfg)
+    stack = make_stack(cfg.num_envs)
+    E, A = cfg.num_envs, stack.action_size
+    net = RL2Net(cfg.hidden, A, cfg.head_hidden)
+    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(cfg.lr))
+    tasks_cfg = cfg.env.tasks
+
+    def step_input(st: RL2State) -> StepInput:
+        return StepInput(st.env_state.obs, st.prev_action, st.prev_reward, st.prev_done, st.trial_start)
+
+    def init(key: jax.Array) -> RL2State:
+        k_net, k_env, key = jax.random.split(key, 3)
+        s = stack.reset(k_env)
+        zf = jnp.zeros((E,))
+        st = RL2State(None, None, s, initial_hidden((E,), cfg.hidden), jnp.zeros((E, A)), zf, zf, jnp.ones((E,), bool),
+                      jnp.zeros((E,), jnp.int32), T.Task(s.info["task_id"], s.info["target"]), key, jnp.int32(0), jnp.int32(0))  # fmt: skip
+        params = net.init(k_net, st.h, step_input(st))
+        return st._replace(params=params, opt=tx.init(params))
+
+    def rollout(st: RL2State) -> tuple[RL2State, dict]:
+        def one(st, k):
+            k_a, k_r, k_t = jax.random.split(k, 3)
+            inp = step_input(st)
+            h, (mean, log_std, value) = net.apply(st.params, st.h, inp)
+            a = mean + jnp.exp(log_std) * jax.random.normal(k_a, mean.shape)
+            ns = stack.step(st.env_state, jnp.clip(a, -1.0, 1.0))
+            episode, new_trial = trial_clock(st.episode, ns.done, cfg.episodes_per_trial)
+            fresh = jax.vmap(lambda k: T.sample_task(k, tasks_cfg))(jax.random.split(k_t, E))
+            task = T.Task(jnp.where(new_trial, fresh.task_id, st.task.task_id), jnp.where(new_trial, fresh.target, st.task.target))
+            ended = ns.done > 0
+            s = jax.tree_util.tree_map(
+                lambda r, n: jnp.where(ended.reshape(-1, *[1] * (n.ndim - 1)), r, n), stack.reset_with_task(k_r, task), ns
+            )
+            out = {"inp": inp, "action": a, "logp": gaussian_logp(a, mean, log_std), "value": value, "reward": ns.reward,
+                   "trial_end": new_trial, "task_id": st.task.task_id, "target": st.task.target,
+                   **{f"m_{k}": v for k, v in step_metrics(ns).items()}}  # fmt: skip
+            st = st._replace(env_state=s, h=h, prev_action=a, prev_reward=ns.reward, prev_done=ns.done, trial_start=new_trial,
+                             episode=episode, task=task, env_steps=st.env_steps + E)  # fmt: skip
+            return st, out
+
+        k_roll, key = jax.random.split(st.key)
+        st, traj = jax.lax.scan(one, st._replace(key=key), jax.random.split(k_roll, cfg.rollout_len))
+        return st, traj
+
+    def loss_fn(params, h0, traj, adv, ret):
+        _, (mean, log_std, value) = jax.lax.scan(lambda h, inp: net.apply(params, h, inp), h0, traj["inp"])
+        logp = gaussian_logp(traj["action"], mean, log_std)
+        return ppo_loss(logp, traj["logp"], adv, value, ret, gaussian_entropy(log_std), cfg.clip, cfg.value_coef, cfg.entropy_coef)
+
+    def update(st: RL2State) -> tuple[RL2State, dict]:
+        h0 = st.h
+        st, traj = rollout(st)
+        last_value = net.apply(st.params, st.h, step_input(st))[1][2]
+        adv, ret = trial_advantages(traj["reward"], traj["value"], last_value, traj["trial_end"], cfg.gamma, cfg.gae_lambda)
+        adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+        per = E // cfg.minibatches
+        learn = {k: traj[k] for k in ("inp", "action", "logp")}
+
+        def epoch(carry, k):
+            params, opt = carry
+            order = jax.random.permutation(k, E).reshape(cfg.minibatches, per)
+
+            def minibatch(carry, idx):
+                params, opt = carry
+                take = lambda x: jnp.take(x, idx, axis=1)  # noqa: E731  (envs are axis 1 of the time-major rollout)
+                (_, info), g = jax.value_and_grad(loss_fn, has_aux=True)(
+                    params, h0[idx], jax.tree_util.tree_map(take, learn), take(adv), take(ret)
+                )
+                upd, opt = tx.update(g, opt, params)
+                return (optax.apply_updates(params, upd), opt), info
+
+            return jax.lax.scan(minibatch, (params, opt), order)
+
+        k_ep, key = jax.random.split(st.key)
+        (params, opt), info = jax.lax.scan(epoch, (st.params, st.opt), jax.random.split(k_ep, cfg.epochs))
+        metrics = {**jax.tree_util.tree_map(jnp.mean, info), "reward": jnp.mean(traj["reward"]),
+                   **{k[2:]: jnp.mean(v) for k, v in traj.items() if k.startswith("m_")}}  # fmt: skip
+        return st._replace(params=params, opt=opt, key=key, updates=st.updates + 1), metrics
+
+    return RL2Program(init, rollout, update, net)

@@ -51,3 +51,43 @@ class BaselineRunConfig:
     record_every: int = 8
     checkpoint_every: int = 10  # chunks
     method: str = "pearl"  # one of BASELINE_METHODS
+
+
+@dataclass(frozen=True)
+class RL2Config:
+    """RL2 on one body (:mod:`remap_jax.baselines.rl2`): recurrent PPO over trials of
+    ``episodes_per_trial`` episodes of one task."""
+
+    env: EnvConfig = field(default_factory=lambda: env_config("halfcheetah"))
+    num_envs: int = 128
+    episodes_per_trial: int = 2  # RL2's trials on its locomotion tasks
+    hidden: int = 256  # the GRU's width
+    head_hidden: tuple[int, ...] = (256,)
+    rollout_len: int = 64  # env steps per env between updates
+    epochs: int = 4  # PPO epochs per rollout
+    minibatches: int = 4  # over the envs (each keeps its whole sequence)
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    lr: float = 3e-4
+    value_coef: float = 0.5
+    entropy_coef: float = 0.0
+    max_grad_norm: float = 0.5
+
+
+def validate_rl2(cfg: RL2Config, prefix: str = "rl2") -> None:
+    validate_env(cfg.env, f"{prefix}.env")
+    for name in ("num_envs", "episodes_per_trial", "hidden", "rollout_len", "epochs", "minibatches"):
+        if not isinstance(getattr(cfg, name), int) or getattr(cfg, name) <= 0:
+            raise ConfigError(f"{prefix}.{name}", getattr(cfg, name), "an integer > 0")
+    if cfg.num_envs % cfg.minibatches:
+        raise ConfigError(f"{prefix}.minibatches", cfg.minibatches, f"a divisor of num_envs ({cfg.num_envs})")
+    if not cfg.head_hidden or any(not isinstance(h, int) or h <= 0 for h in cfg.head_hidden):
+        raise ConfigError(f"{prefix}.head_hidden", cfg.head_hidden, "one or more integers > 0")
+    for name, low, high in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0), ("clip", 0.0, 1.0), ("lr", 0.0, 1.0)):
+        v = getattr(cfg, name)
+        if not (low < v <= high) or (name == "gamma" and v >= 1.0):
+            raise ConfigError(f"{prefix}.{name}", v, f"a number in ({low:g}, {high:g}{')' if name == 'gamma' else ']'}")
+    for name in ("value_coef", "entropy_coef", "max_grad_norm"):
+        if not getattr(cfg, name) >= 0.0:
+            raise ConfigError(f"{prefix}.{name}", getattr(cfg, name), "a number >= 0")

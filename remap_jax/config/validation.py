@@ -7,7 +7,7 @@ from dataclasses import fields, is_dataclass
 from typing import Any
 
 from envs.config import ConfigError, EnvConfig, TaskConfig, validate_env, validate_tasks
-from remap_jax.config.baselines import PearlConfig, validate_pearl
+from remap_jax.config.baselines import PearlConfig, RL2Config, validate_pearl, validate_rl2
 from remap_jax.config.deploy import DeployConfig, validate_deploy
 from remap_jax.config.low_level import (
     CurriculumConfig,
@@ -35,6 +35,7 @@ _VALIDATORS = {
     DeployConfig: validate_deploy,
     PipelineConfig: validate_pipeline,
     PearlConfig: validate_pearl,
+    RL2Config: validate_rl2,
 }
 
 
