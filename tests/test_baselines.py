@@ -316,15 +316,27 @@ def test_ppo_loss_clips_the_ratio_by_hand():
     assert float(info["clip_fraction"]) == 1.0
 
 
-def _rl2_program(**kw):
+def _rl2_program(env_tasks=None, **kw):
     import envs
     from remap_jax.config import RL2Config, env_config
     from remap_jax.env_train import tracking_metrics
 
-    env_cfg = env_config("simplified", horizon=5)
-    cfg = RL2Config(
-        **{"env": env_cfg, "num_envs": 4, "hidden": 8, "head_hidden": (8,), "rollout_len": 24, "epochs": 2, "minibatches": 2, **kw}
-    )
+    if env_tasks is None:
+        env_cfg = env_config("simplified", horizon=5)
+        base = {"num_envs": 4, "hidden": 8, "head_hidden": (8,), "rollout_len": 24, "epochs": 2, "minibatches": 2}
+    else:  # the learning test's size
+        env_cfg = env_config("simplified", horizon=50, tasks=env_tasks)
+        base = {
+            "num_envs": 16,
+            "hidden": 32,
+            "head_hidden": (32,),
+            "rollout_len": 50,
+            "epochs": 4,
+            "minibatches": 2,
+            "lr": 1e-3,
+            "episodes_per_trial": 1,
+        }
+    cfg = RL2Config(**{"env": env_cfg, **base, **kw})
     env = envs.make_from_config(env_cfg)
     return cfg, rl2.make_train(lambda n: envs.wrap(env, n, auto_reset=False), cfg, tracking_metrics)
 
@@ -368,3 +380,25 @@ def test_rl2_update_steps_ppo_and_counts():
         for a, b in zip(jax.tree_util.tree_leaves(first), jax.tree_util.tree_leaves(st.params), strict=True)
     ]
     assert min(moved) > 0
+
+
+def test_rl2_learns_a_direction_it_can_only_infer_from_its_rewards():
+    """The simplified agent on velocity targets of +2 or -2 (+-0.1) m/s, the task not observed:
+    a policy without memory cannot beat a tracking error of 2 (standing still), while RL2's core
+    can read the direction off the rewards of the first steps.  Three seeds (vmapped), 800 PPO
+    updates each (16 envs, 50 steps an episode): at least two end with a training tracking error
+    below 0.6, from about 3.5-4 at the start (measured with this suite's XLA flags: 0.15 and 0.30
+    for seeds 2 and 1; seed 0 stalls near 1.1-1.9)."""
+    from remap_jax.config import TaskConfig
+
+    tasks = TaskConfig(velocity_forward=(1.9, 2.1), velocity_backward=(-2.1, -1.9), enabled=("velocity_forward", "velocity_backward"))
+    _, prog = _rl2_program(env_tasks=tasks)
+
+    @jax.jit
+    @jax.vmap
+    def run(key):
+        return jax.lax.scan(lambda s, _: prog.update(s), prog.init(key), None, length=800)[1]["tracking_error"]
+
+    te = np.asarray(run(jax.vmap(jax.random.PRNGKey)(jnp.arange(3))))
+    start, end = te[:, :5].mean(axis=1), te[:, -10:].mean(axis=1)
+    assert np.all(start > 3.0) and np.sum(end < 0.6) >= 2, (start, end)
