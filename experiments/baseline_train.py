@@ -3,9 +3,11 @@ reward ``-|target - Phi_u(s)|`` (task inference and control learned jointly on t
 
     python experiments/baseline_train.py --method pearl --agent halfcheetah --preset cpu --out runs/pearl_halfcheetah
     python experiments/baseline_train.py --method pearl --agent hopper --preset paper --out runs/pearl_hopper --resume
+    python experiments/baseline_train.py --method rl2 --agent halfcheetah --preset cpu --out runs/rl2_halfcheetah --targets paper
 
 Methods built so far: PEARL (:mod:`remap_jax.baselines.pearl`: a permutation-invariant
-product-of-Gaussians context encoder, SAC on ``(s, z)``).  The loop runs in jitted chunks,
+product-of-Gaussians context encoder, SAC on ``(s, z)``) and RL2 (:mod:`remap_jax.baselines.rl2`:
+a GRU over ``(s, a, r, done)`` carried across the episodes of a trial, recurrent PPO).  The loop runs in jitted chunks,
 writing ``metrics.jsonl`` / TensorBoard and a deterministic evaluation after each, an orbax
 checkpoint every ``--checkpoint-every`` chunks and before ``--max-wall-s`` runs out, and
 ``result.json`` at the end; ``--resume`` continues from the newest checkpoint.  A finished run
@@ -35,14 +37,19 @@ def main(argv: Sequence[str] | None = None) -> dict:
     run, cfg, ns = parse(argv, "baseline_train.py", lambda ns: baseline_preset(ns.preset, ns.method, ns.agent), add, checkpoints=True)
     if cfg.total_steps % cfg.chunk_steps:
         raise ConfigError("total_steps", cfg.total_steps, f"a multiple of chunk_steps={cfg.chunk_steps}")
+    if cfg.method == "rl2" and cfg.chunk_steps % cfg.rl2.rollout_len:
+        raise ConfigError("chunk_steps", cfg.chunk_steps, f"a multiple of rl2.rollout_len={cfg.rl2.rollout_len} (whole PPO rollouts)")
     from remap_jax.runs.baseline_train import train  # after the command line: JAX loads here
     from remap_jax.runs.deploy_eval import parse_targets
 
     result = train(cfg, run.out, run.seed, run.resume, run.max_wall_s, run.resume_step, parse_targets(ns.targets))
-    err = result["eval_tracking_error"]
-    print_summary(
-        "baseline_train.py", {**result, "of_steps": cfg.total_steps, "eval_tracking_error_final": err[-1] if err else None}, run.out
-    )
+    err = result.get("eval_tracking_error")
+    shown = {k: v for k, v in result.items() if k not in ("eval", "eval_tracking_error")}
+    if err:
+        shown["eval_tracking_error_final"] = err[-1]
+    if "eval" in result:
+        shown |= {k: result["eval"][k] for k in ("goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final")}
+    print_summary("baseline_train.py", {**shown, "of_steps": cfg.total_steps}, run.out)
     return result
 
 

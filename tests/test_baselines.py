@@ -9,6 +9,7 @@ import itertools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from remap_jax import vae as V
 from remap_jax.baselines import pearl, rl2
@@ -216,41 +217,42 @@ def test_pearl_trains_on_a_task_env_and_evaluates():
     assert np.isfinite(float(ev["return"])) and ev["tracking_error_per_step"].shape == (cfg.env.horizon,)
 
 
-def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(tmp_path):
-    """``baseline_train.py --method pearl --preset smoke`` on the simplified agent: a run stopped
+@pytest.mark.parametrize("method", ["pearl", "rl2"])
+def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method, tmp_path):
+    """``baseline_train.py --method M --preset smoke`` on the simplified agent: a run stopped
     after its first chunk (``--max-wall-s``) and resumed writes one metrics row per chunk and
-    ends with the evaluation of the run that was never stopped, number for number; bad input
-    is refused before anything is written."""
+    ends with the numbers of the run that was never stopped (its ``result.json`` and its
+    protocol ``eval.json``), number for number; ``compare.py`` reads the ``eval.json``; bad
+    input is refused before anything is written."""
     import json
 
     import baseline_train
-    import pytest
 
     from remap_jax.config import ConfigError
+    from remap_jax.runs import compare
 
-    argv = ["--method", "pearl", "--agent", "simplified", "--preset", "smoke"]
+    argv = ["--method", method, "--agent", "simplified", "--preset", "smoke"]
     whole = baseline_train.main([*argv, "--out", str(tmp_path / "whole")])
     baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--max-wall-s", "1e-6"])
     rows = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert len(rows) == 1
     resumed = baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--resume"])
-    assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * (8 + 20)
+    assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * ((8 if method == "pearl" else 0) + 20)
     rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [10, 20]
     assert json.loads((tmp_path / "cut" / "result.json").read_text()) == {k: v for k, v in whole.items() if k != "eval"}
     ev = json.loads((tmp_path / "cut" / "eval.json").read_text())  # the protocol's numbers of the finished run
     assert ev == whole["eval"]
     assert (
-        ev["method"] == "pearl" and ev["seeds"] == 2 and ev["horizon"] == 8 and len(ev["per_task"]["velocity_forward"]["mse_per_step"]) == 8
+        ev["method"] == method and ev["seeds"] == 2 and ev["horizon"] == 8 and len(ev["per_task"]["velocity_forward"]["mse_per_step"]) == 8
     )
     assert all(np.isfinite(ev[k]) for k in ("goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final"))
-    from remap_jax.runs import compare
-
     (tmp_path / "cmp").mkdir()
-    compare.compare({"PEARL (smoke)": compare.read_eval(tmp_path / "cut")}, tmp_path / "cmp")
-    assert "| PEARL (smoke) |" in (tmp_path / "cmp" / "compare.md").read_text()
-    with pytest.raises(ConfigError, match="context_len"):
-        baseline_train.main([*argv, "--out", str(tmp_path / "bad"), "--pearl.context-len", "0"])
+    compare.compare({f"{method} (smoke)": compare.read_eval(tmp_path / "cut")}, tmp_path / "cmp")
+    assert f"| {method} (smoke) |" in (tmp_path / "cmp" / "compare.md").read_text()
+    flag, value = ("--pearl.context-len", "0") if method == "pearl" else ("--rl2.minibatches", "3")  # 3 does not divide 4 envs
+    with pytest.raises(ConfigError, match=flag.split(".")[1].replace("-", "_")):
+        baseline_train.main([*argv, "--out", str(tmp_path / "bad"), flag, value])
     assert not (tmp_path / "bad").exists()
 
 
@@ -402,3 +404,34 @@ def test_rl2_learns_a_direction_it_can_only_infer_from_its_rewards():
     te = np.asarray(run(jax.vmap(jax.random.PRNGKey)(jnp.arange(3))))
     start, end = te[:, :5].mean(axis=1), te[:, -10:].mean(axis=1)
     assert np.all(start > 3.0) and np.sum(end < 0.6) >= 2, (start, end)
+
+
+def test_rl2_protocol_records_the_trials_last_episode_as_a_plain_loop_does():
+    """``rl2.make_eval`` against a plain loop: per env a trial of two 6-step episodes of its task
+    (the mean action, the hidden state and the previous step carried into the second episode,
+    whose first input says the previous episode ended), records every 3 steps of the second
+    episode only."""
+    import envs
+    from envs import tasks as T
+
+    cfg, prog = _rl2_program()
+    params = jax.jit(prog.init)(jax.random.PRNGKey(5)).params
+    task = T.Task(jnp.arange(4, dtype=jnp.int32), jnp.array([2.0, -3.0, 1.5, -1.0]))
+    key = jax.random.PRNGKey(6)
+    rec = rl2.make_eval(cfg, 4, 2, 3)(params, key, task)
+    assert rec["sq_error"].shape == (4, 2) and rec["fall_step"].tolist() == [-1] * 4
+
+    stack = envs.wrap(envs.make_from_config(dataclasses.replace(cfg.env, horizon=7)), 4, horizon=7, auto_reset=False)
+    h, pa, pr, pd = rl2.initial_hidden((4,), cfg.hidden), jnp.zeros((4, stack.action_size)), jnp.zeros(4), jnp.zeros(4)
+    errors = []
+    for e, k in enumerate(jax.random.split(key, cfg.episodes_per_trial)):
+        s = stack.reset_with_task(k, task)
+        for t in range(6):
+            start = jnp.full((4,), e == 0 and t == 0)
+            h, (mean, _, _) = prog.net.apply(params, h, rl2.StepInput(s.obs, pa, pr, pd, start))
+            s = stack.step(s, jnp.clip(mean, -1.0, 1.0))
+            pa, pr, pd = mean, s.reward, jnp.ones(4) if t == 5 else s.done
+            x, vx = stack.abstract_state(s)
+            if e == cfg.episodes_per_trial - 1 and t % 3 == 2:
+                errors.append(np.asarray((task.target - jnp.where(jnp.arange(4) >= 2, vx, x)) ** 2))
+    np.testing.assert_allclose(np.asarray(rec["sq_error"]), np.stack(errors, axis=1), rtol=1e-5, atol=1e-6)

@@ -16,10 +16,11 @@ is the trial's) and :func:`ppo_loss`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
-import envs._quiet  # noqa: F401  (before brax: its and mujoco.mjx's import-time noise)
+import envs._quiet  # (before brax: its and mujoco.mjx's import-time noise)
 
 # isort: split
 
@@ -29,6 +30,7 @@ import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
 
+import envs
 from envs import tasks as T
 from remap_jax.config import RL2Config, validate
 from remap_jax.sac.networks import MLP
@@ -249,3 +251,53 @@ def make_train(make_stack: Callable[[int], Env], cfg: RL2Config, step_metrics: C
         return st._replace(params=params, opt=opt, key=key, updates=st.updates + 1), metrics
 
     return RL2Program(init, rollout, update, net)
+
+
+def make_eval(cfg: RL2Config, episodes: int, records: int, record_every: int) -> Callable[[dict, jax.Array, T.Task], dict]:
+    """RL2 scored as the deployment protocol scores ReMAP: ``run(params, key, task)`` plays, per
+    task of ``task`` (``episodes`` of them), one trial of ``episodes_per_trial`` episodes of
+    ``records x record_every`` env steps with the mean action, the hidden state carried across
+    them, and records the last episode's squared error ``(target - Phi_u(s))^2`` every
+    ``record_every`` steps (the earlier episodes are the trial's adaptation, as ReMAP's
+    adaptation episodes are its).  A body that falls stays where it fell.  Returns
+    :func:`remap_jax.deploy.summarize`'s records."""
+    validate(cfg)
+    steps = records * record_every
+    body = envs.make_from_config(dataclasses.replace(cfg.env, horizon=steps + 1))
+    stack = envs.wrap(body, episodes, horizon=steps + 1, auto_reset=False)
+    net = RL2Net(cfg.hidden, body.action_size, cfg.head_hidden)
+
+    def run(params: dict, key: jax.Array, task: T.Task) -> dict:
+        def episode(carry, k):
+            h, prev_a, prev_r, first = carry
+            s0 = stack.reset_with_task(k, task)
+            zf = jnp.zeros((episodes,))
+
+            def one(c, t):
+                s, h, pa, pr, pd, start, alive, fall = c
+                h, (mean, _, _) = net.apply(params, h, StepInput(s.obs, pa, pr, pd, start))
+                ns = stack.step(s, jnp.clip(mean, -1.0, 1.0))
+                moving = alive > 0
+                fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
+                s = jax.tree_util.tree_map(lambda n, o: jnp.where(moving.reshape(-1, *[1] * (n.ndim - 1)), n, o), ns, s)
+                x, vx = stack.abstract_state(s)
+                sq = (task.target - T.task_quantity(x, vx, task.task_id)) ** 2
+                done = jnp.where(t == steps - 1, 1.0, ns.done * moving)  # the episode's end is a done for the next episode's input
+                c = (s, h, mean, ns.reward, done, jnp.zeros_like(start), jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall))
+                return c, sq
+
+            c0 = (s0, h, prev_a, prev_r, jnp.where(first, 0.0, 1.0) * jnp.ones_like(zf), jnp.full((episodes,), first), jnp.ones_like(zf),
+                  jnp.full((episodes,), -1, jnp.int32))  # fmt: skip
+            (_, h, a, r, _, _, _, fall), sq = jax.lax.scan(one, c0, jnp.arange(steps))
+            return (h, a, r, jnp.asarray(False)), (sq[record_every - 1 :: record_every].T, fall)
+
+        carry = (
+            initial_hidden((episodes,), cfg.hidden),
+            jnp.zeros((episodes, body.action_size)),
+            jnp.zeros((episodes,)),
+            jnp.asarray(True),
+        )
+        _, (sq, fall) = jax.lax.scan(episode, carry, jax.random.split(key, cfg.episodes_per_trial))
+        return {"sq_error": sq[-1], "fall_step": fall[-1], "task_id": task.task_id, "target": task.target}
+
+    return run

@@ -34,25 +34,6 @@ def validate_pearl(cfg: PearlConfig, prefix: str = "pearl") -> None:
         raise ConfigError(f"{prefix}.sac.replay_size", cfg.sac.replay_size, f"a multiple of sac.num_envs ({cfg.sac.num_envs})")
 
 
-BASELINE_METHODS: tuple[str, ...] = ("pearl",)  # built so far; RL2, CEMRL and MELTS are to come (docs/choices.md, "Baselines")
-
-
-@dataclass(frozen=True)
-class BaselineRunConfig:
-    """A baseline trained on one body (``baseline_train.py``): the method's config, how long, and
-    how it is scored: ``deploy``'s seeds, episodes per task and records (its high-level steps),
-    a record every ``record_every`` env steps (the shared time axis: a ReMAP record is a stride
-    of the deployment, about 8 env steps)."""
-
-    pearl: PearlConfig
-    total_steps: int  # vectorized env steps after the prefill
-    chunk_steps: int
-    deploy: DeployConfig = field(default_factory=DeployConfig)
-    record_every: int = 8
-    checkpoint_every: int = 10  # chunks
-    method: str = "pearl"  # one of BASELINE_METHODS
-
-
 @dataclass(frozen=True)
 class RL2Config:
     """RL2 on one body (:mod:`remap_jax.baselines.rl2`): recurrent PPO over trials of
@@ -91,3 +72,24 @@ def validate_rl2(cfg: RL2Config, prefix: str = "rl2") -> None:
     for name in ("value_coef", "entropy_coef", "max_grad_norm"):
         if not getattr(cfg, name) >= 0.0:
             raise ConfigError(f"{prefix}.{name}", getattr(cfg, name), "a number >= 0")
+
+
+BASELINE_METHODS: tuple[str, ...] = ("pearl", "rl2")  # built so far; CEMRL and MELTS are to come (docs/choices.md, "Baselines")
+
+
+@dataclass(frozen=True)
+class BaselineRunConfig:
+    """A baseline trained on one body (``baseline_train.py``): the methods' configs (``method``
+    picks one; the other is not used), how long, and
+    how it is scored: ``deploy``'s seeds, episodes per task and records (its high-level steps),
+    a record every ``record_every`` env steps (the shared time axis: a ReMAP record is a stride
+    of the deployment, about 8 env steps)."""
+
+    pearl: PearlConfig
+    rl2: RL2Config
+    total_steps: int  # vectorized env steps (after PEARL's prefill; RL2: a multiple of rl2.rollout_len, its updates' rollouts)
+    chunk_steps: int
+    deploy: DeployConfig = field(default_factory=DeployConfig)
+    record_every: int = 8
+    checkpoint_every: int = 10  # chunks
+    method: str = "pearl"  # one of BASELINE_METHODS

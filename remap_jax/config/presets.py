@@ -7,7 +7,7 @@ import dataclasses
 from collections.abc import Sequence
 
 from envs.config import BODIES, ConfigError, _one_of, env_config
-from remap_jax.config.baselines import BASELINE_METHODS, BaselineRunConfig, PearlConfig
+from remap_jax.config.baselines import BASELINE_METHODS, BaselineRunConfig, PearlConfig, RL2Config
 from remap_jax.config.common import PAPER_ENV_STEPS, PRESETS
 from remap_jax.config.deploy import LEAKS, PROTOCOLS, DeployConfig
 from remap_jax.config.low_level import (
@@ -324,15 +324,20 @@ def sac_run_preset(name: str, env: str, reward: str = "task") -> SACRunConfig:
 def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
     """``baseline_train.py``'s config for a preset, a method and a body (or the simplified
     agent): the env and learner of :func:`sac_run_preset` at ``smoke`` and ``cpu``; at ``paper``
-    PEARL's own settings (three hidden layers of 300, batch 256, a latent of 5) on 128 envs;
-    scored at :func:`deploy_preset`'s size."""
+    PEARL's own settings (three hidden layers of 300, batch 256, a latent of 5) on 128 envs, RL2
+    on 1024 envs (a GRU of 256, PPO over rollouts of 50 steps); scored at :func:`deploy_preset`'s
+    size."""
     _one_of("method", method, BASELINE_METHODS)
     base = sac_run_preset(name, env)
     sac, ctx = {
         "smoke": (base.sac, dict(latent_dim=2, context_len=8, encoder_hidden=(32,))),
         "cpu": (base.sac, dict(latent_dim=5, context_len=32, encoder_hidden=(64, 64))),
     }.get(name, (dataclasses.replace(base.sac, hidden=(300, 300, 300), batch_size=256), dict(latent_dim=5, context_len=32)))
-    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), base.total_steps, base.chunk_steps, deploy_preset(name), method=method)
+    rl2 = {
+        "smoke": RL2Config(base.env, num_envs=4, hidden=16, head_hidden=(16,), rollout_len=10, epochs=1, minibatches=2),
+        "cpu": RL2Config(base.env, num_envs=16, hidden=64, head_hidden=(64,), rollout_len=100, minibatches=2),
+    }.get(name, RL2Config(base.env, num_envs=1024, rollout_len=50, minibatches=8))
+    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), rl2, base.total_steps, base.chunk_steps, deploy_preset(name), method=method)
 
 
 def sweep_preset(name: str, env: str) -> SweepConfig:
