@@ -39,6 +39,7 @@ from brax.envs.base import Env, State
 
 import envs
 from envs import tasks as T
+from envs.wrappers import select
 from remap_jax import replay
 from remap_jax import vae as V
 from remap_jax.config import PearlConfig, SACConfig, validate
@@ -310,14 +311,14 @@ def make_eval(cfg: PearlConfig, episodes: int, records: int, record_every: int) 
         s0 = stack.reset_with_task(key, task)
 
         def one(carry, t):
-            s, ctx, mask, alive, fall_step = carry
+            s0, ctx, mask, alive, fall_step = carry
             z, _ = learner.posterior(state, ctx, mask)
-            a = learner.act_deterministic(state, s.obs, z)
-            ns = stack.step(s, a)
+            a = learner.act_deterministic(state, s0.obs, z)
+            ns = stack.step(s0, a)
             moving = alive > 0
             fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
-            s = jax.tree_util.tree_map(lambda new, old: jnp.where(moving.reshape(-1, *[1] * (new.ndim - 1)), new, old), ns, s)
-            ctx, mask = V.push(ctx, mask, transition_rows(carry[0].obs, a, ns.reward, ns.obs))
+            s = select(moving, ns, s0)  # a fallen body stays where it fell
+            ctx, mask = V.push(ctx, mask, transition_rows(s0.obs, a, ns.reward, ns.obs))
             x, vx = stack.abstract_state(s)
             q = T.task_quantity(x, vx, task.task_id)
             carry = (s, ctx, mask, jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall_step))

@@ -32,6 +32,7 @@ from brax.envs.base import Env, State
 
 import envs
 from envs import tasks as T
+from envs.wrappers import select
 from remap_jax.config import RL2Config, validate
 from remap_jax.sac.networks import MLP
 
@@ -201,9 +202,7 @@ def make_train(make_stack: Callable[[int], Env], cfg: RL2Config, step_metrics: C
             fresh = jax.vmap(lambda k: T.sample_task(k, tasks_cfg))(jax.random.split(k_t, E))
             task = T.Task(jnp.where(new_trial, fresh.task_id, st.task.task_id), jnp.where(new_trial, fresh.target, st.task.target))
             ended = ns.done > 0
-            s = jax.tree_util.tree_map(
-                lambda r, n: jnp.where(ended.reshape(-1, *[1] * (n.ndim - 1)), r, n), stack.reset_with_task(k_r, task), ns
-            )
+            s = select(ended, stack.reset_with_task(k_r, task), ns)
             out = {"inp": inp, "action": a, "logp": gaussian_logp(a, mean, log_std), "value": value, "reward": ns.reward,
                    "trial_end": new_trial, "task_id": st.task.task_id, "target": st.task.target,
                    **{f"m_{k}": v for k, v in step_metrics(ns).items()}}  # fmt: skip
@@ -279,7 +278,7 @@ def make_eval(cfg: RL2Config, episodes: int, records: int, record_every: int) ->
                 ns = stack.step(s, jnp.clip(mean, -1.0, 1.0))
                 moving = alive > 0
                 fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
-                s = jax.tree_util.tree_map(lambda n, o: jnp.where(moving.reshape(-1, *[1] * (n.ndim - 1)), n, o), ns, s)
+                s = select(moving, ns, s)  # a fallen body stays where it fell
                 x, vx = stack.abstract_state(s)
                 sq = (task.target - T.task_quantity(x, vx, task.task_id)) ** 2
                 done = jnp.where(t == steps - 1, 1.0, ns.done * moving)  # the episode's end is a done for the next episode's input
