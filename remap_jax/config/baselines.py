@@ -80,14 +80,14 @@ BASELINE_METHODS: tuple[str, ...] = ("pearl", "rl2")  # built so far; CEMRL and 
 @dataclass(frozen=True)
 class BaselineRunConfig:
     """A baseline trained on one body (``baseline_train.py``): the methods' configs (``method``
-    picks one; the other is not used), how long, and
-    how it is scored: ``deploy``'s seeds, episodes per task and records (its high-level steps),
-    a record every ``record_every`` env steps (the shared time axis: a ReMAP record is a stride
-    of the deployment, about 8 env steps)."""
+    picks one; the other is not used), how long, and how it is scored: ``deploy``'s seeds,
+    episodes per task and records (its high-level steps), a record every ``record_every`` env
+    steps (the shared time axis: a ReMAP record is a stride of the deployment, about 8 env
+    steps)."""
 
     pearl: PearlConfig
     rl2: RL2Config
-    total_steps: int  # vectorized env steps (after PEARL's prefill; RL2: a multiple of rl2.rollout_len, its updates' rollouts)
+    total_steps: int  # vectorized env steps (after PEARL's prefill; for RL2 chunk_steps is a multiple of rl2.rollout_len)
     chunk_steps: int
     deploy: DeployConfig = field(default_factory=DeployConfig)
     record_every: int = 8
