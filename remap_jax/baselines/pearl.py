@@ -23,11 +23,10 @@ without a gradient into the encoder.
 
 from __future__ import annotations
 
-import envs._quiet  # (before brax: its and mujoco.mjx's import-time noise)
+import envs._quiet  # noqa: F401  (before brax: its and mujoco.mjx's import-time noise)
 
 # isort: split
 
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
@@ -37,11 +36,10 @@ import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
 
-import envs
 from envs import tasks as T
-from envs.wrappers import select
 from remap_jax import replay
 from remap_jax import vae as V
+from remap_jax.baselines.scoring import records_of, scored_step, scoring_stack
 from remap_jax.config import PearlConfig, SACConfig, validate
 from remap_jax.hparams import PearlStageHParams
 from remap_jax.sac import losses as L
@@ -302,32 +300,23 @@ def make_eval(cfg: PearlConfig, episodes: int, records: int, record_every: int) 
     ``sq_error (E, records)``, ``fall_step (E,)`` (-1: it did not fall), ``task_id``, ``target``."""
     validate(cfg)
     steps = records * record_every
-    body = envs.make_from_config(dataclasses.replace(cfg.env, horizon=steps + 1))
-    stack = envs.wrap(body, episodes, horizon=steps + 1, auto_reset=False)
+    body, stack = scoring_stack(cfg.env, episodes, steps)
     learner = make_learner(body.observation_size, body.action_size, cfg.latent_dim, cfg.sac, cfg.encoder_hidden)
     width = 2 * body.observation_size + body.action_size + 1
 
     def run(state: PearlState, key: jax.Array, task: T.Task) -> dict:
-        s0 = stack.reset_with_task(key, task)
-
         def one(carry, t):
-            s0, ctx, mask, alive, fall_step = carry
+            s, ctx, mask, alive, fall_step = carry
             z, _ = learner.posterior(state, ctx, mask)
-            a = learner.act_deterministic(state, s0.obs, z)
-            ns = stack.step(s0, a)
-            moving = alive > 0
-            fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
-            s = select(moving, ns, s0)  # a fallen body stays where it fell
-            ctx, mask = V.push(ctx, mask, transition_rows(s0.obs, a, ns.reward, ns.obs))
-            x, vx = stack.abstract_state(s)
-            q = T.task_quantity(x, vx, task.task_id)
-            carry = (s, ctx, mask, jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall_step))
-            return carry, (task.target - q) ** 2
+            a = learner.act_deterministic(state, s.obs, z)
+            ns = stack.step(s, a)
+            ctx, mask = V.push(ctx, mask, transition_rows(s.obs, a, ns.reward, ns.obs))
+            s, alive, fall_step, sq = scored_step(stack, task, s, ns, alive, fall_step, t)
+            return (s, ctx, mask, alive, fall_step), sq
 
-        carry = (s0, jnp.zeros((episodes, cfg.context_len, width)), jnp.zeros((episodes, cfg.context_len)), jnp.ones(episodes),
-                 jnp.full((episodes,), -1, jnp.int32))  # fmt: skip
+        carry = (stack.reset_with_task(key, task), jnp.zeros((episodes, cfg.context_len, width)), jnp.zeros((episodes, cfg.context_len)),
+                 jnp.ones(episodes), jnp.full((episodes,), -1, jnp.int32))  # fmt: skip
         (_, _, _, _, fall_step), sq = jax.lax.scan(one, carry, jnp.arange(steps))
-        sq = sq[record_every - 1 :: record_every].T  # (E, records): the error at the end of each record's env steps
-        return {"sq_error": sq, "fall_step": fall_step, "task_id": task.task_id, "target": task.target}
+        return {"sq_error": records_of(sq, record_every), "fall_step": fall_step, "task_id": task.task_id, "target": task.target}
 
     return run

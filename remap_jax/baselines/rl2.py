@@ -16,11 +16,10 @@ is the trial's) and :func:`ppo_loss`.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
-import envs._quiet  # (before brax: its and mujoco.mjx's import-time noise)
+import envs._quiet  # noqa: F401  (before brax: its and mujoco.mjx's import-time noise)
 
 # isort: split
 
@@ -30,9 +29,9 @@ import jax.numpy as jnp
 import optax
 from brax.envs.base import Env, State
 
-import envs
 from envs import tasks as T
 from envs.wrappers import select
+from remap_jax.baselines.scoring import records_of, scored_step, scoring_stack
 from remap_jax.config import RL2Config, validate
 from remap_jax.sac.networks import MLP
 
@@ -262,8 +261,7 @@ def make_eval(cfg: RL2Config, episodes: int, records: int, record_every: int) ->
     :func:`remap_jax.deploy.summarize`'s records."""
     validate(cfg)
     steps = records * record_every
-    body = envs.make_from_config(dataclasses.replace(cfg.env, horizon=steps + 1))
-    stack = envs.wrap(body, episodes, horizon=steps + 1, auto_reset=False)
+    body, stack = scoring_stack(cfg.env, episodes, steps)
     net = RL2Net(cfg.hidden, body.action_size, cfg.head_hidden)
 
     def run(params: dict, key: jax.Array, task: T.Task) -> dict:
@@ -276,19 +274,14 @@ def make_eval(cfg: RL2Config, episodes: int, records: int, record_every: int) ->
                 s, h, pa, pr, pd, start, alive, fall = c
                 h, (mean, _, _) = net.apply(params, h, StepInput(s.obs, pa, pr, pd, start))
                 ns = stack.step(s, jnp.clip(mean, -1.0, 1.0))
-                moving = alive > 0
-                fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
-                s = select(moving, ns, s)  # a fallen body stays where it fell
-                x, vx = stack.abstract_state(s)
-                sq = (task.target - T.task_quantity(x, vx, task.task_id)) ** 2
-                done = jnp.where(t == steps - 1, 1.0, ns.done * moving)  # the episode's end is a done for the next episode's input
-                c = (s, h, mean, ns.reward, done, jnp.zeros_like(start), jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall))
-                return c, sq
+                done = jnp.where(t == steps - 1, 1.0, ns.done * (alive > 0))  # the episode's end is a done for the next episode's input
+                s, alive, fall, sq = scored_step(stack, task, s, ns, alive, fall, t)
+                return (s, h, mean, ns.reward, done, jnp.zeros_like(start), alive, fall), sq
 
             c0 = (s0, h, prev_a, prev_r, jnp.where(first, 0.0, 1.0) * jnp.ones_like(zf), jnp.full((episodes,), first), jnp.ones_like(zf),
                   jnp.full((episodes,), -1, jnp.int32))  # fmt: skip
             (_, h, a, r, _, _, _, fall), sq = jax.lax.scan(one, c0, jnp.arange(steps))
-            return (h, a, r, jnp.asarray(False)), (sq[record_every - 1 :: record_every].T, fall)
+            return (h, a, r, jnp.asarray(False)), (records_of(sq, record_every), fall)
 
         carry = (
             initial_hidden((episodes,), cfg.hidden),
