@@ -4,10 +4,14 @@ reward ``-|target - Phi_u(s)|`` (task inference and control learned jointly on t
     python experiments/baseline_train.py --method pearl --agent halfcheetah --preset cpu --out runs/pearl_halfcheetah
     python experiments/baseline_train.py --method pearl --agent hopper --preset paper --out runs/pearl_hopper --resume
     python experiments/baseline_train.py --method rl2 --agent halfcheetah --preset cpu --out runs/rl2_halfcheetah --targets paper
+    python experiments/baseline_train.py --method melts --agent walker2d --preset paper --out runs/melts_walker2d
 
-Methods built so far: PEARL (:mod:`remap_jax.baselines.pearl`: a permutation-invariant
-product-of-Gaussians context encoder, SAC on ``(s, z)``) and RL2 (:mod:`remap_jax.baselines.rl2`:
-a GRU over ``(s, a, r, done)`` carried across the episodes of a trial, recurrent PPO).  The loop runs in jitted chunks,
+The methods: PEARL (:mod:`remap_jax.baselines.pearl`: a permutation-invariant product-of-Gaussians
+context encoder, SAC on ``(s, z)``), RL2 (:mod:`remap_jax.baselines.rl2`: a GRU over
+``(s, a, r, done)`` carried across the episodes of a trial, recurrent PPO), and CEMRL and MELTS
+(:mod:`remap_jax.baselines.latent`: the meta stage's GRU encoder, decoder and mixture prior,
+a Gaussian mixture of one component per task or the DPMM, trained on the body, SAC on
+``(s, z)``).  The loop runs in jitted chunks,
 writing ``metrics.jsonl`` / TensorBoard and a deterministic evaluation after each, an orbax
 checkpoint every ``--checkpoint-every`` chunks and before ``--max-wall-s`` runs out, and
 ``result.json`` at the end; ``--resume`` continues from the newest checkpoint.  A finished run
@@ -23,7 +27,7 @@ from collections.abc import Sequence
 
 # only the command line's modules here (no JAX): --help and bad input answer before JAX loads
 from remap_jax.cli import main_guard, parse, print_summary
-from remap_jax.config import ALL_ENVS, BASELINE_METHODS, ConfigError, baseline_preset
+from remap_jax.config import ALL_ENVS, BASELINE_METHODS, baseline_preset
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -35,10 +39,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
         )
 
     run, cfg, ns = parse(argv, "baseline_train.py", lambda ns: baseline_preset(ns.preset, ns.method, ns.agent), add, checkpoints=True)
-    if cfg.total_steps % cfg.chunk_steps:
-        raise ConfigError("total_steps", cfg.total_steps, f"a multiple of chunk_steps={cfg.chunk_steps}")
-    if cfg.method == "rl2" and cfg.chunk_steps % cfg.rl2.rollout_len:
-        raise ConfigError("chunk_steps", cfg.chunk_steps, f"a multiple of rl2.rollout_len={cfg.rl2.rollout_len} (whole PPO rollouts)")
     from remap_jax.runs.baseline_train import train  # after the command line: JAX loads here
     from remap_jax.runs.deploy_eval import parse_targets
 

@@ -175,13 +175,16 @@ def prior_kl(mean: jax.Array, logvar: jax.Array, state: dpmm.DPMMState, fitted: 
 
 def inference_loss(params, vae: VAE, batch: dict, state: dpmm.DPMMState, fitted: jax.Array, hp: MetaHParams, key: jax.Array):
     """``L_I = L_rec + beta_KL * KL`` on a batch of replay rows (``ctx, mask, action, obs,
-    next_obs, reward, task_id``, and ``target_unit`` for a target head).  With ``batch["episode"]``
+    next_obs, reward, task_id``, ``target_unit`` for a target head, and an optional ``weight``
+    of each row in ``L_rec``).  With ``batch["episode"]``
     (``MetaConfig.reconstruction = "episode"``: ``obs, action, reward, next_obs`` of shape
     ``(B, k, ...)`` and their ``weight``, from :func:`remap_jax.meta.episode_rows`) each window's
     ``z`` decodes those ``k`` transitions of its episode in place of the row's own."""
     if "episode" not in batch:
         (mean, logvar, _), pred = vae.apply(params, batch["ctx"], batch["mask"], batch["action"], batch["obs"], key)
-        rec, info = reconstruction_loss(pred, batch["next_obs"], batch["reward"], batch["task_id"], hp, batch.get("target_unit"))
+        rec, info = reconstruction_loss(
+            pred, batch["next_obs"], batch["reward"], batch["task_id"], hp, batch.get("target_unit"), batch.get("weight")
+        )
     else:
         ep = batch["episode"]
         mean, logvar = vae.apply(params, batch["ctx"], batch["mask"], method=VAE.encode)

@@ -1,5 +1,6 @@
 """The baselines' own parts (remap_jax/baselines/): PEARL's product of Gaussians and context
-encoder, RL2's trial clock and recurrent core."""
+encoder, the context methods' loop and scorer (PEARL, CEMRL, MELTS), CEMRL's task inference and
+prior, RL2's trial clock and recurrent core; every method's run through ``baseline_train.py``."""
 
 from __future__ import annotations
 
@@ -159,30 +160,112 @@ def test_pearl_learns_a_task_it_can_only_infer_from_its_context():
     assert np.linalg.norm(means[0].mean(0) - means[1].mean(0)) > 3 * max(means[0].std(0).max(), means[1].std(0).max())
 
 
-def _pearl_program(num_envs=4, context_len=5, horizon=7, **sac):
+def test_cemrl_learns_a_task_it_can_only_infer_from_its_context_and_its_prior_splits_the_tasks():
+    """A one-step problem: the action moves the agent to ``x' = 10 a`` and the reward
+    ``-|x' - 10 t|`` hides the task ``t`` (+-0.6: goals at +-6, the simplified agent's scale);
+    only the context (four random actions' entries ``(0, 0, r, x', 0)`` in the same task) tells
+    the two apart.  The encoder learns from the reconstruction alone (the decoder must predict
+    ``r`` from ``(z, a)``; no task labels: ``lambda_y = 0``), SAC on ``(s, z)`` with no gradient
+    into it.  After 3,000 updates the deterministic action given a fresh context's posterior
+    mean is within 0.1 of ``t`` for both tasks (0.04-0.08 for seeds 0 and 1; a policy blind to
+    the context is 0.6 off on average), and the two-component mixture refitted on the latents
+    of both tasks' contexts gives each task a component of its own."""
+    from remap_jax import dpmm
+    from remap_jax.baselines import latent
+    from remap_jax.config import DPMMConfig, LatentConfig, SACConfig, env_config
+    from remap_jax.hparams import DPMMHParams, MetaHParams, MetaStageHParams, SACHParams
+    from remap_jax.meta import label_purity
+
+    cfg = LatentConfig(env_config("simplified"), SACConfig(hidden=(32, 32)), context_len=4, latent_dim=2, gru_hidden=16, decoder_hidden=32,
+                       latent_buffer_size=128, dpmm=DPMMConfig(prior="gmm", gmm_k=2, k_max=4, num_batches=2))  # fmt: skip
+    learner = latent.make_learner(1, 1, cfg)
+    hp = MetaStageHParams(MetaHParams.default(lr_vae=1e-3, lambda_y=0.0),
+                          SACHParams.default(lr_actor=1e-3, lr_critic=1e-3, init_alpha=0.05, gamma=0.0), DPMMHParams.default())  # fmt: skip
+    B, N = 128, 4
+
+    def reward(a, t):
+        return -10.0 * jnp.abs(a[..., 0] - t)
+
+    def entries(a, t):  # actions (..., 1) and their tasks -> (..., 5) entries (0, 0, r, 10 a, 0)
+        zero = jnp.zeros_like(a)
+        return V.context_row(jnp.concatenate([zero, zero], -1), reward(a, t), jnp.concatenate([10.0 * a, zero], -1))
+
+    def contexts(key, t):  # (B,) tasks -> (B, N, 5) contexts of random actions
+        return entries(jax.random.uniform(key, (*t.shape, N, 1), minval=-1.0, maxval=1.0), t[:, None])
+
+    def batch(key):
+        k_t, k_c, k_a = jax.random.split(key, 3)
+        t = jnp.where(jax.random.bernoulli(k_t, 0.5, (B,)), 0.6, -0.6)
+        a = jax.random.uniform(k_a, (B, 1), minval=-1.0, maxval=1.0)
+        zero = jnp.zeros((B, 1))
+        return pearl.ContextBatch(contexts(k_c, t), jnp.ones((B, N)), zero, a, reward(a, t), zero, 0.0 * t, 0.0 * t,
+                                  entries(a, t), (t > 0).astype(jnp.int32))  # fmt: skip
+
+    @jax.jit
+    def train(key):
+        k_init, k_run = jax.random.split(key)
+        state = learner.init(k_init, hp)
+
+        def step(st, k):
+            k_b, k_u = jax.random.split(k)
+            return learner.update(st, batch(k_b), hp, k_u)[0], None
+
+        return jax.lax.scan(step, state, jax.random.split(k_run, 3000))[0]
+
+    state = train(jax.random.PRNGKey(0))
+    errors, ctxs = [], []
+    for i, t in enumerate((-0.6, 0.6)):
+        ctx = contexts(jax.random.PRNGKey(10 + i), jnp.full((64,), t))
+        mean, _ = learner.posterior(state, ctx, jnp.ones((64, N)))
+        a = learner.act_deterministic(state, jnp.zeros((64, 1)), mean)
+        errors.append(float(jnp.mean(jnp.abs(a[:, 0] - t))))
+        ctxs.append(ctx)
+    assert max(errors) < 0.1, errors
+    ctx, truth = jnp.concatenate(ctxs), jnp.repeat(jnp.arange(2), 64)
+    for k in range(3):  # the prior's first fit and two passes more
+        state, _ = learner.refit(state, ctx, jnp.ones((128, N)), hp, jax.random.PRNGKey(20 + k))
+    labels = dpmm.predict(state.prior, learner.posterior(state, ctx, jnp.ones((128, N)))[0])
+    assert bool(state.fitted) and float(label_purity(labels, truth, 4)) > 0.95 and len(set(np.asarray(labels).tolist())) == 2
+
+
+def _context_program(method="pearl", num_envs=4, context_len=5, horizon=7, refit_every=5, **sac):
+    """A context method (PEARL, or CEMRL with two components) on the simplified agent:
+    ``(cfg, program, hparams, module)``."""
     import envs
-    from remap_jax.config import PearlConfig, SACConfig, env_config
+    from remap_jax.baselines import latent
+    from remap_jax.config import DPMMConfig, LatentConfig, PearlConfig, SACConfig, env_config
     from remap_jax.env_train import tracking_metrics
+    from remap_jax.hparams import MetaStageHParams, PearlStageHParams
 
     env_cfg = env_config("simplified", horizon=horizon)
     sac_cfg = SACConfig(
         **{"hidden": (16, 16), "num_envs": num_envs, "batch_size": 8, "replay_size": 64 * num_envs, "prefill_steps": 20, **sac}
     )
-    cfg = PearlConfig(env=env_cfg, sac=sac_cfg, latent_dim=2, context_len=context_len, encoder_hidden=(16,))
+    if method == "pearl":
+        cfg, module, hp = (
+            PearlConfig(env=env_cfg, sac=sac_cfg, latent_dim=2, context_len=context_len, encoder_hidden=(16,)),
+            pearl,
+            PearlStageHParams.default(),
+        )
+    else:
+        dp = DPMMConfig(prior="gmm", k_max=4, gmm_k=2, num_batches=2, passes=1)
+        cfg = LatentConfig(env_cfg, sac_cfg, context_len, latent_dim=2, gru_hidden=8, decoder_hidden=16, latent_buffer_size=32,
+                           refit_every=refit_every, dpmm=dp)  # fmt: skip
+        module, hp = latent, MetaStageHParams.default()
     env = envs.make_from_config(env_cfg)
-    return cfg, pearl.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), cfg, tracking_metrics)
+    return cfg, module.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), cfg, tracking_metrics), hp, module
 
 
-def test_pearl_replay_gives_back_the_window_each_env_acted_on():
+@pytest.mark.parametrize("method", ["pearl", "cemrl"])
+def test_context_replay_gives_back_the_window_each_env_acted_on(method):
     """The context the update reads for a replay row (the rows of its env before it, in its
-    episode) is exactly the window the env acted on: after 20 prefill steps and across episode
-    ends (horizon 7, window 5) and the ring's wrap-around (capacity 8 steps), the newest step's
-    rows give back the windows before that step, value for value and mask for mask."""
+    episode) is exactly the window the env acted on, for PEARL's entries (the transition) and
+    CEMRL's (the abstract state's ``(x, v, r, x', v')``): after 20 prefill steps and across
+    episode ends (horizon 7, window 5) and the ring's wrap-around (capacity 8 steps), the newest
+    step's rows give back the windows before that step, value for value and mask for mask."""
     from remap_jax import replay
-    from remap_jax.hparams import PearlStageHParams
 
-    _, prog = _pearl_program(replay_size=4 * 8)
-    hp = PearlStageHParams.default()
+    _, prog, hp, _ = _context_program(method, replay_size=4 * 8, refit_every=1)
     state = jax.jit(prog.init)(jax.random.PRNGKey(0), hp)
     assert int(state.buffer.size) == replay.capacity(state.buffer) == 32 and int(state.env_steps) == 80
     fill = []
@@ -196,28 +279,40 @@ def test_pearl_replay_gives_back_the_window_each_env_acted_on():
         np.testing.assert_array_equal(np.asarray(ctx), np.asarray(before_ctx))
     assert 0 in fill and before_mask.size in fill and any(0 < f < before_mask.size for f in fill)  # empty, partly filled, full
     assert int(state.episodes) > 4  # every env ended episodes along the way
+    if method == "cemrl":  # the simplified agent's abstract state is its observation: an entry is (s, r, s') where the episode goes on
+        r = replay.gather(state.buffer, jnp.arange(32))
+        on = np.asarray(r["done"]) == 0
+        assert 0 < on.sum() < 32
+        np.testing.assert_allclose(
+            np.asarray(r["entry"])[on], np.asarray(V.context_row(r["obs"], r["reward"], r["next_obs"]))[on], rtol=1e-6
+        )
 
 
-def test_pearl_trains_on_a_task_env_and_evaluates():
+@pytest.mark.parametrize("method", ["pearl", "cemrl"])
+def test_context_method_trains_on_a_task_env_and_evaluates(method):
     """Chunks of env steps and updates on the simplified agent: every metric finite, the env
-    steps and updates counted, the learner's parameters moved, and the evaluation's return and
-    per-step tracking error finite, one value per step of the horizon."""
-    from remap_jax.hparams import PearlStageHParams
-
-    cfg, prog = _pearl_program(grad_updates_per_step=2)
-    hp = PearlStageHParams.default()
+    steps and updates counted, the encoder's parameters moved, and the evaluation's return and
+    per-step tracking error finite, one value per step of the horizon; CEMRL's prior is fitted
+    once per ``refit_every`` env steps (two MemoVB passes in a chunk of 10 steps, 5 apart)."""
+    cfg, prog, hp, _ = _context_program(method, grad_updates_per_step=2)
     state = jax.jit(prog.init)(jax.random.PRNGKey(1), hp)
     first = state.agent
     state, m = jax.jit(prog.run_chunk, static_argnums=2)(state, hp, 10)
     assert int(state.env_steps) == 4 * (20 + 10) and int(state.agent.agent.grad_steps) == 20
-    assert all(np.isfinite(float(v)) for v in m.values()) and {"critic_loss", "kl", "encoder_loss", "tracking_error"} <= set(m)
-    for a, b in zip(jax.tree_util.tree_leaves(first.encoder), jax.tree_util.tree_leaves(state.agent.encoder), strict=True):
+    encoder = {"pearl": lambda s: s.encoder, "cemrl": lambda s: s.vae}[method]
+    losses = {"pearl": {"kl", "encoder_loss"}, "cemrl": {"kl", "inference_loss", "mse_reward", "components", "prior_elbo"}}[method]
+    assert all(np.isfinite(float(v)) for v in m.values()) and {"critic_loss", "tracking_error", *losses} <= set(m)
+    for a, b in zip(jax.tree_util.tree_leaves(encoder(first)), jax.tree_util.tree_leaves(encoder(state.agent)), strict=True):
         assert np.max(np.abs(np.asarray(a) - np.asarray(b))) > 0
+    if method == "cemrl":
+        assert bool(state.agent.fitted) and int(state.agent.prior.passes) == 2 and not bool(first.fitted)
+        with pytest.raises(ValueError, match="refit_every"):
+            prog.run_chunk(state, hp, 7)
     ev = jax.jit(prog.evaluate)(state, jax.random.PRNGKey(2))
     assert np.isfinite(float(ev["return"])) and ev["tracking_error_per_step"].shape == (cfg.env.horizon,)
 
 
-@pytest.mark.parametrize("method", ["pearl", "rl2"])
+@pytest.mark.parametrize("method", ["pearl", "rl2", "cemrl", "melts"])
 def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method, tmp_path):
     """``baseline_train.py --method M --preset smoke`` on the simplified agent: a run stopped
     after its first chunk (``--max-wall-s``) and resumed writes one metrics row per chunk and
@@ -237,7 +332,7 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method
     rows = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert len(rows) == 1
     resumed = baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--resume"])
-    assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * ((8 if method == "pearl" else 0) + 20)
+    assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * ((0 if method == "rl2" else 8) + 20)
     rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [10, 20]
     assert json.loads((tmp_path / "cut" / "result.json").read_text()) == {k: v for k, v in whole.items() if k != "eval"}
@@ -250,38 +345,47 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method
     (tmp_path / "cmp").mkdir()
     compare.compare({f"{method} (smoke)": compare.read_eval(tmp_path / "cut")}, tmp_path / "cmp")
     assert f"| {method} (smoke) |" in (tmp_path / "cmp" / "compare.md").read_text()
-    flag, value = ("--pearl.context-len", "0") if method == "pearl" else ("--rl2.minibatches", "3")  # 3 does not divide 4 envs
-    with pytest.raises(ConfigError, match=flag.split(".")[1].replace("-", "_")):
+    flag, value, named = {
+        "pearl": ("--pearl.context-len", "0", "context_len"),
+        "rl2": ("--rl2.minibatches", "3", "minibatches"),  # 3 does not divide 4 envs
+        "cemrl": ("--cemrl.refit-every", "3", "chunk_steps"),  # a chunk of 10 steps is no whole number of refits
+        "melts": ("--melts.latent-buffer-size", "63", "latent_buffer_size"),  # not a multiple of the prior's 2 batches
+    }[method]
+    with pytest.raises(ConfigError, match=named):
         baseline_train.main([*argv, "--out", str(tmp_path / "bad"), flag, value])
     assert not (tmp_path / "bad").exists()
 
 
-def test_pearl_protocol_records_are_the_squared_errors_of_a_plain_loop():
+@pytest.mark.parametrize("method", ["pearl", "cemrl"])
+def test_context_protocol_records_are_the_squared_errors_of_a_plain_loop(method):
     """``make_eval``'s records against a plain Python loop over the same episodes (the simplified
     agent, a trained-for-a-chunk learner, 4 episodes with given tasks, 3 records of 2 env steps):
     each record is ``(target - Phi_u(s))^2`` after its env steps, acting on the posterior mean of
-    the window so far; nothing fell; ``summarize`` reads them without a decoder's accuracy."""
+    the window so far (PEARL's entries the transitions, CEMRL's ``(x, v, r, x', v')``); nothing
+    fell; ``summarize`` reads them without a decoder's accuracy."""
     import envs
     from envs import tasks as T
     from remap_jax.deploy import summarize
-    from remap_jax.hparams import PearlStageHParams
 
-    cfg, prog = _pearl_program()
-    state = jax.jit(prog.run_chunk, static_argnums=2)(jax.jit(prog.init)(jax.random.PRNGKey(3), PearlStageHParams.default()),
-                                                      PearlStageHParams.default(), 5)[0]  # fmt: skip
+    cfg, prog, hp, module = _context_program(method)
+    state = jax.jit(prog.run_chunk, static_argnums=2)(jax.jit(prog.init)(jax.random.PRNGKey(3), hp), hp, 5)[0]
     task = T.Task(jnp.arange(4, dtype=jnp.int32), jnp.array([2.0, -3.0, 1.5, -1.0]))
-    rec = pearl.make_eval(cfg, 4, 3, 2)(state.agent, jax.random.PRNGKey(4), task)
+    rec = module.make_eval(cfg, 4, 3, 2)(state.agent, jax.random.PRNGKey(4), task)
     assert rec["sq_error"].shape == (4, 3) and rec["fall_step"].tolist() == [-1] * 4
 
     stack = envs.wrap(envs.make_from_config(dataclasses.replace(cfg.env, horizon=7)), 4, horizon=7, auto_reset=False)
     s = stack.reset_with_task(jax.random.PRNGKey(4), task)
-    width = 2 * stack.observation_size + stack.action_size + 1
+    width = 2 * stack.observation_size + stack.action_size + 1 if method == "pearl" else V.CONTEXT_WIDTH
     ctx, mask, errors = jnp.zeros((4, cfg.context_len, width)), jnp.zeros((4, cfg.context_len)), []
     for t in range(6):
         z, _ = prog.learner.posterior(state.agent, ctx, mask)
         a = prog.learner.act_deterministic(state.agent, s.obs, z)
         ns = stack.step(s, a)
-        ctx, mask = V.push(ctx, mask, pearl.transition_rows(s.obs, a, ns.reward, ns.obs))
+        if method == "pearl":
+            entry = pearl.transition_rows(s.obs, a, ns.reward, ns.obs)
+        else:
+            entry = V.context_row(jnp.stack(stack.abstract_state(s), -1), ns.reward, jnp.stack(stack.abstract_state(ns), -1))
+        ctx, mask = V.push(ctx, mask, entry)
         s = ns
         x, vx = stack.abstract_state(s)
         if t % 2 == 1:

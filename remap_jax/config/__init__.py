@@ -48,7 +48,19 @@ from envs.config import (  # noqa: F401  (the env configs' home is envs; the pro
     validate_env,
     validate_tasks,
 )
-from remap_jax.config.baselines import BASELINE_METHODS, BaselineRunConfig, PearlConfig, RL2Config, validate_pearl, validate_rl2  # noqa: F401
+from remap_jax.config.baselines import (  # noqa: F401
+    BASELINE_METHODS,
+    LATENT_METHODS,
+    BaselineRunConfig,
+    LatentConfig,
+    PearlConfig,
+    RL2Config,
+    cemrl_config,
+    melts_config,
+    validate_latent,
+    validate_pearl,
+    validate_rl2,
+)
 from remap_jax.config.common import (  # noqa: F401
     CONTINUE_MAY_DIFFER,
     PAPER_ENV_STEPS,

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from envs.config import ConfigError, EnvConfig, env_config, validate_env
-from remap_jax.config.deploy import DeployConfig
+from envs.config import ConfigError, EnvConfig, _one_of, _positive_ints, env_config, validate_env
+from envs.tasks import NUM_TASKS
+from remap_jax.config.deploy import DeployConfig, validate_deploy
+from remap_jax.config.meta import DPMMConfig, validate_dpmm
 from remap_jax.config.sac import SACConfig, validate_sac
 
 
@@ -74,13 +76,62 @@ def validate_rl2(cfg: RL2Config, prefix: str = "rl2") -> None:
             raise ConfigError(f"{prefix}.{name}", getattr(cfg, name), "a number >= 0")
 
 
-BASELINE_METHODS: tuple[str, ...] = ("pearl", "rl2")  # built so far; CEMRL and MELTS are to come (docs/choices.md, "Baselines")
+@dataclass(frozen=True)
+class LatentConfig:
+    """CEMRL or MELTS on one body (:mod:`remap_jax.baselines.latent`): the meta stage's task
+    inference (a GRU encoder over the episode's last ``context_len`` entries ``(x, v, r, x', v')``
+    of the body's abstract state, a decoder, the prior ``dpmm``) trained on the body, SAC over
+    ``(s, z)``; the prior refitted every ``refit_every`` env steps on the posterior samples of
+    ``latent_buffer_size`` replay contexts.  The sizes are the meta stage's (its ``MetaConfig``)."""
+
+    env: EnvConfig = field(default_factory=lambda: env_config("halfcheetah"))
+    sac: SACConfig = field(default_factory=SACConfig)
+    context_len: int = 48
+    latent_dim: int = 4
+    gru_hidden: int = 25
+    decoder_hidden: int = 35
+    latent_buffer_size: int = 4096
+    refit_every: int = 100  # vectorized env steps between refits of the prior
+    dpmm: DPMMConfig = field(default_factory=DPMMConfig)
+
+
+def cemrl_config(env: EnvConfig, **kw) -> LatentConfig:
+    """CEMRL (Bing et al. 2022): a Gaussian mixture of a fixed number of components, one per
+    task of the suite (the setting the paper credits it with: "when the predefined number of
+    mixture components matches the underlying task structure")."""
+    dpmm = kw.pop("dpmm", DPMMConfig())
+    return LatentConfig(
+        env, dpmm=DPMMConfig(**{**dpmm.__dict__, "prior": "gmm", "gmm_k": NUM_TASKS, "k_max": max(dpmm.k_max, NUM_TASKS)}), **kw
+    )
+
+
+def melts_config(env: EnvConfig, **kw) -> LatentConfig:
+    """MELTS: the Dirichlet-process mixture with birth and merge moves, ReMAP's prior."""
+    dpmm = kw.pop("dpmm", DPMMConfig())
+    return LatentConfig(env, dpmm=DPMMConfig(**{**dpmm.__dict__, "prior": "dpmm"}), **kw)
+
+
+def validate_latent(cfg: LatentConfig, prefix: str = "latent") -> None:
+    validate_env(cfg.env, f"{prefix}.env")
+    validate_sac(cfg.sac, f"{prefix}.sac")
+    _positive_ints(prefix, cfg, ("context_len", "latent_dim", "gru_hidden", "decoder_hidden", "latent_buffer_size", "refit_every"))
+    validate_dpmm(cfg.dpmm, f"{prefix}.dpmm")
+    if cfg.latent_buffer_size % cfg.dpmm.num_batches:
+        raise ConfigError(
+            f"{prefix}.latent_buffer_size", cfg.latent_buffer_size, f"a multiple of {prefix}.dpmm.num_batches={cfg.dpmm.num_batches}"
+        )
+    if cfg.sac.replay_size % cfg.sac.num_envs:
+        # a row's context is read from the rows of its env before it, num_envs rows apart
+        raise ConfigError(f"{prefix}.sac.replay_size", cfg.sac.replay_size, f"a multiple of sac.num_envs ({cfg.sac.num_envs})")
+
+
+BASELINE_METHODS: tuple[str, ...] = ("pearl", "rl2", "cemrl", "melts")
 
 
 @dataclass(frozen=True)
 class BaselineRunConfig:
     """A baseline trained on one body (``baseline_train.py``): the methods' configs (``method``
-    picks one; the other is not used), how long, and how it is scored: ``deploy``'s seeds,
+    picks one; the others are not used), how long, and how it is scored: ``deploy``'s seeds,
     episodes per task and records (its high-level steps), a record every ``record_every`` env
     steps (the shared time axis: a ReMAP record is a stride of the deployment, about 8 env
     steps)."""
@@ -93,3 +144,32 @@ class BaselineRunConfig:
     record_every: int = 8
     checkpoint_every: int = 10  # chunks
     method: str = "pearl"  # one of BASELINE_METHODS
+    cemrl: LatentConfig = field(default_factory=lambda: cemrl_config(env_config("halfcheetah")))
+    melts: LatentConfig = field(default_factory=lambda: melts_config(env_config("halfcheetah")))
+
+
+LATENT_METHODS: tuple[str, ...] = ("cemrl", "melts")  # the BaselineRunConfig fields of LatentConfig
+
+
+def validate_baseline_run(cfg: BaselineRunConfig, prefix: str = "") -> None:
+    """Every method's config, the scoring's, the run's counts; whole chunks in the run, and a
+    chunk of the method's own units: whole PPO rollouts (RL2), whole refit periods of the prior
+    (CEMRL, MELTS)."""
+    p = f"{prefix}." if prefix else ""
+    _one_of(f"{p}method", cfg.method, BASELINE_METHODS)
+    validate_pearl(cfg.pearl, f"{p}pearl")
+    validate_rl2(cfg.rl2, f"{p}rl2")
+    for name in LATENT_METHODS:
+        validate_latent(getattr(cfg, name), f"{p}{name}")
+    validate_deploy(cfg.deploy, f"{p}deploy")
+    _positive_ints(prefix or "run", cfg, ("total_steps", "chunk_steps", "record_every", "checkpoint_every"))
+    if cfg.total_steps % cfg.chunk_steps:
+        raise ConfigError(f"{p}total_steps", cfg.total_steps, f"a multiple of {p}chunk_steps={cfg.chunk_steps}")
+    if cfg.method == "rl2" and cfg.chunk_steps % cfg.rl2.rollout_len:
+        raise ConfigError(
+            f"{p}chunk_steps", cfg.chunk_steps, f"a multiple of {p}rl2.rollout_len={cfg.rl2.rollout_len} (whole PPO rollouts)"
+        )
+    if cfg.method in LATENT_METHODS and cfg.chunk_steps % getattr(cfg, cfg.method).refit_every:
+        raise ConfigError(
+            f"{p}chunk_steps", cfg.chunk_steps, f"a multiple of {p}{cfg.method}.refit_every={getattr(cfg, cfg.method).refit_every}"
+        )

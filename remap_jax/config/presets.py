@@ -7,7 +7,7 @@ import dataclasses
 from collections.abc import Sequence
 
 from envs.config import BODIES, ConfigError, _one_of, env_config
-from remap_jax.config.baselines import BASELINE_METHODS, BaselineRunConfig, PearlConfig, RL2Config
+from remap_jax.config.baselines import BASELINE_METHODS, BaselineRunConfig, PearlConfig, RL2Config, cemrl_config, melts_config
 from remap_jax.config.common import PAPER_ENV_STEPS, PRESETS
 from remap_jax.config.deploy import LEAKS, PROTOCOLS, DeployConfig
 from remap_jax.config.low_level import (
@@ -325,8 +325,9 @@ def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
     """``baseline_train.py``'s config for a preset, a method and a body (or the simplified
     agent): the env and learner of :func:`sac_run_preset` at ``smoke`` and ``cpu``; at ``paper``
     PEARL's own settings (three hidden layers of 300, batch 256, a latent of 5) on 128 envs, RL2
-    on 1024 envs (a GRU of 256, PPO over rollouts of 50 steps); scored at :func:`deploy_preset`'s
-    size."""
+    on 1024 envs (a GRU of 256, PPO over rollouts of 50 steps); CEMRL and MELTS with the task
+    inference of :func:`meta_preset` and the learner of :func:`sac_run_preset`, the prior refitted
+    every 100 env steps (10 at ``smoke``); scored at :func:`deploy_preset`'s size."""
     _one_of("method", method, BASELINE_METHODS)
     base = sac_run_preset(name, env)
     sac, ctx = {
@@ -337,7 +338,12 @@ def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
         "smoke": RL2Config(base.env, num_envs=4, hidden=16, head_hidden=(16,), rollout_len=10, epochs=1, minibatches=2),
         "cpu": RL2Config(base.env, num_envs=16, hidden=64, head_hidden=(64,), rollout_len=100, minibatches=2),
     }.get(name, RL2Config(base.env, num_envs=1024, rollout_len=50, minibatches=8))
-    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), rl2, base.total_steps, base.chunk_steps, deploy_preset(name), method=method)
+    meta = meta_preset(name)  # CEMRL and MELTS: the meta stage's task inference at this preset, the body's SAC
+    latent = dict(sac=base.sac, context_len=min(meta.context_len, base.env.horizon), latent_dim=meta.latent_dim, gru_hidden=meta.gru_hidden,
+                  decoder_hidden=meta.decoder_hidden, latent_buffer_size=meta.latent_buffer_size, dpmm=meta.dpmm,
+                  refit_every=10 if name == "smoke" else 100)  # fmt: skip
+    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), rl2, base.total_steps, base.chunk_steps, deploy_preset(name), method=method,
+                             cemrl=cemrl_config(base.env, **latent), melts=melts_config(base.env, **latent))  # fmt: skip
 
 
 def sweep_preset(name: str, env: str) -> SweepConfig:

@@ -7,7 +7,16 @@ from dataclasses import fields, is_dataclass
 from typing import Any
 
 from envs.config import ConfigError, EnvConfig, TaskConfig, validate_env, validate_tasks
-from remap_jax.config.baselines import PearlConfig, RL2Config, validate_pearl, validate_rl2
+from remap_jax.config.baselines import (
+    BaselineRunConfig,
+    LatentConfig,
+    PearlConfig,
+    RL2Config,
+    validate_baseline_run,
+    validate_latent,
+    validate_pearl,
+    validate_rl2,
+)
 from remap_jax.config.deploy import DeployConfig, validate_deploy
 from remap_jax.config.low_level import (
     CurriculumConfig,
@@ -36,6 +45,8 @@ _VALIDATORS = {
     PipelineConfig: validate_pipeline,
     PearlConfig: validate_pearl,
     RL2Config: validate_rl2,
+    LatentConfig: validate_latent,
+    BaselineRunConfig: validate_baseline_run,
 }
 
 

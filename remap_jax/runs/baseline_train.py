@@ -1,6 +1,6 @@
 """A baseline trained on one body (or the simplified agent), as ``experiments/baseline_train.py``
-runs it: the method's loop (:func:`remap_jax.baselines.pearl.make_train`,
-:func:`remap_jax.baselines.rl2.make_train`) in jitted chunks, ``metrics.jsonl`` / TensorBoard
+runs it: the method's loop (the context loop of PEARL, CEMRL and MELTS,
+:func:`remap_jax.baselines.context.make_train`, or RL2's :func:`remap_jax.baselines.rl2.make_train`) in jitted chunks, ``metrics.jsonl`` / TensorBoard
 after each, orbax checkpoints every ``checkpoint_every`` chunks and before ``max_wall_s`` runs
 out, resume; then ``result.json`` and ``eval.json``, the method scored as the deployment
 protocol scores ReMAP (the same task and target draws, seeds and episodes per task,
@@ -18,12 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import envs
-from remap_jax.baselines import pearl, rl2
+from remap_jax.baselines import latent, pearl, rl2
 from remap_jax.checkpoint import Checkpointer
 from remap_jax.config import BaselineRunConfig, EnvConfig, to_dict, validate
 from remap_jax.deploy import episode_tasks, summarize, target_table
 from remap_jax.env_train import tracking_metrics
-from remap_jax.hparams import PearlStageHParams
+from remap_jax.hparams import MetaStageHParams, PearlStageHParams
 from remap_jax.report import write_json
 from remap_jax.runs.driver import resume_state, run_chunks
 from remap_jax.runs.runlog import RunDir, device_name
@@ -43,29 +43,36 @@ class Method(NamedTuple):
     finite_keys: tuple[str, ...]
 
 
+CONTEXT_METHODS: dict[str, Callable[[BaselineRunConfig], tuple[Any, Any, Any, tuple[str, ...]]]] = {
+    # method -> (its module, its config, its hyperparameters, the metrics that must stay finite)
+    "pearl": lambda cfg: (pearl, cfg.pearl, PearlStageHParams.default(), ("critic_loss", "encoder_loss")),
+    "cemrl": lambda cfg: (latent, cfg.cemrl, MetaStageHParams.default(), ("critic_loss", "inference_loss")),
+    "melts": lambda cfg: (latent, cfg.melts, MetaStageHParams.default(), ("critic_loss", "inference_loss")),
+}
+
+
 def method(cfg: BaselineRunConfig, seed: int) -> Method:
     """``cfg.method``'s :class:`Method`."""
     key = jax.random.PRNGKey(seed)
-    if cfg.method == "pearl":
-        hp = PearlStageHParams.default()
-        env = envs.make_from_config(cfg.pearl.env)
-        prog = pearl.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), cfg.pearl, tracking_metrics)
+    if cfg.method in CONTEXT_METHODS:  # the context loop: PEARL, CEMRL, MELTS
+        module, mcfg, hp, finite = CONTEXT_METHODS[cfg.method](cfg)
+        env = envs.make_from_config(mcfg.env)
+        prog = module.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), mcfg, tracking_metrics)
         chunk, evaluate = jax.jit(prog.run_chunk, static_argnums=2), jax.jit(prog.evaluate)
 
-        def pearl_chunk(state, c):
+        def context_chunk(state, c):
             state, m = chunk(state, hp, cfg.chunk_steps)
             ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
             return state, {**{k: float(v) for k, v in m.items()}, "eval_return": float(ev["return"]),
                            "eval_tracking_error_final": float(ev["tracking_error_per_step"][-1]), "env_steps": int(state.env_steps),
                            "grad_steps": int(state.agent.agent.grad_steps)}  # fmt: skip
 
-        def pearl_final(state):
+        def context_final(state):
             ev = evaluate(state, jax.random.PRNGKey(99))
             return {"eval_return": float(ev["return"]), "eval_tracking_error": np.asarray(ev["tracking_error_per_step"]).tolist()}
 
-        scorer = lambda e, r, k: pearl.make_eval(cfg.pearl, e, r, k)  # noqa: E731
-        return Method(cfg.pearl.env, jax.jit(prog.init)(key, hp), pearl_chunk, pearl_final, scorer, lambda s: s.agent,
-                      ("critic_loss", "encoder_loss"))  # fmt: skip
+        scorer = lambda e, r, k: module.make_eval(mcfg, e, r, k)  # noqa: E731
+        return Method(mcfg.env, jax.jit(prog.init)(key, hp), context_chunk, context_final, scorer, lambda s: s.agent, finite)
     env = envs.make_from_config(cfg.rl2.env)
     prog = rl2.make_train(lambda n: envs.wrap(env, n, auto_reset=False), cfg.rl2, tracking_metrics)
     n_updates = cfg.chunk_steps // cfg.rl2.rollout_len
