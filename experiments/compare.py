@@ -8,9 +8,11 @@ baselines of its per-step MSE figure and its cost figure).
 ``--eval NAME=PATH`` names a row by ``NAME`` (``PATH``: an ``eval.json`` or a deployment folder
 ``OUT/<agent>/<target_source>/``); ``--from-dir D`` adds every ``eval.json`` below ``D``, named by
 its folder.  Writes ``OUT/compare.md`` (a table per body: the paper's rows, then each row with
-its protocol, target source, seeds x episodes and env steps), ``OUT/compare.json`` (the same
-numbers) and ``OUT/mse_per_step.png`` (the goal and velocity tasks' per-step squared error of
-every row, the paper's ReMAP mean and final marked).  An ``OUT`` that holds a comparison is
+its method, protocol, target source, seeds x episodes and env steps), ``OUT/compare.json`` (the same
+numbers), ``OUT/mse_per_step.png`` (the goal and velocity tasks' per-step squared error of
+every row, the paper's ReMAP mean and final marked) and ``OUT/mse_per_step_<body>.png`` (each
+body's rows, ReMAP's and the baselines', against simulated seconds: each method on its own
+decision clock, a stride or a baseline's ``record_every`` env steps).  An ``OUT`` that holds a comparison is
 refused (choose another ``--out``).
 """
 

@@ -35,9 +35,15 @@ def test_compare_tables_each_body_beside_the_papers_rows_and_pools_the_curves(tm
     assert hc[""] == "cheetah authors" and hc["protocol"] == "authors" and hc["env_steps"] == 123 and hc["seeds x episodes"] == "2 x 3"
     assert rec["bodies"]["hopper"][0][""] == "hopper/task" and rec["bodies"]["hopper"][0]["goal_mse_mean"] == 1.0
     md = (out / "compare.md").read_text()
-    assert "| paper: PEARL (HalfCheetah) | 52.2 | 74.9 | 4.55 | 4.07 | 3.73 |" in md and "| 241,000,000 |" in md
-    assert "| paper: ReMAP (HalfCheetah) | 2.16 | 0.005 | 0.34 | 1.58 | 0.157 |" in md and "## hopper" in md
-    assert (out / "mse_per_step.png").stat().st_size > 0
+    assert "| paper: PEARL (HalfCheetah) | pearl | 52.2 | 74.9 | 4.55 | 4.07 | 3.73 |" in md and "| 241,000,000 |" in md
+    assert "| paper: ReMAP (HalfCheetah) | remap | 2.16 | 0.005 | 0.34 | 1.58 | 0.157 |" in md and "## hopper" in md
+    assert "| cheetah authors | remap | 2 |" in md
+    for f in ("mse_per_step.png", "mse_per_step_halfcheetah.png", "mse_per_step_hopper.png"):
+        assert (out / f).stat().st_size > 0
+    # one time axis: a baseline's records record_every env steps apart, ReMAP's a mean stride
+    np.testing.assert_allclose(compare_run.record_seconds({"record_every": 8, "horizon": 3}, 0.05), [0.4, 0.8, 1.2])
+    np.testing.assert_allclose(compare_run.record_seconds({"mean_stride": 8.5, "horizon": 2}, 0.008), [0.068, 0.136])
+    assert compare_run.record_seconds({"horizon": 2}, 0.05) is None
     # the goal curve pools goal forward (1 x) and backward (2 x): 1.5 x (5 - t) x scale
     np.testing.assert_allclose(compare_run.pooled_curve(_eval("ant", 2.0), compare_run.GOAL_TASKS), [3.0 * (5 - t) for t in range(5)])
     np.testing.assert_allclose(compare_run.pooled_curve(_eval("ant", 2.0), compare_run.VELOCITY_TASKS), [7.0 * (5 - t) for t in range(5)])

@@ -11,12 +11,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from envs.tasks import GOAL_IDS, VELOCITY_IDS
-from remap_jax.config import TASK_NAMES, ConfigError
+from remap_jax.config import TASK_NAMES, ConfigError, env_config
 from remap_jax.paper import EVAL_METRICS, PAPER_HALFCHEETAH, PAPER_ROWS
 from remap_jax.report import markdown_table, write_json
 
 METRICS = tuple(PAPER_HALFCHEETAH)  # the numbers the paper reports
-COLUMNS = ("", *EVAL_METRICS, "protocol", "target_source", "seeds x episodes", "env_steps")
+COLUMNS = ("", "method", *EVAL_METRICS, "protocol", "target_source", "seeds x episodes", "env_steps")
 GOAL_TASKS = tuple(TASK_NAMES[i] for i in GOAL_IDS)
 VELOCITY_TASKS = tuple(TASK_NAMES[i] for i in VELOCITY_IDS)
 
@@ -49,6 +49,7 @@ def row(name: str, ev: dict) -> dict:
     steps = ev.get("env_steps", {})
     return {
         "": name,
+        "method": ev.get("method", "remap"),
         **{k: ev[k] for k in EVAL_METRICS if k in ev},
         "protocol": ev.get("protocol", "paper_text"),
         "target_source": ev.get("target_source"),
@@ -57,10 +58,47 @@ def row(name: str, ev: dict) -> dict:
     }
 
 
+def record_seconds(ev: dict, dt: float) -> np.ndarray | None:
+    """The simulated time (s) at each record of ``ev``: a baseline's records are
+    ``record_every`` env steps apart, ReMAP's one stride (``mean_stride`` env steps on
+    average); None when ``ev`` says neither."""
+    every = ev.get("record_every", ev.get("mean_stride"))
+    if not every:
+        return None
+    return (np.arange(ev["horizon"]) + 1) * float(every) * dt
+
+
+def body_figure(rows: dict[str, dict], body: str, path: Path) -> None:
+    """The goal and velocity tasks' per-step squared error of every row of one body against
+    simulated seconds, the one time axis of ReMAP and the baselines (each on its own decision
+    clock: a stride, or ``record_every`` env steps)."""
+    import envs  # the body's seconds per env step (JAX and brax load here)
+
+    dt = envs.make_from_config(env_config(body)).dt
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    for ax, tasks, title in ((axes[0], GOAL_TASKS, "goal tasks"), (axes[1], VELOCITY_TASKS, "velocity tasks")):
+        for name, ev in rows.items():
+            curve = pooled_curve(ev, tasks)
+            x = record_seconds(ev, dt)
+            ax.plot(np.arange(1, len(curve) + 1) * dt if x is None else x, curve, label=f"{name} ({ev.get('method', 'remap')})")
+        ax.set_yscale("log")
+        ax.set_xlabel("simulated time (s)")
+        ax.set_title(f"{body}: {title}")
+    axes[0].set_ylabel("squared error")
+    axes[1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def compare(rows: dict[str, dict], out: Path) -> dict:
-    """``OUT/compare.md``, ``compare.json`` and ``mse_per_step.png`` of the named eval records."""
+    """``OUT/compare.md``, ``compare.json``, ``mse_per_step.png`` (every row against its
+    records) and ``mse_per_step_<body>.png`` (each body's rows against simulated seconds) of the
+    named eval records."""
     bodies = sorted({ev["agent"] for ev in rows.values()})
-    paper = [{"": f"paper: {m} (HalfCheetah)", **vals, "env_steps": vals.get("env_steps")} for m, vals in PAPER_ROWS.items()]
+    paper = [
+        {"": f"paper: {m} (HalfCheetah)", "method": m.lower(), **vals, "env_steps": vals.get("env_steps")} for m, vals in PAPER_ROWS.items()
+    ]
     lines = ["# Deployment comparison", "", "Squared tracking error per high-level step; the paper's rows are its HalfCheetah numbers. "
              "env_steps: ours, the meta stage, this body's controller and its adaptation; the paper's, all four bodies (its cost figure).", ""]  # fmt: skip
     record: dict = {"paper": PAPER_ROWS, "bodies": {}}
@@ -68,6 +106,8 @@ def compare(rows: dict[str, dict], out: Path) -> dict:
         mine = [row(n, ev) for n, ev in rows.items() if ev["agent"] == body]
         record["bodies"][body] = mine
         lines += [f"## {body}", "", markdown_table([*paper, *mine], list(COLUMNS)), ""]
+    for body in bodies:
+        body_figure({n: ev for n, ev in rows.items() if ev["agent"] == body}, body, out / f"mse_per_step_{body}.png")
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
     remap = PAPER_ROWS["ReMAP"]
     for ax, tasks, kind in ((axes[0], GOAL_TASKS, "goal"), (axes[1], VELOCITY_TASKS, "vel")):
