@@ -332,12 +332,17 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method
     rows = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
     assert len(rows) == 1
     resumed = baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--resume"])
-    assert resumed == whole and resumed["steps"] == 20 and resumed["env_steps"] == 4 * ((0 if method == "rl2" else 8) + 20)
+    assert (
+        {k: v for k, v in resumed.items() if k != "eval"} == {k: v for k, v in whole.items() if k != "eval"}
+        and resumed["steps"] == 20
+        and resumed["env_steps"] == 4 * ((0 if method == "rl2" else 8) + 20)
+    )
     rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [10, 20]
     assert json.loads((tmp_path / "cut" / "result.json").read_text()) == {k: v for k, v in whole.items() if k != "eval"}
     ev = json.loads((tmp_path / "cut" / "eval.json").read_text())  # the protocol's numbers of the finished run
-    assert ev == whole["eval"]
+    assert ev["train_wall_s"] > 0 and whole["eval"]["train_wall_s"] > 0  # its seconds of training (the runs' own)
+    assert {k: v for k, v in ev.items() if k != "train_wall_s"} == {k: v for k, v in whole["eval"].items() if k != "train_wall_s"}
     assert (
         ev["method"] == method and ev["seeds"] == 2 and ev["horizon"] == 8 and len(ev["per_task"]["velocity_forward"]["mse_per_step"]) == 8
     )

@@ -9,6 +9,7 @@ ReMAP's and the paper's rows."""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -115,7 +116,9 @@ def train(cfg: BaselineRunConfig, out: str | Path, seed: int = 0, resume: bool =
     }
     write_json(out / "result.json", result)
     if result["steps"] == cfg.total_steps:
-        result["eval"] = protocol_eval(cfg, m, m.acting(state), int(state.env_steps), seed, targets)
+        rows = (out / "metrics.jsonl").read_text().splitlines()
+        wall = float(json.loads(rows[-1])["wall_s"]) if rows else 0.0  # the whole run's training seconds, resumes included
+        result["eval"] = {**protocol_eval(cfg, m, m.acting(state), int(state.env_steps), seed, targets), "train_wall_s": wall}
         write_json(out / "eval.json", result["eval"])
     return result
 

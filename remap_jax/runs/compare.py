@@ -16,7 +16,7 @@ from remap_jax.paper import EVAL_METRICS, PAPER_HALFCHEETAH, PAPER_ROWS
 from remap_jax.report import markdown_table, write_json
 
 METRICS = tuple(PAPER_HALFCHEETAH)  # the numbers the paper reports
-COLUMNS = ("", "method", *EVAL_METRICS, "protocol", "target_source", "seeds x episodes", "env_steps")
+COLUMNS = ("", "method", *EVAL_METRICS, "protocol", "target_source", "seeds x episodes", "env_steps", "train_minutes", "device")
 GOAL_TASKS = tuple(TASK_NAMES[i] for i in GOAL_IDS)
 VELOCITY_TASKS = tuple(TASK_NAMES[i] for i in VELOCITY_IDS)
 
@@ -55,6 +55,10 @@ def row(name: str, ev: dict) -> dict:
         "target_source": ev.get("target_source"),
         "seeds x episodes": f"{ev.get('seeds')} x {ev.get('episodes_per_task')}",
         "env_steps": int(sum(steps.values())) if isinstance(steps, dict) else None,
+        "train_minutes": round(ev["train_wall_s"] / 60, 1)
+        if "train_wall_s" in ev
+        else None,  # a baseline's training (ReMAP: per stage, docs/results)
+        "device": ev.get("device"),
     }
 
 
