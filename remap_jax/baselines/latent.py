@@ -95,8 +95,11 @@ def make_learner(obs_size: int, act_size: int, cfg: LatentConfig) -> ContextLear
     def update(state: LatentState, batch: ContextBatch, hp: MetaStageHParams, key: jax.Array) -> tuple[LatentState, dict]:
         k_z, k_n, k_a, k_v = jax.random.split(key, 4)
         ended = batch.done > 0
-        z = V.sample_latent(*encode(state.vae, batch.ctx, batch.mask), k_z)
-        z_next = V.sample_latent(*encode(state.vae, *V.push(batch.ctx, batch.mask, batch.row)), k_n)
+        n_ctx, n_mask = V.push(batch.ctx, batch.mask, batch.row)
+        # both windows in one pass of the GRU (one scan over the context instead of two)
+        mean, logvar = encode(state.vae, jnp.concatenate([batch.ctx, n_ctx]), jnp.concatenate([batch.mask, n_mask]))
+        B = batch.ctx.shape[0]
+        z, z_next = V.sample_latent(mean[:B], logvar[:B], k_z), V.sample_latent(mean[B:], logvar[B:], k_n)
         z, z_next = jax.lax.stop_gradient(z), jax.lax.stop_gradient(jnp.where(ended[:, None], z, z_next))
         t = L.Transition(
             policy_obs(batch.obs, z), batch.action, batch.reward, policy_obs(batch.next_obs, z_next), batch.done, batch.truncation
