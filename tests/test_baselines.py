@@ -111,6 +111,37 @@ def test_rl2_hidden_state_resets_exactly_at_trial_boundaries_and_carries_across_
     assert np.min(np.abs(np.asarray(y3[3:6]) - np.asarray(y[3:6]))) > 0.0
 
 
+def _learned(learner, hp, batch, steps: int, key):
+    """A context learner's state after ``steps`` updates on fresh batches ``batch(key)`` (one scan)."""
+
+    @jax.jit
+    def train(key):
+        k_init, k_run = jax.random.split(key)
+
+        def step(st, k):
+            k_b, k_u = jax.random.split(k)
+            return learner.update(st, batch(k_b), hp, k_u)[0], None
+
+        return jax.lax.scan(step, learner.init(k_init, hp), jax.random.split(k_run, steps))[0]
+
+    return train(key)
+
+
+def _bandit_errors(learner, state, contexts, n: int):
+    """For each task ``t`` of (-0.6, 0.6): the mean ``|a - t|`` of the deterministic action on
+    the posterior means of 64 fresh contexts of ``n`` entries (``contexts(key, tasks)``), those
+    means and the contexts."""
+    errors, means, ctxs = [], [], []
+    for i, t in enumerate((-0.6, 0.6)):
+        ctx = contexts(jax.random.PRNGKey(10 + i), jnp.full((64,), t))
+        mean, _ = learner.posterior(state, ctx, jnp.ones((64, n)))
+        a = learner.act_deterministic(state, jnp.zeros((64, 1)), mean)
+        errors.append(float(jnp.mean(jnp.abs(a[:, 0] - t))))
+        means.append(np.asarray(mean))
+        ctxs.append(ctx)
+    return errors, means, ctxs
+
+
 def test_pearl_learns_a_task_it_can_only_infer_from_its_context():
     """A one-step problem whose reward ``-|a - t|`` hides the task ``t`` (+-0.6): only the
     context (four random actions and their rewards in the same task) tells the two apart, so
@@ -137,25 +168,8 @@ def test_pearl_learns_a_task_it_can_only_infer_from_its_context():
         zero, one = jnp.zeros((B, 1)), jnp.ones(B)
         return pearl.ContextBatch(contexts(k_c, t), jnp.ones((B, N)), zero, a, -jnp.abs(a[:, 0] - t), zero, one, 0.0 * one)
 
-    @jax.jit
-    def train(key):
-        k_init, k_run = jax.random.split(key)
-        state = learner.init(k_init, hp)
-
-        def step(st, k):
-            k_b, k_u = jax.random.split(k)
-            return learner.update(st, batch(k_b), hp, k_u)[0], None
-
-        return jax.lax.scan(step, state, jax.random.split(k_run, 1500))[0]
-
-    state = train(jax.random.PRNGKey(0))
-    errors, means = [], []
-    for i, t in enumerate((-0.6, 0.6)):
-        ctx = contexts(jax.random.PRNGKey(10 + i), jnp.full((64,), t))
-        mean, _ = learner.posterior(state, ctx, jnp.ones((64, N)))
-        a = learner.act_deterministic(state, jnp.zeros((64, 1)), mean)
-        errors.append(float(jnp.mean(jnp.abs(a[:, 0] - t))))
-        means.append(np.asarray(mean))
+    state = _learned(learner, hp, batch, 1500, jax.random.PRNGKey(0))
+    errors, means, _ = _bandit_errors(learner, state, contexts, N)
     assert max(errors) < 0.1, errors
     assert np.linalg.norm(means[0].mean(0) - means[1].mean(0)) > 3 * max(means[0].std(0).max(), means[1].std(0).max())
 
@@ -201,25 +215,8 @@ def test_cemrl_learns_a_task_it_can_only_infer_from_its_context_and_its_prior_sp
         return pearl.ContextBatch(contexts(k_c, t), jnp.ones((B, N)), zero, a, reward(a, t), zero, 0.0 * t, 0.0 * t,
                                   entries(a, t), (t > 0).astype(jnp.int32))  # fmt: skip
 
-    @jax.jit
-    def train(key):
-        k_init, k_run = jax.random.split(key)
-        state = learner.init(k_init, hp)
-
-        def step(st, k):
-            k_b, k_u = jax.random.split(k)
-            return learner.update(st, batch(k_b), hp, k_u)[0], None
-
-        return jax.lax.scan(step, state, jax.random.split(k_run, 3000))[0]
-
-    state = train(jax.random.PRNGKey(0))
-    errors, ctxs = [], []
-    for i, t in enumerate((-0.6, 0.6)):
-        ctx = contexts(jax.random.PRNGKey(10 + i), jnp.full((64,), t))
-        mean, _ = learner.posterior(state, ctx, jnp.ones((64, N)))
-        a = learner.act_deterministic(state, jnp.zeros((64, 1)), mean)
-        errors.append(float(jnp.mean(jnp.abs(a[:, 0] - t))))
-        ctxs.append(ctx)
+    state = _learned(learner, hp, batch, 3000, jax.random.PRNGKey(0))
+    errors, _, ctxs = _bandit_errors(learner, state, contexts, N)
     assert max(errors) < 0.1, errors
     ctx, truth = jnp.concatenate(ctxs), jnp.repeat(jnp.arange(2), 64)
     for k in range(3):  # the prior's first fit and two passes more

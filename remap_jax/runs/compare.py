@@ -72,6 +72,22 @@ def record_seconds(ev: dict, dt: float) -> np.ndarray | None:
     return (np.arange(ev["horizon"]) + 1) * float(every) * dt
 
 
+def _task_panels(path: Path, draw, xlabel: str, title: str = "") -> None:
+    """The goal and velocity tasks' panels of a per-step squared-error figure: ``draw(ax, tasks,
+    kind)`` plots one panel (``kind``: ``"goal"`` or ``"vel"``), log scale, saved to ``path``."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    for ax, tasks, kind in ((axes[0], GOAL_TASKS, "goal"), (axes[1], VELOCITY_TASKS, "vel")):
+        draw(ax, tasks, kind)
+        ax.set_yscale("log")
+        ax.set_xlabel(xlabel)
+        ax.set_title(f"{title}{'goal' if kind == 'goal' else 'velocity'} tasks")
+    axes[0].set_ylabel("squared error")
+    axes[1].legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def body_figure(rows: dict[str, dict], body: str, path: Path) -> None:
     """The goal and velocity tasks' per-step squared error of every row of one body against
     simulated seconds, the one time axis of ReMAP and the baselines (each on its own decision
@@ -79,20 +95,14 @@ def body_figure(rows: dict[str, dict], body: str, path: Path) -> None:
     import envs  # the body's seconds per env step (JAX and brax load here)
 
     dt = envs.make_from_config(env_config(body)).dt
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
-    for ax, tasks, title in ((axes[0], GOAL_TASKS, "goal tasks"), (axes[1], VELOCITY_TASKS, "velocity tasks")):
+
+    def draw(ax, tasks, kind):
         for name, ev in rows.items():
             curve = pooled_curve(ev, tasks)
             x = record_seconds(ev, dt)
             ax.plot(np.arange(1, len(curve) + 1) * dt if x is None else x, curve, label=f"{name} ({ev.get('method', 'remap')})")
-        ax.set_yscale("log")
-        ax.set_xlabel("simulated time (s)")
-        ax.set_title(f"{body}: {title}")
-    axes[0].set_ylabel("squared error")
-    axes[1].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+
+    _task_panels(path, draw, "simulated time (s)", f"{body}: ")
 
 
 def compare(rows: dict[str, dict], out: Path) -> dict:
@@ -112,22 +122,16 @@ def compare(rows: dict[str, dict], out: Path) -> dict:
         lines += [f"## {body}", "", markdown_table([*paper, *mine], list(COLUMNS)), ""]
     for body in bodies:
         body_figure({n: ev for n, ev in rows.items() if ev["agent"] == body}, body, out / f"mse_per_step_{body}.png")
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
     remap = PAPER_ROWS["ReMAP"]
-    for ax, tasks, kind in ((axes[0], GOAL_TASKS, "goal"), (axes[1], VELOCITY_TASKS, "vel")):
+
+    def draw(ax, tasks, kind):
         for name, ev in rows.items():
             ax.plot(pooled_curve(ev, tasks), label=name)
         ax.axhline(remap[f"{kind}_mse_mean"], ls="--", color="k", lw=1, label="paper: ReMAP mean")
         last = len(pooled_curve(next(iter(rows.values())), tasks)) - 1
         ax.plot([last], [remap[f"{kind}_mse_final"]], "k*", label="paper: ReMAP final")
-        ax.set_yscale("log")
-        ax.set_xlabel("high-level step")
-        ax.set_title(f"{'goal' if kind == 'goal' else 'velocity'} tasks")
-    axes[0].set_ylabel("squared error")
-    axes[1].legend(fontsize=7, loc="upper right")
-    fig.tight_layout()
-    fig.savefig(out / "mse_per_step.png", dpi=110)
-    plt.close(fig)
+
+    _task_panels(out / "mse_per_step.png", draw, "high-level step")
     (out / "compare.md").write_text("\n".join(lines))
     write_json(out / "compare.json", record)
     return record
