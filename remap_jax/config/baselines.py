@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 from envs.config import ConfigError, EnvConfig, _one_of, _positive_ints, env_config, validate_env
@@ -100,15 +101,13 @@ def cemrl_config(env: EnvConfig, **kw) -> LatentConfig:
     task of the suite (the setting the paper credits it with: "when the predefined number of
     mixture components matches the underlying task structure")."""
     dpmm = kw.pop("dpmm", DPMMConfig())
-    return LatentConfig(
-        env, dpmm=DPMMConfig(**{**dpmm.__dict__, "prior": "gmm", "gmm_k": NUM_TASKS, "k_max": max(dpmm.k_max, NUM_TASKS)}), **kw
-    )
+    return LatentConfig(env, dpmm=dataclasses.replace(dpmm, prior="gmm", gmm_k=NUM_TASKS, k_max=max(dpmm.k_max, NUM_TASKS)), **kw)
 
 
 def melts_config(env: EnvConfig, **kw) -> LatentConfig:
     """MELTS: the Dirichlet-process mixture with birth and merge moves, ReMAP's prior."""
     dpmm = kw.pop("dpmm", DPMMConfig())
-    return LatentConfig(env, dpmm=DPMMConfig(**{**dpmm.__dict__, "prior": "dpmm"}), **kw)
+    return LatentConfig(env, dpmm=dataclasses.replace(dpmm, prior="dpmm"), **kw)
 
 
 def validate_latent(cfg: LatentConfig, prefix: str = "latent") -> None:

@@ -1,7 +1,7 @@
 """A baseline trained on one body (or the simplified agent), as ``experiments/baseline_train.py``
 runs it: the method's loop (the context loop of PEARL, CEMRL and MELTS,
-:func:`remap_jax.baselines.context.make_train`, or RL2's :func:`remap_jax.baselines.rl2.make_train`) in jitted chunks, ``metrics.jsonl`` / TensorBoard
-after each, orbax checkpoints every ``checkpoint_every`` chunks and before ``max_wall_s`` runs
+:func:`remap_jax.baselines.context.make_train`, or RL2's :func:`remap_jax.baselines.rl2.make_train`)
+in jitted chunks, ``metrics.jsonl`` / TensorBoard after each, orbax checkpoints every ``checkpoint_every`` chunks and before ``max_wall_s`` runs
 out, resume; then ``result.json`` and ``eval.json``, the method scored as the deployment
 protocol scores ReMAP (the same task and target draws, seeds and episodes per task,
 :func:`remap_jax.deploy.summarize`'s keys, and ``method``), which ``compare.py`` sets beside
