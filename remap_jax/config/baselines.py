@@ -5,8 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from envs.config import ConfigError, EnvConfig, _one_of, _positive_ints, env_config, validate_env
-from envs.tasks import NUM_TASKS
+from envs.config import TASK_NAMES, ConfigError, EnvConfig, _one_of, _positive_ints, env_config, validate_env
 from remap_jax.config.deploy import DeployConfig, validate_deploy
 from remap_jax.config.meta import DPMMConfig, validate_dpmm
 from remap_jax.config.sac import SACConfig, validate_sac
@@ -101,7 +100,9 @@ def cemrl_config(env: EnvConfig, **kw) -> LatentConfig:
     task of the suite (the setting the paper credits it with: "when the predefined number of
     mixture components matches the underlying task structure")."""
     dpmm = kw.pop("dpmm", DPMMConfig())
-    return LatentConfig(env, dpmm=dataclasses.replace(dpmm, prior="gmm", gmm_k=NUM_TASKS, k_max=max(dpmm.k_max, NUM_TASKS)), **kw)
+    return LatentConfig(
+        env, dpmm=dataclasses.replace(dpmm, prior="gmm", gmm_k=len(TASK_NAMES), k_max=max(dpmm.k_max, len(TASK_NAMES))), **kw
+    )
 
 
 def melts_config(env: EnvConfig, **kw) -> LatentConfig:
