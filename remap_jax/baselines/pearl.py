@@ -95,7 +95,7 @@ def make_learner(
     (:class:`remap_jax.baselines.context.ContextLearner`; no refitted prior)."""
     agent = make_agent(obs_size + latent_dim, act_size, sac)
     encoder = ContextEncoder(latent_dim, tuple(encoder_hidden))
-    width = 2 * obs_size + act_size + 1
+    width = context_rows(obs_size, act_size).width
 
     def init(key: jax.Array, hp: PearlStageHParams) -> PearlState:
         k_a, k_e = jax.random.split(key)

@@ -1,7 +1,7 @@
-"""What the baselines' protocol scorers share (``pearl.make_eval``, ``rl2.make_eval``): the scoring
-stack, one scored env step (a body that fell stays where it fell, its low-level step kept; the
-squared error ``(target - Phi_u(s))^2``) and the records taken every ``record_every`` steps, as
-:func:`remap_jax.deploy.summarize` reads them."""
+"""What the baselines' protocol scorers share (``context.make_eval`` for PEARL, CEMRL and MELTS,
+``rl2.make_eval``): the scoring stack, one scored env step (a body that fell stays where it
+fell, its low-level step kept; the squared error ``(target - Phi_u(s))^2``) and the records
+taken every ``record_every`` steps, as :func:`remap_jax.deploy.summarize` reads them."""
 
 from __future__ import annotations
 

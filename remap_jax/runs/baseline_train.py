@@ -21,7 +21,7 @@ import numpy as np
 import envs
 from remap_jax.baselines import latent, pearl, rl2
 from remap_jax.checkpoint import Checkpointer
-from remap_jax.config import BaselineRunConfig, EnvConfig, to_dict, validate
+from remap_jax.config import LATENT_METHODS, BaselineRunConfig, EnvConfig, to_dict, validate
 from remap_jax.deploy import episode_tasks, summarize, target_table
 from remap_jax.env_train import tracking_metrics
 from remap_jax.hparams import MetaStageHParams, PearlStageHParams
@@ -47,8 +47,10 @@ class Method(NamedTuple):
 CONTEXT_METHODS: dict[str, Callable[[BaselineRunConfig], tuple[Any, Any, Any, tuple[str, ...]]]] = {
     # method -> (its module, its config, its hyperparameters, the metrics that must stay finite)
     "pearl": lambda cfg: (pearl, cfg.pearl, PearlStageHParams.default(), ("critic_loss", "encoder_loss")),
-    "cemrl": lambda cfg: (latent, cfg.cemrl, MetaStageHParams.default(), ("critic_loss", "inference_loss")),
-    "melts": lambda cfg: (latent, cfg.melts, MetaStageHParams.default(), ("critic_loss", "inference_loss")),
+    **{
+        name: (lambda cfg, name=name: (latent, getattr(cfg, name), MetaStageHParams.default(), ("critic_loss", "inference_loss")))
+        for name in LATENT_METHODS
+    },  # CEMRL, MELTS: one learner, each its own LatentConfig
 }
 
 
