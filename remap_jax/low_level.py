@@ -393,20 +393,26 @@ def evaluate_on_commands(
     return command_report(out, commands, episodes, switch_every), out
 
 
-def make_low_level_eval(cfg: LowLevelConfig, num_envs: int, steps: int) -> SACProgram:
-    """A program of ``cfg``'s controller whose evaluation stack holds ``num_envs`` envs and
-    whose episodes last at least ``steps`` steps (the env's horizon raised if needed: a
-    controller's networks do not depend on either)."""
+def eval_config(cfg: LowLevelConfig, num_envs: int, steps: int) -> LowLevelConfig:
+    """``cfg`` as an evaluation of ``num_envs`` envs runs it: episodes of at least ``steps``
+    steps (the env's horizon raised if needed), a replay just big enough, one data shard and no
+    budget (a controller's networks depend on none of these; controllers whose configs differ
+    only there share one evaluation program)."""
     import dataclasses
 
     env = dataclasses.replace(cfg.env, horizon=max(cfg.env.horizon, steps))
     sac = dataclasses.replace(cfg.sac, num_envs=num_envs, replay_size=max(cfg.sac.batch_size, num_envs) * 2)
     sac = dataclasses.replace(sac, replay_size=sac.replay_size - sac.replay_size % num_envs + num_envs)
     one_shard = dataclasses.replace(cfg.parallel, data_shards=1)
-    return make_low_level(dataclasses.replace(cfg, env=env, sac=sac, parallel=one_shard, max_env_steps=0))
+    return dataclasses.replace(cfg, env=env, sac=sac, parallel=one_shard, max_env_steps=0)
 
 
-# a run dir saves its controller in controller/, as params/ + controller.json
+def make_low_level_eval(cfg: LowLevelConfig, num_envs: int, steps: int) -> SACProgram:
+    """A program of ``cfg``'s controller whose evaluation stack holds ``num_envs`` envs and
+    whose episodes last at least ``steps`` steps (:func:`eval_config`)."""
+    return make_low_level(eval_config(cfg, num_envs, steps))
+
+
 CONTROLLER = FrozenSpec("controller", "controller.json", "trained controller")
 
 

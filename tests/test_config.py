@@ -4,6 +4,9 @@ import pytest
 
 import envs
 from remap_jax.config import (
+    BASELINE_METHODS,
+    BODIES,
+    FAST_ENV_STEPS,
     PRESETS,
     ConfigError,
     CurriculumConfig,
@@ -13,6 +16,7 @@ from remap_jax.config import (
     SACConfig,
     SimplifiedConfig,
     TaskConfig,
+    baseline_preset,
     env_config,
     get_preset,
     low_level_preset,
@@ -176,3 +180,25 @@ def test_paper_budgets_are_the_paper_env_steps_per_body():
 def test_unknown_x_observation_and_controller_x():
     _raises("low_level.x_observation", lambda: validate(dataclasses.replace(low_level_preset("smoke", "hopper"), x_observation="none")))
     _raises("deploy.controller_x", lambda: validate(DeployConfig(controller_x="relative")))
+
+
+@pytest.mark.parametrize("method", BASELINE_METHODS)
+def test_fast_baselines_spend_a_fast_controllers_env_steps_with_its_learner(method):
+    """At ``fast`` every baseline, on every body, runs 1024 envs for a `fast` controller's
+    10,240,000 env steps (PEARL, CEMRL and MELTS also their 16 prefill steps of 1024 envs) in 20
+    chunks; the SAC methods learn with the controllers' learner at 2 updates a vectorized step
+    (20,000 updates of batch 4096), the latent ones refit their prior 40 times."""
+    for body in BODIES:
+        cfg = validate(baseline_preset("fast", method, body))
+        assert cfg.method == method and cfg.total_steps // cfg.chunk_steps == 20
+        if method == "rl2":
+            assert cfg.rl2.num_envs * cfg.total_steps == FAST_ENV_STEPS == 10_240_000
+            assert cfg.chunk_steps % cfg.rl2.rollout_len == 0
+            continue
+        own = cfg.pearl if method == "pearl" else getattr(cfg, method)
+        assert own.sac == dataclasses.replace(low_level_preset("fast", body).sac, grad_updates_per_step=2)
+        assert own.sac.num_envs * (cfg.total_steps + own.sac.prefill_steps) == 10_240_000 + 16 * 1024
+        assert cfg.total_steps * own.sac.grad_updates_per_step == 20_000 and own.sac.batch_size == 4096
+        if method != "pearl":
+            assert cfg.total_steps // own.refit_every == 40
+            assert own.dpmm.prior == ("gmm" if method == "cemrl" else "dpmm") and (method == "melts" or own.dpmm.gmm_k == 4)

@@ -403,7 +403,7 @@ def test_the_committed_modules_load_and_deploy(tmp_path):
 
     root = Path(__file__).resolve().parent.parent / "checkpoints"
     # the GPU runs the committed controllers come from, continuations counted in full (checkpoints/README.md)
-    low_steps = {"halfcheetah": 6_979_584, "walker2d": 9_129_984, "hopper": 10_240_000, "ant": 10_240_000}
+    low_steps = {"halfcheetah": 6_979_584, "walker2d": 10_240_000, "hopper": 10_240_000, "ant": 10_240_000}
     for body in BODIES:
         meta_cfg, low_cfg, mods, steps = deploy_run.load_modules(root / "meta", root / body, body)
         assert meta_cfg.env.name == "simplified" and low_cfg.env.name == body, body

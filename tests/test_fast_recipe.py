@@ -1,6 +1,6 @@
 """The `fast` recipe's programs: command reports, compact controllers, a group of bodies x seeds
 that is killed from outside and goes on from its exported controllers, the member kept on
-validation commands, and ``eval_controller.py``."""
+validation commands, ``eval_controller.py`` and ``select_controller.py``."""
 
 from __future__ import annotations
 
@@ -141,7 +141,7 @@ def test_detached_group_of_seeds_is_killed_goes_on_from_its_exports_and_keeps_a_
     detached process, exports its members' controllers after each chunk; killed (SIGKILL), a new
     run goes on from that run dir (every member found there, its curriculum and counters), keeps
     the member with the better validation score and evaluates it; eval_controller.py then scores
-    the kept controller."""
+    the kept controller and select_controller.py sets it against the killed run's exports."""
     import low_level_group
 
     small = ["--preset", "fast", "--sac.num-envs", "4", "--sac.batch-size", "16", "--sac.replay-size", "1024", "--sac.prefill-steps", "2",
@@ -223,6 +223,38 @@ def test_detached_group_of_seeds_is_killed_goes_on_from_its_exports_and_keeps_a_
         assert row["fall_rate"] == 1.0 or row["abs_error_mean"] >= 0.0
     with pytest.raises(ConfigError, match="overwritten"):
         eval_controller.main(argv)
+
+    import select_controller
+
+    # the killed run's exports beside the group's choice, given twice (as its run dir and as its
+    # controller/ folder): one evaluation program for all four (their configs differ only in the
+    # budget), the same keys, so the twice-given controller scores the same to the last bit
+    kept = tmp_path / "kept"
+    cands = [str(first / "hopper_s0"), f"late={first / 'hopper_s1' / 'controller'}", f"chosen={second / 'hopper'}",
+             f"again={second / 'hopper' / 'controller'}"]  # fmt: skip
+    argv = ["--candidates", *cands, "--out", str(kept), "--steps", "30", "--episodes", "1"]
+    res = select_controller.main(argv)
+    val = res["validation_score"]
+    assert val["chosen"] == val["again"] and set(val) == {"hopper_s0", "late", "chosen", "again"}
+    again = json.loads((kept / "selection.json").read_text())
+    assert again["kept"] == res["kept"] == min(val, key=val.get)
+    assert again["env_steps"]["late"] == exported["hopper_s1"]["env_steps"] and again["env_steps"]["chosen"] == budget
+    assert set(again["validation"][again["kept"]]["commands"]) == {f"{n}={t:g}" for n, t in VALIDATION_COMMANDS}
+    test = json.loads((kept / "test_commands.json").read_text())
+    assert test["member"] == again["kept"] and test["score"] == pytest.approx(res["test"]["score"])
+    sources = {"hopper_s0": first / "hopper_s0", "late": first / "hopper_s1", "chosen": second / "hopper", "again": second / "hopper"}
+    src = sources[again["kept"]]
+    d0, r0 = controller_record(src)
+    d1, r1 = controller_record(kept)  # the kept folder loads as the candidate it copies
+    b0, b1 = (load_controller(d, from_dict(LowLevelConfig, r["config"]), 16, 3) for d, r in ((d0, r0), (d1, r1)))
+    assert r1["env_steps"] == r0["env_steps"]
+    np.testing.assert_array_equal(np.asarray(b0.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]),
+                                  np.asarray(b1.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]))  # fmt: skip
+    with pytest.raises(ConfigError, match="overwritten"):
+        select_controller.main(argv)
+    with pytest.raises(ConfigError, match="twice"):
+        select_controller.main(["--candidates", f"a={first / 'hopper_s0'}", f"a={first / 'hopper_s1'}", "--out", str(tmp_path / "kept2")])
+    assert not (tmp_path / "kept2").exists()
 
 
 @pytest.mark.xdist_group("hopper")

@@ -124,7 +124,9 @@ from remap_jax.config.pipeline import (  # noqa: F401
 )
 from remap_jax.config.presets import (  # noqa: F401
     CPU_LOW_LEVEL_ENV_STEPS,
+    FAST_BASELINE_UPDATES,
     FAST_ENV_STEPS,
+    FAST_SAC,
     META_DPMM_PRIOR,
     PRESET_X_OBSERVATION,
     QUICK_DEPLOY,

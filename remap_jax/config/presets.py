@@ -63,6 +63,29 @@ _BODY_EPOCHS = {"halfcheetah": 300, "ant": 1500, "walker2d": 3000, "hopper": 300
 # step of the four bodies x 2 seeds (episode lengths estimated from the paper-preset runs)
 _FAST_ROLLOUTS = {"halfcheetah": 8, "ant": 7, "walker2d": 14, "hopper": 14}
 FAST_ENV_STEPS = 10_240_000  # the `fast` preset's env-step budget per controller (10k steps of 1024 envs)
+# the `fast` recipe's learner (docs/choices.md "The fast recipe"): 1024 envs, batch 4096, 16
+# updates per vectorized step, LayerNorm critics of 3 x 512, delayed actor updates
+FAST_SAC = SACConfig(
+    hidden=(256, 256, 256),
+    critic_hidden=(512, 512, 512),
+    critic_layer_norm=True,
+    num_envs=1024,
+    batch_size=4096,
+    replay_size=1_024_000,
+    prefill_steps=16,
+    grad_updates_per_step=16,
+    policy_delay=2,
+    normalize_observations=True,
+    # a channel's first command, normalised by the std of a dimension that was 0 until then,
+    # came out about 1e6 and sent a small learner's critic target to NaN (docs/benchmarks.md,
+    # "The NaN of an unused channel")
+    obs_clip=10.0,
+    flat_optimizer=True,
+    stacked_critics=True,
+)
+# the baselines' `fast` preset: that learner with 2 updates per vectorized step (each of PEARL's,
+# CEMRL's and MELTS's also steps its encoder over a context of every row of the batch)
+FAST_BASELINE_UPDATES = 2
 CPU_LOW_LEVEL_ENV_STEPS = 300_000  # the `cpu` preset's env steps per body controller
 # the smoke, cpu and paper presets' view of x (fast: "relative"): hidden on velocity channels,
 # where a running body's x leaves the range seen in training and an "absolute" controller stops
@@ -115,24 +138,7 @@ def low_level_preset(preset: str, agent: str) -> LowLevelConfig:
             max_env_steps=FAST_ENV_STEPS,
             chunk_steps=100,
             checkpoint_every=1_000,
-            sac=SACConfig(
-                hidden=(256, 256, 256),
-                critic_hidden=(512, 512, 512),
-                critic_layer_norm=True,
-                num_envs=1024,
-                batch_size=4096,
-                replay_size=1_024_000,
-                prefill_steps=16,
-                grad_updates_per_step=16,
-                policy_delay=2,
-                normalize_observations=True,
-                # a channel's first command, normalised by the std of a dimension that was 0
-                # until then, came out about 1e6 and sent a small learner's critic target to NaN
-                # (docs/benchmarks.md, "The NaN of an unused channel")
-                obs_clip=10.0,
-                flat_optimizer=True,
-                stacked_critics=True,
-            ),
+            sac=FAST_SAC,
             curriculum=cur,
             stagger_starts=True,
             # x seen as x - m on goal channels (0 on velocity ones), and the speed toward the goal
@@ -327,22 +333,29 @@ def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
     PEARL's own settings (three hidden layers of 300, batch 256, a latent of 5) on 128 envs, RL2
     on 1024 envs (a GRU of 256, PPO over rollouts of 50 steps); CEMRL and MELTS with the task
     inference of :func:`meta_preset` and the learner of :func:`sac_run_preset`, the prior refitted
-    every 100 env steps (10 at ``smoke``); scored at :func:`deploy_preset`'s size."""
+    every 100 env steps (10 at ``smoke``).  ``fast``: every method on 1024 envs for
+    :data:`FAST_ENV_STEPS` (a `fast` controller's budget; PEARL, CEMRL and MELTS also spend
+    :data:`FAST_SAC`'s prefill), the SAC methods with :data:`FAST_SAC` at
+    :data:`FAST_BASELINE_UPDATES` updates per vectorized step, the prior refitted every 250
+    steps.  Scored at :func:`deploy_preset`'s size."""
     _one_of("method", method, BASELINE_METHODS)
     base = sac_run_preset(name, env)
+    fast = dataclasses.replace(FAST_SAC, grad_updates_per_step=FAST_BASELINE_UPDATES)
     sac, ctx = {
         "smoke": (base.sac, dict(latent_dim=2, context_len=8, encoder_hidden=(32,))),
         "cpu": (base.sac, dict(latent_dim=5, context_len=32, encoder_hidden=(64, 64))),
+        "fast": (fast, dict(latent_dim=5, context_len=32)),
     }.get(name, (dataclasses.replace(base.sac, hidden=(300, 300, 300), batch_size=256), dict(latent_dim=5, context_len=32)))
     rl2 = {
         "smoke": RL2Config(base.env, num_envs=4, hidden=16, head_hidden=(16,), rollout_len=10, epochs=1, minibatches=2),
         "cpu": RL2Config(base.env, num_envs=16, hidden=64, head_hidden=(64,), rollout_len=100, minibatches=2),
     }.get(name, RL2Config(base.env, num_envs=1024, rollout_len=50, minibatches=8))
+    total, chunk = (FAST_ENV_STEPS // FAST_SAC.num_envs, 500) if name == "fast" else (base.total_steps, base.chunk_steps)
     meta = meta_preset(name)  # CEMRL and MELTS: the meta stage's task inference at this preset, the body's SAC
-    latent = dict(sac=base.sac, context_len=min(meta.context_len, base.env.horizon), latent_dim=meta.latent_dim, gru_hidden=meta.gru_hidden,
-                  decoder_hidden=meta.decoder_hidden, latent_buffer_size=meta.latent_buffer_size, dpmm=meta.dpmm,
-                  refit_every=10 if name == "smoke" else 100)  # fmt: skip
-    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), rl2, base.total_steps, base.chunk_steps, deploy_preset(name), method=method,
+    latent = dict(sac=fast if name == "fast" else base.sac, context_len=min(meta.context_len, base.env.horizon), latent_dim=meta.latent_dim,
+                  gru_hidden=meta.gru_hidden, decoder_hidden=meta.decoder_hidden, latent_buffer_size=meta.latent_buffer_size, dpmm=meta.dpmm,
+                  refit_every={"smoke": 10, "fast": 250}.get(name, 100))  # fmt: skip
+    return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), rl2, total, chunk, deploy_preset(name), method=method,
                              cemrl=cemrl_config(base.env, **latent), melts=melts_config(base.env, **latent))  # fmt: skip
 
 

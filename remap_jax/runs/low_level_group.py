@@ -33,16 +33,18 @@ from remap_jax.low_level import (
     TEST_COMMANDS,
     VALIDATION_COMMANDS,
     controller_record,
+    eval_config,
     evaluate_on_commands,
     load_controller,
     make_low_level_eval,
     save_controller,
 )
 from remap_jax.low_level_group import GroupProgram, GroupState, make_low_level_group, member_hparams, member_names, pad, unpad
-from remap_jax.report import write_json
+from remap_jax.report import json_ready, write_json
 from remap_jax.runs.driver import check_continuation, continuation, record_continuation, resume_state, run_chunks
 from remap_jax.runs.low_level_train import continued_env, finish, max_chunks, outcome
 from remap_jax.runs.runlog import RunDir
+from remap_jax.sac.agent import AgentState
 
 
 def group_config(preset: str, agents: Sequence[str], first, seeds: int = 1) -> LowLevelGroupConfig:
@@ -139,39 +141,69 @@ def continue_body(prog: GroupProgram, cfg: LowLevelConfig, state: GroupState, m:
                                                episodes=state.episodes.at[m].add(episodes))  # fmt: skip
 
 
+def score_candidates(
+    candidates: dict[str, tuple[LowLevelConfig, AgentState]], seed: int, steps: int = 400, per: int = 10
+) -> tuple[str, dict, dict]:
+    """``(best, reports, test)``: every candidate controller's
+    :func:`~remap_jax.low_level.command_report` on the validation commands (``per`` episodes of
+    ``steps`` steps each, on a program of its own config), the name of the one with the lowest
+    score, and that one's report on the test commands (each held, and under ``switching`` the
+    commands cycling every ``steps // 4`` steps).  Candidates of one config share one compiled
+    rollout for all three; the keys are fixed by ``seed``, so scores of one body's controllers
+    from different runs compare."""
+    n_envs = max(len(VALIDATION_COMMANDS), len(TEST_COMMANDS)) * per
+    programs: dict[str, object] = {}
+
+    def program(cfg: LowLevelConfig):  # one per evaluation config
+        key = json.dumps(json_ready(to_dict(eval_config(cfg, n_envs, steps))), sort_keys=True)
+        if key not in programs:
+            programs[key] = make_low_level_eval(cfg, n_envs, steps)
+        return programs[key]
+
+    validation = _padded(VALIDATION_COMMANDS, n_envs, per)
+    reports = {name: evaluate_on_commands(program(cfg), agent, validation, steps, per, key=jax.random.PRNGKey(seed + 101))[0]
+               for name, (cfg, agent) in candidates.items()}  # fmt: skip
+    best = min(reports, key=lambda n: reports[n]["score"])
+    cfg, kept = candidates[best]
+    ev = program(cfg)
+    test, _ = evaluate_on_commands(ev, kept, TEST_COMMANDS, steps, per, key=jax.random.PRNGKey(seed + 202))
+    switching, _ = evaluate_on_commands(ev, kept, TEST_COMMANDS, steps, per, max(steps // 4, 1), jax.random.PRNGKey(seed + 303))
+    test["switching"] = switching
+    return best, reports, test
+
+
+def write_selection(
+    dest: Path, source: Path, best: str, reports: dict, test: dict, hparams: dict, into: str = "", extra: dict | None = None
+) -> None:
+    """``dest`` becomes a copy of the kept candidate's folder ``source`` (under ``dest/into``
+    when given) with ``selection.json`` (every candidate's validation report and
+    hyperparameters, and ``extra``) and ``test_commands.json``; built aside and moved in place at the end, so
+    a stop halfway leaves the previous ``dest`` whole."""
+    tmp = dest.parent / f".{dest.name}.selecting"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(source, tmp / into)
+    selection = {"kept": best, "by": "score on the validation commands", "validation": reports, "hparams": hparams, **(extra or {})}
+    write_json(tmp / "selection.json", selection)
+    write_json(tmp / "test_commands.json", {"member": best, **test})
+    shutil.rmtree(dest, ignore_errors=True)
+    tmp.rename(dest)
+
+
 def select_members(
     prog: GroupProgram, group: LowLevelGroupConfig, state: GroupState, out: Path, seed: int, steps: int = 400, per: int = 10
 ) -> dict:
-    """Each body's member with the best :func:`~remap_jax.low_level.command_report` score on the
-    validation commands (``per`` episodes of ``steps`` steps each), copied to ``out/<agent>/``
-    with ``selection.json`` and the kept member's report on the test commands
-    (``test_commands.json``: each command held, and under ``switching`` the commands cycling
-    every ``steps // 4`` steps; one compiled rollout per body for all three)."""
+    """Each body's member with the best :func:`score_candidates` score, copied to
+    ``out/<agent>/`` with ``selection.json`` and its ``test_commands.json``
+    (:func:`write_selection`; the previous selection, derived from the members' folders, is
+    replaced)."""
     names = member_names([c.env.name for c in group.bodies], prog.seeds)
     chosen = {}
     for b, cfg in enumerate(group.bodies):
         agent = cfg.env.name
-        n_envs = max(len(VALIDATION_COMMANDS), len(TEST_COMMANDS)) * per  # one compiled rollout for both command sets
-        ev = make_low_level_eval(cfg, n_envs, steps)
-        reports = {}
-        for k in range(prog.seeds):
-            m = b * prog.seeds + k
-            reports[names[m]] = evaluate_on_commands(ev, unpad(prog, state, m), _padded(VALIDATION_COMMANDS, n_envs, per), steps, per,
-                                                     key=jax.random.PRNGKey(seed + 101))[0]  # fmt: skip
-        best = min(reports, key=lambda n: reports[n]["score"])
-        m = names.index(best)
-        kept = unpad(prog, state, m)
-        test, _ = evaluate_on_commands(ev, kept, TEST_COMMANDS, steps, per, key=jax.random.PRNGKey(seed + 202))
-        switching, _ = evaluate_on_commands(ev, kept, TEST_COMMANDS, steps, per, max(steps // 4, 1), jax.random.PRNGKey(seed + 303))
-        test["switching"] = switching
-        tmp = out / f".{agent}.selecting"
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.copytree(out / best, tmp)
-        hps = {n: json.loads((out / n / "hparams.json").read_text()) for n in reports if (out / n / "hparams.json").exists()}
-        write_json(tmp / "selection.json", {"kept": best, "by": "score on the validation commands", "validation": reports, "hparams": hps})
-        write_json(tmp / "test_commands.json", {"member": best, **test})
-        shutil.rmtree(out / agent, ignore_errors=True)  # the previous selection (derived from the members' folders)
-        tmp.rename(out / agent)
+        members = [names[b * prog.seeds + k] for k in range(prog.seeds)]
+        best, reports, test = score_candidates({n: (cfg, unpad(prog, state, names.index(n))) for n in members}, seed, steps, per)
+        hps = {n: json.loads((out / n / "hparams.json").read_text()) for n in members if (out / n / "hparams.json").exists()}
+        write_selection(out / agent, out / best, best, reports, test, hps)
         chosen[agent] = {"kept": best, "validation_score": reports[best]["score"], "test": test}
     return chosen
 
