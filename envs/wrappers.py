@@ -124,6 +124,15 @@ def select(mask: jax.Array, new, old):
     return jax.tree_util.tree_map(sel, new, old)
 
 
+def step_or_hold(move: jax.Array, s: State, ns: State, alive: jax.Array, fall_step: jax.Array, t: jax.Array):
+    """An evaluation's step ``s -> ns`` (the ``t``-th of its episodes, without auto-reset),
+    taken per env where ``move``: ``(s', alive', fall_step')``, a body that fell (terminated,
+    not truncated) marked not alive, with the step it fell at, and held where it fell from then
+    on (its ``move`` is then false)."""
+    fell = move & (ns.done > 0) & (ns.info["truncation"] == 0)
+    return select(move, ns, s), jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall_step)
+
+
 class AutoResetWrapper(Wrapper):
     """Restarts every done env of a batch with a new task (see the module docstring for modes)."""
 

@@ -63,7 +63,7 @@ from brax.envs.base import State
 
 import envs
 from envs import tasks as T
-from envs.wrappers import select
+from envs.wrappers import select, step_or_hold
 from remap_jax import replay
 from remap_jax import vae as V
 from remap_jax.config import (
@@ -427,9 +427,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             )
             ns = stack.step(c.s, action)
             move = running & (c.alive > 0)
-            s = select(move, ns, c.s)
-            fell = move & (ns.done > 0) & (ns.info["truncation"] == 0)
-            alive = jnp.where(fell, 0.0, c.alive)
+            s, alive, fall_step = step_or_hold(move, c.s, ns, c.alive, c.records["fall_step"], c.t)
             k_left = jnp.where(running, d.steps_left - 1, d.steps_left)
             close = running & (k_left == 0)
             # the end of a stride: context, records, the stride predictor's transition
@@ -446,7 +444,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             rec = {**c.records, "sq_error": put("sq_error", (true_target - q_true) ** 2),
                    "stride": put("stride", k_used), "x": put("x", sbar1[:, 0]), "vx": put("vx", sbar1[:, 1]),
                    "command": put("command", d.magnitude), "channel": put("channel", d.channel),
-                   "fall_step": jnp.where(fell, c.t + 1, c.records["fall_step"])}  # fmt: skip
+                   "fall_step": fall_step}  # fmt: skip
             q_u = stack.task_quantity(s, d.channel)
             p_rew = -jnp.abs(d.magnitude - q_u) - cfg.stride_cost * k_used
             st, buf = c.stride, c.buffer

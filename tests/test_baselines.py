@@ -285,17 +285,28 @@ def test_context_replay_gives_back_the_window_each_env_acted_on(method):
         )
 
 
-@pytest.mark.parametrize("method", ["pearl", "cemrl"])
-def test_context_method_trains_on_a_task_env_and_evaluates(method):
+# the `fast` preset's learner options (config.presets.FAST_SAC) at this test's sizes
+FAST_OPTIONS = dict(critic_hidden=(16, 16), critic_layer_norm=True, policy_delay=2, normalize_observations=True, obs_clip=10.0,
+                    flat_optimizer=True, stacked_critics=True)  # fmt: skip
+
+
+@pytest.mark.parametrize(("method", "recipe"), [("pearl", "plain"), ("cemrl", "plain"), ("pearl", "fast"), ("cemrl", "fast")])
+def test_context_method_trains_on_a_task_env_and_evaluates(method, recipe):
     """Chunks of env steps and updates on the simplified agent: every metric finite, the env
     steps and updates counted, the encoder's parameters moved, and the evaluation's return and
     per-step tracking error finite, one value per step of the horizon; CEMRL's prior is fitted
-    once per ``refit_every`` env steps (two MemoVB passes in a chunk of 10 steps, 5 apart)."""
-    cfg, prog, hp, _ = _context_program(method, grad_updates_per_step=2)
+    once per ``refit_every`` env steps (two MemoVB passes in a chunk of 10 steps, 5 apart).
+    With the `fast` preset's learner options (LayerNorm critics, delayed actor updates,
+    observation statistics, stacked critics) the same holds and the statistics count every
+    env step's policy input."""
+    fast = recipe == "fast"
+    cfg, prog, hp, _ = _context_program(method, grad_updates_per_step=2, **(FAST_OPTIONS if fast else {}))
     state = jax.jit(prog.init)(jax.random.PRNGKey(1), hp)
     first = state.agent
     state, m = jax.jit(prog.run_chunk, static_argnums=2)(state, hp, 10)
     assert int(state.env_steps) == 4 * (20 + 10) and int(state.agent.agent.grad_steps) == 20
+    if fast:
+        assert int(state.agent.agent.obs_stats.count) == 4 * (20 + 10)
     encoder = {"pearl": lambda s: s.encoder, "cemrl": lambda s: s.vae}[method]
     losses = {"pearl": {"kl", "encoder_loss"}, "cemrl": {"kl", "inference_loss", "mse_reward", "components", "prior_elbo"}}[method]
     assert all(np.isfinite(float(v)) for v in m.values()) and {"critic_loss", "tracking_error", *losses} <= set(m)

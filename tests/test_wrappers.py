@@ -98,3 +98,27 @@ def test_reset_with_explicit_targets_batched():
     s = stack.step(s, jnp.ones((3, 1)))
     x, v = stack.abstract_state(s)
     np.testing.assert_allclose(s.reward, -np.abs(np.array([5.0 - x[0], 1.5 - v[1], -2.0 - v[2]])), rtol=1e-6)
+
+
+def test_step_or_hold_marks_a_fall_once_and_holds_the_body_where_it_fell():
+    """Four envs: one that terminates (a fall, at step t + 1), one truncated (no fall), one
+    still up, one that fell before (held, its fall step kept); on the next step the fallen body
+    stays where it fell while the others move on."""
+    from brax.envs.base import State
+
+    from envs.wrappers import step_or_hold
+
+    def state(x, done, trunc):
+        return State(None, jnp.asarray(x, jnp.float32)[:, None], jnp.zeros(4), jnp.asarray(done, jnp.float32), {},
+                     {"truncation": jnp.asarray(trunc, jnp.float32)})  # fmt: skip
+
+    s, ns = state([0, 1, 2, 3], [0, 0, 0, 1], [0, 0, 0, 0]), state([10, 11, 12, 13], [1, 1, 0, 1], [0, 1, 0, 0])
+    alive, fall = jnp.asarray([1.0, 1.0, 1.0, 0.0]), jnp.asarray([-1, -1, -1, 4])
+    s1, alive1, fall1 = step_or_hold(alive > 0, s, ns, alive, fall, jnp.int32(7))
+    np.testing.assert_array_equal(np.asarray(s1.obs[:, 0]), [10, 11, 12, 3])
+    np.testing.assert_array_equal(np.asarray(alive1), [0, 1, 1, 0])
+    np.testing.assert_array_equal(np.asarray(fall1), [8, -1, -1, 4])
+    s2, alive2, fall2 = step_or_hold(alive1 > 0, s1, state([20, 21, 22, 23], [0, 0, 0, 0], [0, 0, 0, 0]), alive1, fall1, jnp.int32(8))
+    np.testing.assert_array_equal(np.asarray(s2.obs[:, 0]), [10, 21, 22, 3])
+    np.testing.assert_array_equal(np.asarray(alive2), [0, 1, 1, 0])
+    np.testing.assert_array_equal(np.asarray(fall2), [8, -1, -1, 4])

@@ -12,13 +12,12 @@ import envs._quiet  # (before brax: its and mujoco.mjx's import-time noise)
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 from brax.envs.base import State
 
 import envs
 from envs import tasks as T
 from envs.config import EnvConfig
-from envs.wrappers import select
+from envs.wrappers import step_or_hold
 
 
 def scoring_stack(env_cfg: EnvConfig, episodes: int, steps: int):
@@ -31,12 +30,9 @@ def scoring_stack(env_cfg: EnvConfig, episodes: int, steps: int):
 def scored_step(stack, task: T.Task, s: State, ns: State, alive: jax.Array, fall_step: jax.Array, t: jax.Array):
     """After the step ``s -> ns`` (the ``t``-th of the episode): ``(s', alive', fall_step', sq)``,
     a body that fell (terminated, not truncated) held where it fell from then on."""
-    moving = alive > 0
-    fell = moving & (ns.done > 0) & (ns.info["truncation"] == 0)
-    s = select(moving, ns, s)
+    s, alive, fall_step = step_or_hold(alive > 0, s, ns, alive, fall_step, t)
     x, vx = stack.abstract_state(s)
-    sq = (task.target - T.task_quantity(x, vx, task.task_id)) ** 2
-    return s, jnp.where(fell, 0.0, alive), jnp.where(fell, t + 1, fall_step), sq
+    return s, alive, fall_step, (task.target - T.task_quantity(x, vx, task.task_id)) ** 2
 
 
 def records_of(sq: jax.Array, record_every: int) -> jax.Array:
