@@ -473,8 +473,10 @@ def summarize(records: dict) -> dict:
     ``fall_step (S, E)`` (the low-level step at which an episode fell, -1 if it did not),
     ``task_id (S, E)``, ``target (S, E)``.  Scalars: means over episodes per
     seed, then mean (and ``*_std``) over seeds; per-task curves (MSE mean and std, the decoder's
-    accuracy): over all episodes of all seeds.  Records without ``decoded`` (a method with no
-    task decoder, :mod:`remap_jax.baselines`) give no accuracy."""
+    accuracy, and ``decoded_share``: the share of its high-level steps decoded as each task, in
+    :data:`TASK_NAMES`' order, a row of the confusion matrix): over all episodes of all seeds.
+    Records without ``decoded`` (a method with no task decoder, :mod:`remap_jax.baselines`)
+    give no accuracy."""
     sq = np.asarray(records["sq_error"], np.float64)
     tid = np.asarray(records["task_id"])
     fall = np.asarray(records["fall_step"])
@@ -505,5 +507,6 @@ def summarize(records: dict) -> dict:
                                  "mse_std_per_step": eps.std(axis=0).tolist()}  # fmt: skip
         if decoded:
             acc = cor[:, m, :].reshape(-1, cor.shape[-1])
-            out["per_task"][name] |= {"accuracy": float(acc.mean()), "accuracy_per_step": acc.mean(axis=0).tolist()}
+            share = [float(np.mean(np.asarray(records["decoded"])[:, m, :] == j)) for j in range(len(TASK_NAMES))]
+            out["per_task"][name] |= {"accuracy": float(acc.mean()), "accuracy_per_step": acc.mean(axis=0).tolist(), "decoded_share": share}
     return out

@@ -413,6 +413,7 @@ def make_low_level_eval(cfg: LowLevelConfig, num_envs: int, steps: int) -> SACPr
     return make_low_level(eval_config(cfg, num_envs, steps))
 
 
+# a run dir saves its controller in controller/, as params/ + controller.json
 CONTROLLER = FrozenSpec("controller", "controller.json", "trained controller")
 
 

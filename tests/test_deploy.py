@@ -120,6 +120,11 @@ def test_summary_matches_direct_numpy():
     np.testing.assert_allclose(out["per_task"]["velocity_forward"]["mse_per_step"], sq[:, task == 2].reshape(-1, HL).mean(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["mse_std_per_step"], sq[:, task == 1].reshape(-1, HL).std(0))
     np.testing.assert_allclose(out["per_task"]["goal_backward"]["accuracy"], correct[:, task == 1].mean())
+    # a row of the confusion matrix: the true task's steps by the task decoded, summing to 1, its diagonal the accuracy
+    for i, name in enumerate(("goal_forward", "goal_backward", "velocity_forward", "velocity_backward")):
+        counts = np.bincount(rec["decoded"][:, task == i].ravel(), minlength=4)
+        np.testing.assert_allclose(out["per_task"][name]["decoded_share"], counts / counts.sum())
+        np.testing.assert_allclose(out["per_task"][name]["decoded_share"][i], out["per_task"][name]["accuracy"])
     np.testing.assert_allclose(out["per_task"]["velocity_backward"]["accuracy_per_step"], correct[:, task == 3].reshape(-1, HL).mean(0))
 
 

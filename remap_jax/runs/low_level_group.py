@@ -177,8 +177,8 @@ def write_selection(
 ) -> None:
     """``dest`` becomes a copy of the kept candidate's folder ``source`` (under ``dest/into``
     when given) with ``selection.json`` (every candidate's validation report and
-    hyperparameters, and ``extra``) and ``test_commands.json``; built aside and moved in place at the end, so
-    a stop halfway leaves the previous ``dest`` whole."""
+    hyperparameters, and ``extra``) and ``test_commands.json``; built aside and moved in place
+    at the end, so a stop halfway leaves the previous ``dest`` whole."""
     tmp = dest.parent / f".{dest.name}.selecting"
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(source, tmp / into)
