@@ -481,7 +481,8 @@ def summarize(records: dict) -> dict:
     tid = np.asarray(records["task_id"])
     fall = np.asarray(records["fall_step"])
     decoded = "decoded" in records
-    cor = (np.asarray(records["decoded"]) == tid[..., None]).astype(np.float64) if decoded else None  # the decoder read the true task
+    dec = np.asarray(records["decoded"]) if decoded else None
+    cor = (dec == tid[..., None]).astype(np.float64) if decoded else None  # the decoder read the true task
     out: dict = {}
 
     def pooled(ids):
@@ -507,6 +508,6 @@ def summarize(records: dict) -> dict:
                                  "mse_std_per_step": eps.std(axis=0).tolist()}  # fmt: skip
         if decoded:
             acc = cor[:, m, :].reshape(-1, cor.shape[-1])
-            share = [float(np.mean(np.asarray(records["decoded"])[:, m, :] == j)) for j in range(len(TASK_NAMES))]
+            share = [float(np.mean(dec[:, m, :] == j)) for j in range(len(TASK_NAMES))]
             out["per_task"][name] |= {"accuracy": float(acc.mean()), "accuracy_per_step": acc.mean(axis=0).tolist(), "decoded_share": share}
     return out

@@ -49,7 +49,7 @@ from envs.wrappers import select
 from remap_jax import curriculum as C
 from remap_jax import parallel
 from remap_jax.checkpoint import FrozenSpec, check_config, find_record, read_record, restore_frozen, save_frozen, write_record
-from remap_jax.config import TASK_NAMES, ConfigError, LowLevelConfig, to_dict, validate
+from remap_jax.config import TASK_NAMES, ConfigError, LowLevelConfig, from_dict, to_dict, validate
 from remap_jax.env_train import make_env_train
 from remap_jax.errors import DivergedError
 from remap_jax.hparams import SACHParams
@@ -446,6 +446,13 @@ def load_controller(
         with np.load(Path(directory) / COMPACT_FILE) as arrays:
             return from_compact(dict(arrays), template(), cfg)
     return restore_frozen(directory, CONTROLLER, template, cfg, may_differ)
+
+
+def load_saved_controller(directory: str | Path, record: dict) -> tuple[LowLevelConfig, AgentState]:
+    """``(config, agent state)`` of the controller in ``directory`` with its ``record``
+    (:func:`controller_record`), at the config and sizes it was saved with."""
+    cfg = from_dict(LowLevelConfig, record["config"])
+    return cfg, load_controller(directory, cfg, int(record["obs_size"]), int(record["act_size"]))
 
 
 # the compact form of a controller: its networks and statistics as one .npz (no optimiser state,

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from remap_jax.config import ConfigError, LowLevelConfig, from_dict
-from remap_jax.low_level import CONTROLLER, controller_record, load_controller, save_compact_controller
+from remap_jax.config import ConfigError
+from remap_jax.low_level import CONTROLLER, controller_record, load_saved_controller, save_compact_controller
 
 
 def compact(low: str | Path, out: Path, no_critic: bool = False) -> Path:
@@ -19,8 +19,7 @@ def compact(low: str | Path, out: Path, no_critic: bool = False) -> Path:
     directory, record = controller_record(low)
     if record.get("with_critic", True) is False and not no_critic:
         raise ConfigError("no_critic", False, f"--no-critic: {directory} holds no critics to keep (an actor-only compact controller)")
-    cfg = from_dict(LowLevelConfig, record["config"])
-    state = load_controller(directory, cfg, int(record["obs_size"]), int(record["act_size"]))
+    cfg, state = load_saved_controller(directory, record)
     meta = {k: v for k, v in record.items() if k not in ("config", "compact", "with_critic", "compacted_from")}
     save_compact_controller(out, cfg, state, with_critic=not no_critic, compacted_from=record.get("compacted_from", str(directory)), **meta)
     print(f"{directory} -> {out} ({sum(f.stat().st_size for f in out.iterdir()) / 1e6:.2f} MB)")

@@ -10,8 +10,8 @@ from pathlib import Path
 import jax
 
 from remap_jax import plots
-from remap_jax.config import ConfigError, LowLevelConfig, from_dict
-from remap_jax.low_level import TEST_COMMANDS, controller_record, evaluate_on_commands, load_controller, make_low_level_eval
+from remap_jax.config import ConfigError
+from remap_jax.low_level import TEST_COMMANDS, controller_record, evaluate_on_commands, load_saved_controller, make_low_level_eval
 from remap_jax.report import write_json
 from remap_jax.runs.runlog import device_name
 
@@ -34,8 +34,7 @@ def evaluate(low: str | Path, out: Path, commands: Sequence[tuple[str, float]] |
     if (out / RESULT).exists():
         raise ConfigError("out", str(out), f"a folder without {RESULT} (nothing saved is overwritten)")
     directory, record = controller_record(low)  # a missing controller is refused before anything is built
-    cfg = from_dict(LowLevelConfig, record["config"])
-    agent = load_controller(directory, cfg, int(record["obs_size"]), int(record["act_size"]))
+    cfg, agent = load_saved_controller(directory, record)
     prog = make_low_level_eval(cfg, len(commands) * episodes, steps)
     report, rollout = evaluate_on_commands(prog, agent, commands, steps, episodes, switch_every, jax.random.PRNGKey(seed))
     result = {"controller": str(directory), "agent": cfg.env.name, "env_steps": record.get("env_steps"), "epochs": record.get("epochs"),

@@ -9,8 +9,8 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from remap_jax.config import ConfigError, LowLevelConfig, from_dict
-from remap_jax.low_level import CONTROLLER, controller_record, load_controller
+from remap_jax.config import ConfigError
+from remap_jax.low_level import CONTROLLER, controller_record, load_saved_controller
 from remap_jax.runs.low_level_group import score_candidates, write_selection
 from remap_jax.runs.runlog import device_name
 
@@ -49,10 +49,7 @@ def select(candidates: dict[str, str], out: Path, seed: int = 0, steps: int = 40
     bodies = {name: rec["config"]["env"]["name"] for name, (_, rec) in records.items()}
     if len(set(bodies.values())) > 1:
         raise ConfigError("candidates", bodies, "controllers of one body")
-    loaded = {}
-    for name, (directory, rec) in records.items():
-        cfg = from_dict(LowLevelConfig, rec["config"])
-        loaded[name] = (cfg, load_controller(directory, cfg, int(rec["obs_size"]), int(rec["act_size"])))
+    loaded = {name: load_saved_controller(directory, rec) for name, (directory, rec) in records.items()}
     best, reports, test = score_candidates(loaded, seed, steps, episodes)
     given, (directory, _) = Path(candidates[best]), records[best]
     into = CONTROLLER.folder if directory == given else ""  # a controller/ folder given itself
