@@ -325,8 +325,9 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method
     """``baseline_train.py --method M --preset smoke`` on the simplified agent: a run stopped
     after its first chunk (``--max-wall-s``) and resumed writes one metrics row per chunk and
     ends with the numbers of the run that was never stopped (its ``result.json`` and its
-    protocol ``eval.json``), number for number; ``compare.py`` reads the ``eval.json``; bad
-    input is refused before anything is written."""
+    protocol ``eval.json``), number for number; with ``--eval-every 2`` the context methods'
+    deterministic evaluation is logged after the second chunk only; ``compare.py`` reads the
+    ``eval.json``; bad input is refused before anything is written."""
     import json
 
     import baseline_train
@@ -334,7 +335,7 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method
     from remap_jax.config import ConfigError
     from remap_jax.runs import compare
 
-    argv = ["--method", method, "--agent", "simplified", "--preset", "smoke"]
+    argv = ["--method", method, "--agent", "simplified", "--preset", "smoke", "--eval-every", "2"]
     whole = baseline_train.main([*argv, "--out", str(tmp_path / "whole")])
     baseline_train.main([*argv, "--out", str(tmp_path / "cut"), "--max-wall-s", "1e-6"])
     rows = (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()
@@ -347,6 +348,7 @@ def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method
     )
     rows = [json.loads(line) for line in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [10, 20]
+    assert [("eval_return" in r) for r in rows] == ([False, False] if method == "rl2" else [False, True])
     assert json.loads((tmp_path / "cut" / "result.json").read_text()) == {k: v for k, v in whole.items() if k != "eval"}
     ev = json.loads((tmp_path / "cut" / "eval.json").read_text())  # the protocol's numbers of the finished run
     assert ev["train_wall_s"] > 0 and whole["eval"]["train_wall_s"] > 0  # its seconds of training (the runs' own)

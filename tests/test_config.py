@@ -187,10 +187,12 @@ def test_fast_baselines_spend_a_fast_controllers_env_steps_with_its_learner(meth
     """At ``fast`` every baseline, on every body, runs 1024 envs for a `fast` controller's
     10,240,000 env steps (PEARL, CEMRL and MELTS also their 16 prefill steps of 1024 envs) in 20
     chunks; the SAC methods learn with the controllers' learner at 2 updates a vectorized step
-    (20,000 updates of batch 4096), the latent ones refit their prior 40 times."""
+    (20,000 updates of batch 4096), the latent ones refit their prior 40 times; the deterministic
+    evaluation runs after every fifth chunk."""
     for body in BODIES:
         cfg = validate(baseline_preset("fast", method, body))
         assert cfg.method == method and cfg.total_steps // cfg.chunk_steps == 20
+        assert [c for c in range(20) if (c + 1) % cfg.eval_every == 0] == [4, 9, 14, 19]  # evaluated after 4 of the 20 chunks
         if method == "rl2":
             assert cfg.rl2.num_envs * cfg.total_steps == FAST_ENV_STEPS == 10_240_000
             assert cfg.chunk_steps % cfg.rl2.rollout_len == 0

@@ -69,7 +69,7 @@ def test_documented_command_parses(where, script, args, monkeypatch):
             raise AssertionError(f"{where}: `python experiments/{script}.py {args}` does not parse") from e
 
 
-DOC_WRITERS = {"bench_dpmm": "", "bench_envs": "", "bench_group": "", "bench_recipes": "", "bench_sac": "", "bench_sac_update": "",
+DOC_WRITERS = {"bench_baselines": "", "bench_dpmm": "", "bench_envs": "", "bench_group": "", "bench_recipes": "", "bench_sac": "", "bench_sac_update": "",
                "utd_study": "--agent hopper", "deploy_protocols": "--agent hopper --meta m --low l"}  # fmt: skip
 
 

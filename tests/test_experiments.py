@@ -34,6 +34,32 @@ def test_bench_envs_smoke(tmp_path):
     assert r["wrapped_steps_per_s"] > 0 and r["raw_steps_per_s"] > 0
 
 
+def test_bench_baselines_repeats_a_part_and_shares_out_a_chunk():
+    """``repeated``: a part that carries its state runs ``n`` times in a row (2 + 5 x 1), one
+    that does not keeps the state and sums its outputs (4 calls of 2 x 3); ``with_shares``: a
+    context method's chunk is its loop steps, refits and evaluation (500 x 2 ms + 2 x 100 ms +
+    800 ms = 2 s), each part's share of it by hand."""
+    import jax
+    import jax.numpy as jnp
+
+    from remap_jax.runs.bench_baselines import repeated, with_shares
+
+    key = jax.random.PRNGKey(0)
+    assert float(jax.jit(repeated(lambda s, k: s + 1.0, 5, True))(jnp.float32(2.0), key)[0]) == 7.0
+    state, acc = jax.jit(repeated(lambda s, k: 2.0 * s, 4, False))(jnp.float32(3.0), key)
+    assert float(state) == 3.0 and float(acc) == 24.0
+    rows = [{"method": "melts", "part": p, "ms_per_call": ms, "per_chunk": n}
+            for p, ms, n in (("posterior", 0.5, 500), ("loop_step", 2.0, 500), ("refit", 100.0, 2), ("evaluate", 800.0, 1))]  # fmt: skip
+    shares = {r["part"]: r["share_of_chunk"] for r in with_shares(rows)}
+    assert with_shares(rows)[0]["chunk_s_estimate"] == pytest.approx(2.0)
+    assert shares == pytest.approx({"posterior": 0.125, "loop_step": 0.5, "refit": 0.1, "evaluate": 0.4})
+    rl2_rows = [
+        {"method": "rl2", "part": "rollout", "ms_per_call": 30.0, "per_chunk": 10},
+        {"method": "rl2", "part": "update", "ms_per_call": 40.0, "per_chunk": 10},
+    ]
+    assert [r["share_of_chunk"] for r in with_shares(rl2_rows)] == pytest.approx([0.75, 1.0])
+
+
 def test_bench_envs_rejects_unknown_env(tmp_path):
     with pytest.raises(ConfigError, match="envs"):
         bench_envs.main(["--preset", "smoke", "--out", str(tmp_path), "--envs", "humanoid", "--no-docs"])

@@ -104,12 +104,22 @@ class ContextTrainState(NamedTuple):
 
 
 class ContextProgram(NamedTuple):
+    """A context method's loop: ``init``, ``run_chunk`` (what training runs) and ``evaluate``,
+    and the parts ``run_chunk`` is made of, for benchmarks and tests: ``env_step(state, key,
+    prefill)`` (one vectorized step with ``z`` from each env's window), ``steps(state, hp, n)``
+    (``n`` env steps, each followed by the updates), ``refit(state, hp)`` (the prior's, None
+    without one), ``sample_batch(buffer, key, size)`` and ``context_of(buffer, idx)``."""
+
     init: Callable[[jax.Array, Any], ContextTrainState]
     run_chunk: Callable[[ContextTrainState, Any, int], tuple[ContextTrainState, dict]]
     evaluate: Callable[[ContextTrainState, jax.Array], dict]
     context_of: Callable[[replay.ReplayState, jax.Array], tuple[jax.Array, jax.Array]]
     learner: ContextLearner
     stack: Env
+    env_step: Callable[[ContextTrainState, jax.Array, bool], tuple[ContextTrainState, dict]]
+    steps: Callable[[ContextTrainState, Any, int], tuple[ContextTrainState, dict]]
+    refit: Callable[[ContextTrainState, Any], tuple[ContextTrainState, dict]] | None
+    sample_batch: Callable[[replay.ReplayState, jax.Array, int], ContextBatch]
 
 
 def _step_fields(rows: ContextRows, stack: Env, s: State, a: jax.Array, ns: State, next_obs: jax.Array) -> dict:
@@ -244,7 +254,8 @@ def make_train(
         _, (rew, per_step) = jax.lax.scan(one, carry, None, length=eval_stack.unwrapped.cfg.horizon)
         return {"return": jnp.mean(jnp.sum(rew, axis=0)), **{f"{k}_per_step": jnp.mean(v, axis=1) for k, v in per_step.items()}}
 
-    return ContextProgram(init, run_chunk, evaluate, context_of, learner, stack)
+    return ContextProgram(init, run_chunk, evaluate, context_of, learner, stack, env_step, steps,
+                          None if learner.refit is None else refit, sample_batch)  # fmt: skip
 
 
 def make_eval(

@@ -143,6 +143,7 @@ class BaselineRunConfig:
     deploy: DeployConfig = field(default_factory=DeployConfig)
     record_every: int = 8
     checkpoint_every: int = 10  # chunks
+    eval_every: int = 1  # chunks: the context methods' deterministic evaluation after every eval_every-th chunk and the last
     method: str = "pearl"  # one of BASELINE_METHODS
     cemrl: LatentConfig = field(default_factory=lambda: cemrl_config(env_config("halfcheetah")))
     melts: LatentConfig = field(default_factory=lambda: melts_config(env_config("halfcheetah")))
@@ -162,7 +163,7 @@ def validate_baseline_run(cfg: BaselineRunConfig, prefix: str = "") -> None:
     for name in LATENT_METHODS:
         validate_latent(getattr(cfg, name), f"{p}{name}")
     validate_deploy(cfg.deploy, f"{p}deploy")
-    _positive_ints(prefix or "run", cfg, ("total_steps", "chunk_steps", "record_every", "checkpoint_every"))
+    _positive_ints(prefix or "run", cfg, ("total_steps", "chunk_steps", "record_every", "checkpoint_every", "eval_every"))
     if cfg.total_steps % cfg.chunk_steps:
         raise ConfigError(f"{p}total_steps", cfg.total_steps, f"a multiple of {p}chunk_steps={cfg.chunk_steps}")
     if cfg.method == "rl2" and cfg.chunk_steps % cfg.rl2.rollout_len:

@@ -337,7 +337,9 @@ def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
     :data:`FAST_ENV_STEPS` (a `fast` controller's budget; PEARL, CEMRL and MELTS also spend
     :data:`FAST_SAC`'s prefill), the SAC methods with :data:`FAST_SAC` at
     :data:`FAST_BASELINE_UPDATES` updates per vectorized step, the prior refitted every 250
-    steps.  Scored at :func:`deploy_preset`'s size."""
+    steps.  Past ``cpu``, the deterministic evaluation (a horizon's episode on every env, twice
+    a chunk's steps at ``fast``) runs after every fifth chunk and the last.
+    Scored at :func:`deploy_preset`'s size."""
     _one_of("method", method, BASELINE_METHODS)
     base = sac_run_preset(name, env)
     fast = dataclasses.replace(FAST_SAC, grad_updates_per_step=FAST_BASELINE_UPDATES)
@@ -356,6 +358,7 @@ def baseline_preset(name: str, method: str, env: str) -> BaselineRunConfig:
                   gru_hidden=meta.gru_hidden, decoder_hidden=meta.decoder_hidden, latent_buffer_size=meta.latent_buffer_size, dpmm=meta.dpmm,
                   refit_every={"smoke": 10, "fast": 250}.get(name, 100))  # fmt: skip
     return BaselineRunConfig(PearlConfig(base.env, sac, **ctx), rl2, total, chunk, deploy_preset(name), method=method,
+                             eval_every=1 if name in ("smoke", "cpu") else 5,
                              cemrl=cemrl_config(base.env, **latent), melts=melts_config(base.env, **latent))  # fmt: skip
 
 

@@ -63,12 +63,19 @@ def method(cfg: BaselineRunConfig, seed: int) -> Method:
         prog = module.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), mcfg, tracking_metrics)
         chunk, evaluate = jax.jit(prog.run_chunk, static_argnums=2), jax.jit(prog.evaluate)
 
+        n_chunks = cfg.total_steps // cfg.chunk_steps
+
         def context_chunk(state, c):
             state, m = chunk(state, hp, cfg.chunk_steps)
-            ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
-            return state, {**{k: float(v) for k, v in m.items()}, "eval_return": float(ev["return"]),
-                           "eval_tracking_error_final": float(ev["tracking_error_per_step"][-1]), "env_steps": int(state.env_steps),
-                           "grad_steps": int(state.agent.agent.grad_steps)}  # fmt: skip
+            row = {
+                **{k: float(v) for k, v in m.items()},
+                "env_steps": int(state.env_steps),
+                "grad_steps": int(state.agent.agent.grad_steps),
+            }
+            if (c + 1) % cfg.eval_every == 0 or c + 1 == n_chunks:  # a horizon's episode on every env: not after every chunk at scale
+                ev = evaluate(state, jax.random.PRNGKey(10_000 + c))
+                row |= {"eval_return": float(ev["return"]), "eval_tracking_error_final": float(ev["tracking_error_per_step"][-1])}
+            return state, row
 
         def context_final(state):
             ev = evaluate(state, jax.random.PRNGKey(99))
