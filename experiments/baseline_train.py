@@ -5,6 +5,7 @@ reward ``-|target - Phi_u(s)|`` (task inference and control learned jointly on t
     python experiments/baseline_train.py --method pearl --agent hopper --preset paper --out runs/pearl_hopper --resume
     python experiments/baseline_train.py --method rl2 --agent halfcheetah --preset cpu --out runs/rl2_halfcheetah --targets paper
     python experiments/baseline_train.py --method melts --agent walker2d --preset paper --out runs/melts_walker2d
+    python experiments/baseline_train.py --method melts --agent halfcheetah --preset fast --seeds 2 --out runs/melts_halfcheetah
 
 The methods: PEARL (:mod:`remap_jax.baselines.pearl`: a permutation-invariant product-of-Gaussians
 context encoder, SAC on ``(s, z)``), RL2 (:mod:`remap_jax.baselines.rl2`: a GRU over
@@ -17,7 +18,10 @@ checkpoint every ``--checkpoint-every`` chunks and before ``--max-wall-s`` runs 
 ``result.json`` at the end; ``--resume`` continues from the newest checkpoint.  A finished run
 is then scored as the deployment protocol scores ReMAP (``eval.json``: the same task and target
 draws, ``--targets paper`` the paper's 12, seeds and episodes per task of ``--deploy.*``), for
-``compare.py``.
+``compare.py``.  ``--seeds N`` trains seeds ``--seed .. --seed + N - 1`` as one vmapped program
+(metrics under ``seed<k>/``, each seed's ``eval.json`` in ``OUT/seed<k>/``, all seeds' records
+pooled in ``OUT/eval.json``); on a GPU the env step of N seeds costs little more than one's, a body's
+MJX step being latency-bound at the presets' 1024 envs.
 """
 
 from __future__ import annotations

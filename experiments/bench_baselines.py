@@ -1,7 +1,7 @@
 """Where a baseline's training time goes: each part of a method's loop (the posterior, an env
 step, a replay batch, an update, a loop step, the prior's refit, the per-chunk evaluation; RL2's
 rollout and update) at a preset on a body, timed apart after compiling, with its share of a
-chunk.  Writes ``OUT/bench_baselines.json`` and, with ``--docs``, a table in
+chunk, and the loop step of ``--seeds`` training seeds vmapped.  Writes ``OUT/bench_baselines.json`` and, with ``--docs``, a table in
 ``docs/benchmarks.md``.
 
     python experiments/bench_baselines.py --preset fast --agent halfcheetah --methods melts pearl --out runs/bench_baselines
@@ -22,7 +22,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         p.add_argument("--agent", default="halfcheetah", choices=ALL_ENVS)
         p.add_argument("--methods", nargs="+", default=list(BASELINE_METHODS), choices=BASELINE_METHODS)
         p.add_argument("--repeats", type=int, default=3)
+        p.add_argument("--seeds", type=int, default=2, help="also time the loop step of this many seeds vmapped (1: not)")
         add_docs_flags(p, "docs/benchmarks.md")
+        p.add_argument(
+            "--docs-from", default=None, help="only write the docs table from a saved bench_baselines.json (e.g. one from a GPU)"
+        )
 
     run, _, ns = parse(argv, "bench_baselines.py", None, add)
     from remap_jax.runs.bench_baselines import run as bench  # after the command line: JAX loads here

@@ -320,6 +320,37 @@ def test_context_method_trains_on_a_task_env_and_evaluates(method, recipe):
     assert np.isfinite(float(ev["return"])) and ev["tracking_error_per_step"].shape == (cfg.env.horizon,)
 
 
+def test_baseline_train_seeds_are_lanes_of_one_program_each_as_its_run_alone(tmp_path):
+    """``--seed 1 --seeds 2`` (MELTS, its prior refitted inside the vmapped loop): the metrics
+    are logged per seed (``seed1/...``, ``seed2/...``, the two seeds' numbers apart), each
+    seed's protocol numbers go to its own ``eval.json`` and into the pooled one's
+    ``per_train_seed`` (every seed scored on the draws of ``--seed``), and seed 1's lane trains
+    and scores as ``--seed 1`` run alone does."""
+    import json
+
+    import baseline_train
+
+    argv = ["--method", "melts", "--agent", "simplified", "--preset", "smoke", "--seed", "1"]
+    both = baseline_train.main([*argv, "--seeds", "2", "--out", str(tmp_path / "both")])
+    alone = baseline_train.main([*argv, "--out", str(tmp_path / "alone")])
+    rows = [json.loads(line) for line in (tmp_path / "both" / "metrics.jsonl").read_text().splitlines()]
+    assert {"seed1/critic_loss", "seed2/critic_loss", "seed2/inference_loss", "env_steps"} <= set(rows[-1]) and "critic_loss" not in rows[
+        -1
+    ]
+    assert rows[-1]["env_steps"] == alone["env_steps"] == 4 * (8 + 20) and both["train_seeds"] == ["seed1", "seed2"]
+    alone_rows = [json.loads(line) for line in (tmp_path / "alone" / "metrics.jsonl").read_text().splitlines()]
+    for k in ("critic_loss", "inference_loss", "tracking_error"):
+        np.testing.assert_allclose([r[f"seed1/{k}"] for r in rows], [r[k] for r in alone_rows], rtol=1e-3, atol=1e-5)
+        assert all(r[f"seed1/{k}"] != r[f"seed2/{k}"] for r in rows)
+    one = json.loads((tmp_path / "both" / "seed1" / "eval.json").read_text())
+    headline = ("goal_mse_mean", "goal_mse_final", "vel_mse_mean", "vel_mse_first10", "vel_mse_final")
+    np.testing.assert_allclose([one[k] for k in headline], [alone["eval"][k] for k in headline], rtol=1e-3)
+    pooled = json.loads((tmp_path / "both" / "eval.json").read_text())
+    two = json.loads((tmp_path / "both" / "seed2" / "eval.json").read_text())
+    for k in headline:  # every (training, deployment) seed pair weighs the same: the pooled mean is the seeds' mean
+        assert pooled[k] == pytest.approx((one[k] + two[k]) / 2) and pooled["per_train_seed"]["seed2"][k] == two[k]
+
+
 @pytest.mark.parametrize("method", ["pearl", "rl2", "cemrl", "melts"])
 def test_baseline_train_stopped_and_resumed_ends_as_the_run_uninterrupted(method, tmp_path):
     """``baseline_train.py --method M --preset smoke`` on the simplified agent: a run stopped

@@ -134,7 +134,9 @@ class BaselineRunConfig:
     picks one; the others are not used), how long, and how it is scored: ``deploy``'s seeds,
     episodes per task and records (its high-level steps), a record every ``record_every`` env
     steps (the shared time axis: a ReMAP record is a stride of the deployment, about 8 env
-    steps)."""
+    steps); ``seeds`` training seeds run as one vmapped program (a body's MJX step is
+    latency-bound on a GPU: 4096 envs of HalfCheetah step in 1.13x the time of 1024 on an H100,
+    ``docs/benchmarks.md``)."""
 
     pearl: PearlConfig
     rl2: RL2Config
@@ -143,6 +145,7 @@ class BaselineRunConfig:
     deploy: DeployConfig = field(default_factory=DeployConfig)
     record_every: int = 8
     checkpoint_every: int = 10  # chunks
+    seeds: int = 1  # training seeds (--seed, --seed + 1, ...) as one vmapped program
     eval_every: int = 1  # chunks: the context methods' deterministic evaluation after every eval_every-th chunk and the last
     method: str = "pearl"  # one of BASELINE_METHODS
     cemrl: LatentConfig = field(default_factory=lambda: cemrl_config(env_config("halfcheetah")))
@@ -163,7 +166,7 @@ def validate_baseline_run(cfg: BaselineRunConfig, prefix: str = "") -> None:
     for name in LATENT_METHODS:
         validate_latent(getattr(cfg, name), f"{p}{name}")
     validate_deploy(cfg.deploy, f"{p}deploy")
-    _positive_ints(prefix or "run", cfg, ("total_steps", "chunk_steps", "record_every", "checkpoint_every", "eval_every"))
+    _positive_ints(prefix or "run", cfg, ("total_steps", "chunk_steps", "record_every", "checkpoint_every", "eval_every", "seeds"))
     if cfg.total_steps % cfg.chunk_steps:
         raise ConfigError(f"{p}total_steps", cfg.total_steps, f"a multiple of {p}chunk_steps={cfg.chunk_steps}")
     if cfg.method == "rl2" and cfg.chunk_steps % cfg.rl2.rollout_len:

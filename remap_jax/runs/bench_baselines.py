@@ -12,7 +12,9 @@ The context methods (PEARL, CEMRL, MELTS; :class:`remap_jax.baselines.context.Co
   ``grad_updates_per_step`` updates);
 - ``refit``: one refit of the learned prior (CEMRL, MELTS), which the loop runs every
   ``refit_every`` steps;
-- ``evaluate``: the deterministic episode on every env that the driver runs after each chunk.
+- ``evaluate``: the deterministic episode on every env that the driver runs after each chunk;
+- with ``--seeds N``, ``loop_step_N_seeds``: the loop step of N training seeds as lanes of one
+  vmapped program (``baseline_train.py --seeds N``), beside one seed's ``loop_step``.
 
 RL2 (:class:`remap_jax.baselines.rl2.RL2Program`): ``rollout`` (``rollout_len`` steps of every
 env) and ``update`` (a rollout and its PPO epochs).
@@ -26,6 +28,7 @@ a table to ``docs/benchmarks.md``."""
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import time
 from collections.abc import Callable
@@ -83,9 +86,10 @@ def repeated(one: Callable[[Any, jax.Array], Any], n: int, carries: bool) -> Cal
     return run
 
 
-def context_parts(cfg: BaselineRunConfig, seed: int) -> tuple[Any, dict[str, tuple[Callable, int]], dict[str, float]]:
+def context_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple[Callable, int]], dict[str, float]]:
     """The first state of ``cfg.method`` (a context method), its parts ``name -> (fn(state,
-    key), calls per timed run)``, and how often each runs in one chunk."""
+    key), calls per timed run)``, and how often each runs in one chunk; with ``seeds > 1`` also
+    ``loop_step_<seeds>_seeds``, the loop step of that many seeds vmapped (none of a chunk)."""
     module, mcfg, hp, _ = CONTEXT_METHODS[cfg.method](cfg)
     env = envs.make_from_config(mcfg.env)
     prog = module.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), mcfg, tracking_metrics)
@@ -105,10 +109,15 @@ def context_parts(cfg: BaselineRunConfig, seed: int) -> tuple[Any, dict[str, tup
     if prog.refit is not None:
         parts["refit"] = (lambda st, k: prog.refit(st._replace(key=k), hp), 1)
         per_chunk["refit"] = chunk // mcfg.refit_every
+    if seeds > 1:  # the loop step of `seeds` training seeds as lanes of one vmapped program (baseline_train.py --seeds)
+        lanes = jax.tree_util.tree_map(lambda x: jnp.stack([x] * seeds), state)
+        one = jax.vmap(lambda st, k: prog.steps(st._replace(key=k), hp, n)[0], in_axes=(0, None))
+        parts[f"loop_step_{seeds}_seeds"] = (lambda st, k: one(lanes, k), n)
+        per_chunk[f"loop_step_{seeds}_seeds"] = 0  # not a part of one seed's chunk
     return state, parts, per_chunk
 
 
-def rl2_parts(cfg: BaselineRunConfig, seed: int) -> tuple[Any, dict[str, tuple[Callable, int]], dict[str, float]]:
+def rl2_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple[Callable, int]], dict[str, float]]:
     """RL2's first state, its parts (a rollout; a rollout and its PPO epochs) and their counts
     in one chunk."""
     env = envs.make_from_config(cfg.rl2.env)
@@ -122,10 +131,10 @@ def rl2_parts(cfg: BaselineRunConfig, seed: int) -> tuple[Any, dict[str, tuple[C
     )
 
 
-def bench_method(cfg: BaselineRunConfig, repeats: int, seed: int) -> list[dict]:
+def bench_method(cfg: BaselineRunConfig, repeats: int, seed: int, seeds: int = 1) -> list[dict]:
     """One row per part of ``cfg.method``'s loop: ms per call, its compile seconds and its
     share of a chunk's estimate (the loop's steps, refits and evaluation)."""
-    state, parts, per_chunk = (rl2_parts if cfg.method == "rl2" else context_parts)(cfg, seed)
+    state, parts, per_chunk = (rl2_parts if cfg.method == "rl2" else context_parts)(cfg, seed, seeds)
     rows = []
     for name, (fn, calls) in parts.items():
         compile_s, s = timed(fn, state, repeats, seed)
@@ -159,12 +168,16 @@ def write_docs(rows: list[dict], preset: str, agent: str) -> str:
 
 def run(args: RunArgs, ns: argparse.Namespace) -> list[dict]:
     """The benchmark once its command line is read (``args``: the common flags, ``ns``: its own)."""
+    if ns.docs_from:
+        rows = json.loads(Path(ns.docs_from).read_text())
+        print(write_docs(rows, args.preset, ns.agent))
+        return rows
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows: list[dict] = []
     for m in ns.methods:
         cfg = baseline_preset(args.preset, m, ns.agent)
-        rows += bench_method(cfg, ns.repeats, args.seed)
+        rows += bench_method(cfg, ns.repeats, args.seed, ns.seeds)
         write_json(out / "bench_baselines.json", rows)
     print(markdown_table(rows, COLUMNS))
     if ns.docs:
