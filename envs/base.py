@@ -4,7 +4,8 @@ A :class:`TaskEnv` is a brax ``Env``: ``reset(key) -> State``, ``step(state, act
 It owns the task: ``reset`` samples one from the config's task suite (``reset_with_task`` takes
 one explicitly, for evaluation), ``set_task`` switches it mid-episode (for the curriculum), and
 ``step`` replaces the body's reward with the task reward ``-|target - Phi_u(s)|`` (over
-``|target|`` under ``cfg.reward == "relative"``; ``"forward"`` keeps brax's own locomotion reward
+``|target|`` under ``cfg.reward == "relative"``, on the velocity tasks only under
+``"relative_velocity"``; ``"forward"`` keeps brax's own locomotion reward
 for SAC benchmarks).
 Subclasses only say how the body resets and steps and what its abstract state ``(x, vx)`` is.
 """
@@ -69,7 +70,8 @@ class TaskEnv(Env, abc.ABC):
         zero = jnp.zeros_like(state.done)
         nstate = self._body_step(state.replace(done=zero, metrics=dict(state.metrics)), action)
         x, vx = self.abstract_state(nstate)
-        reward = nstate.reward if self.cfg.reward == "forward" else T.task_reward(self.task(nstate), x, vx, T.reward_floor(self.cfg))
+        task = self.task(nstate)
+        reward = nstate.reward if self.cfg.reward == "forward" else T.task_reward(task, x, vx, T.reward_floor(self.cfg, task.task_id))
         return self._with_task_metrics(nstate.replace(reward=reward.astype(jnp.float32), done=jnp.asarray(nstate.done, jnp.float32)))
 
     def task(self, state: State) -> T.Task:

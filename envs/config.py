@@ -25,7 +25,7 @@ TASK_NAMES: tuple[str, ...] = (
 # the choices of the string fields (each once: the field's type and the tuple checked against)
 Dynamics = Literal["mass_damper", "kinematic"]  # SimplifiedConfig.dynamics
 AbstractState = Literal["com", "root"]  # EnvConfig.abstract_state
-EnvReward = Literal["task", "relative", "forward"]  # EnvConfig.reward
+EnvReward = Literal["task", "relative", "relative_velocity", "forward"]  # EnvConfig.reward
 DYNAMICS: tuple[str, ...] = get_args(Dynamics)
 ABSTRACT_STATES: tuple[str, ...] = get_args(AbstractState)
 ENV_REWARDS: tuple[str, ...] = get_args(EnvReward)
@@ -100,7 +100,9 @@ class EnvConfig:
     terminate_when_unhealthy: bool = True
     # "task": -|target - Phi_u(s)|; "relative": the authors' -|target - Phi_u(s)| / |target|
     # (their simplified agent's reward, toy1d_multi._step), with |target| floored at
-    # relative_floor so that a goal near the start stays finite; "forward": the body's own brax
+    # relative_floor so that a goal near the start stays finite; "relative_velocity": relative on
+    # the velocity tasks, plain on the goals (a metre off a far goal costs what it costs on a
+    # near one); "forward": the body's own brax
     # reward (forward velocity + healthy bonus - control cost), to check SAC on the standard
     # locomotion benchmark
     reward: EnvReward = "task"

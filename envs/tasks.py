@@ -64,27 +64,32 @@ def task_quantity(x: jax.Array, vx: jax.Array, channel: jax.Array) -> jax.Array:
     return jnp.where(IS_VELOCITY[channel], vx, x)
 
 
-def task_reward(task: Task, x: jax.Array, vx: jax.Array, relative_floor: float = 0.0) -> jax.Array:
-    """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`); with
-    ``relative_floor > 0`` the relative form ``-|target - quantity| / max(|target|, relative_floor)``
-    (:func:`reward_floor`)."""
+def task_reward(task: Task, x: jax.Array, vx: jax.Array, relative_floor: jax.Array | float = 0.0) -> jax.Array:
+    """The task reward ``-|target - quantity|`` (paper Table `tab:low_level_task_config`); where
+    ``relative_floor > 0`` (a number, or one per task: :func:`reward_floor`) the relative form
+    ``-|target - quantity| / max(|target|, relative_floor)``."""
     return -scaled_error(task.target, task_quantity(x, vx, task.task_id), relative_floor)
 
 
-def scaled_error(target: jax.Array, quantity: jax.Array, relative_floor: float = 0.0) -> jax.Array:
+def scaled_error(target: jax.Array, quantity: jax.Array, relative_floor: jax.Array | float = 0.0) -> jax.Array:
     """``|target - quantity| / reward_scale(target)``: the task reward's cost, minus the reward of
     :func:`task_reward` for a quantity already read (deployment's contexts and its target
     inference, which inverts it)."""
     return jnp.abs(target - quantity) / reward_scale(target, relative_floor)
 
 
-def reward_scale(target: jax.Array, relative_floor: float = 0.0) -> jax.Array:
-    """What :func:`task_reward` divides the error by: ``max(|target|, relative_floor)``, or 1 for
-    the plain form (``relative_floor = 0``)."""
-    return jnp.maximum(jnp.abs(target), relative_floor) if relative_floor > 0 else jnp.ones_like(target)
+def reward_scale(target: jax.Array, relative_floor: jax.Array | float = 0.0) -> jax.Array:
+    """What :func:`task_reward` divides the error by: ``max(|target|, relative_floor)`` where the
+    floor is above 0, 1 (the plain form) where it is 0; the floor broadcasts against ``target``."""
+    floor = jnp.asarray(relative_floor, jnp.float32)
+    return jnp.where(floor > 0, jnp.maximum(jnp.abs(target), floor), 1.0)
 
 
-def reward_floor(cfg: EnvConfig) -> float:
-    """The ``relative_floor`` argument of :func:`task_reward` that ``cfg.reward`` asks for (0: the
-    plain form); the env's step and deployment's contexts read the reward through it."""
-    return cfg.relative_floor if cfg.reward == "relative" else 0.0
+def reward_floor(cfg: EnvConfig, task_id: jax.Array) -> jax.Array:
+    """The ``relative_floor`` argument of :func:`task_reward` that ``cfg.reward`` asks for on
+    tasks ``task_id`` (0: the plain form): ``cfg.relative_floor`` on every task under
+    ``"relative"``, on the velocity tasks only under ``"relative_velocity"`` (the goals keep the
+    plain form), 0 otherwise.  The env's step and deployment's contexts read the reward
+    through it."""
+    on = {"relative": jnp.ones_like(task_id, bool), "relative_velocity": IS_VELOCITY[task_id]}.get(cfg.reward)
+    return jnp.zeros(jnp.shape(task_id), jnp.float32) if on is None else jnp.where(on, cfg.relative_floor, 0.0).astype(jnp.float32)

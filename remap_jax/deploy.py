@@ -12,7 +12,8 @@ one ``lax.while_loop`` over *low-level* steps with a hold counter:
 * every low-level step: the frozen controller acts on ``(s, g)``;
 * at the end of a stride: the context gets ``(s_bar, r, s_bar')`` with ``r = -|target - Phi(s)|``
   (the task reward in the form the meta module trained on: over ``|target|`` where its
-  ``env.reward`` is ``"relative"``), the step's squared error is recorded, and (during adaptation) the
+  ``env.reward`` is ``"relative"``, on velocity tasks where it is ``"relative_velocity"``,
+  :func:`envs.tasks.reward_floor`), the step's squared error is recorded, and (during adaptation) the
   stride predictor gets the transition ``(obs, k, -|m_t - Phi_u(s)| - stride_cost k)``.
 
 The stride predictor is the only learner (a small SAC agent; each stride is a one-step episode,
@@ -154,10 +155,13 @@ def stride_of(action: jax.Array, max_stride: int) -> jax.Array:
     return (1 + jnp.round((jnp.clip(action[..., 0], -1, 1) + 1) / 2 * (max_stride - 1))).astype(jnp.int32)
 
 
-def infer_target(ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: jax.Array, relative_floor: float = 0.0) -> jax.Array:
+def infer_target(
+    ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: jax.Array, relative_floor: jax.Array | float = 0.0
+) -> jax.Array:
     """``target_source = "inferred"``: the target magnitude from the context alone.  The reward
     at the newest entry, ``r = -|m* - Phi'| / s(m*)`` (``s = 1``, or ``max(|m*|, relative_floor)``
-    under the relative reward, :func:`envs.tasks.task_reward`), leaves a few candidates for
+    under the relative reward, :func:`envs.tasks.task_reward`; the floor a number or one per
+    episode, :func:`envs.tasks.reward_floor` of ``channel``), leaves a few candidates for
     ``m*`` (:func:`target_candidates`); the one that also explains the entry before it (its
     reward's distance to ``r_prev`` smallest, the first on a tie) is taken.  With one entry the
     channel's direction decides (forward: the largest candidate, backward: the smallest); with
@@ -166,8 +170,9 @@ def infer_target(ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: 
     q_last = jnp.where(is_vel, ctx[..., -1, 4], ctx[..., -1, 3])
     q_prev = jnp.where(is_vel, ctx[..., -2, 4], ctx[..., -2, 3])
     d_last, d_prev = jnp.abs(ctx[..., -1, 2]), jnp.abs(ctx[..., -2, 2])
-    cands, valid = target_candidates(q_last, d_last, relative_floor)
-    fit = jnp.where(valid, jnp.abs(T.scaled_error(cands, q_prev[..., None], relative_floor) - d_prev[..., None]), jnp.inf)
+    floor = jnp.broadcast_to(jnp.asarray(relative_floor, jnp.float32), q_last.shape)
+    cands, valid = target_candidates(q_last, d_last, floor)
+    fit = jnp.where(valid, jnp.abs(T.scaled_error(cands, q_prev[..., None], floor[..., None]) - d_prev[..., None]), jnp.inf)
     two = jnp.take_along_axis(cands, jnp.argmin(fit, axis=-1)[..., None], axis=-1)[..., 0]
     forward = (channel == T.GOAL_FORWARD) | (channel == T.VELOCITY_FORWARD)
     one = jnp.where(forward, jnp.max(jnp.where(valid, cands, -jnp.inf), -1), jnp.min(jnp.where(valid, cands, jnp.inf), -1))
@@ -175,22 +180,23 @@ def infer_target(ctx: jax.Array, mask: jax.Array, channel: jax.Array, quantity: 
     return jnp.where((mask[..., -1] > 0) & jnp.any(valid, -1), est, quantity)
 
 
-def target_candidates(q: jax.Array, d: jax.Array, relative_floor: float = 0.0) -> tuple[jax.Array, jax.Array]:
-    """``(candidates, valid)`` (``(..., C)``): the targets ``m`` with ``|m - q| / s(m) = d``.
-    Plain reward (``s = 1``): ``q + d`` and ``q - d``.  Relative (``s = max(|m|, f)``): ``q +- d f``
-    where ``|m| <= f``, and ``q / (1 - d)``, ``q / (1 + d)`` where ``|m| >= f`` (``m - q = +-d |m|``);
-    each is kept only where it solves the equation on its own side of the floor.  At the start
-    (``q = 0``) every target beyond the floor gives ``d = 1``: only ``+-f``, the nearest targets
-    that explain the reward, are kept, so a strict deployment moves off the start toward the
-    channel's direction and reads the target once it has moved."""
-    if relative_floor <= 0:
-        c = jnp.stack([q + d, q - d], -1)
-        return c, jnp.ones(c.shape, bool)
-    f = relative_floor
-    c = jnp.stack([q + d * f, q - d * f, q / (1.0 - d), q / (1.0 + d)], -1)  # q / 0 at d = 1: not finite, not kept
+def target_candidates(q: jax.Array, d: jax.Array, relative_floor: jax.Array | float = 0.0) -> tuple[jax.Array, jax.Array]:
+    """``(candidates, valid)`` (``(..., 4)``): the targets ``m`` with ``|m - q| / s(m) = d``.
+    Plain reward (``s = 1``, where the floor is 0): ``q + d`` and ``q - d``.  Relative
+    (``s = max(|m|, f)``, where the floor ``f > 0``): ``q +- d f`` where ``|m| <= f``, and
+    ``q / (1 - d)``, ``q / (1 + d)`` where ``|m| >= f`` (``m - q = +-d |m|``); each is kept only
+    where it solves the equation on its own side of the floor.  At the start (``q = 0``) every
+    target beyond the floor gives ``d = 1``: only ``+-f``, the nearest targets that explain the
+    reward, are kept, so a strict deployment moves off the start toward the channel's direction
+    and reads the target once it has moved.  The floor is a number or one per entry of ``q``."""
+    f = jnp.broadcast_to(jnp.asarray(relative_floor, jnp.float32), q.shape)[..., None]
+    plain = jnp.stack([q + d, q - d, q, q], -1)
+    plain_ok = jnp.broadcast_to(jnp.array([True, True, False, False]), plain.shape)
+    c = jnp.stack([q + d * f[..., 0], q - d * f[..., 0], q / (1.0 - d), q / (1.0 + d)], -1)  # q / 0 at d = 1: not finite, not kept
     solves = jnp.isfinite(c) & (jnp.abs(T.scaled_error(c, q[..., None], f) - d[..., None]) <= 1e-4 * (1.0 + d[..., None]))
     side = jnp.concatenate([jnp.abs(c[..., :2]) <= f, jnp.abs(c[..., 2:]) >= f], -1)  # at |m| = f both forms agree
-    return jnp.nan_to_num(c), solves & side
+    relative = f > 0
+    return jnp.where(relative, jnp.nan_to_num(c), plain), jnp.where(relative, solves & side, plain_ok)
 
 
 class Decision(NamedTuple):
@@ -312,7 +318,10 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
     stride = make_agent(STRIDE_OBS, 1, s_cfg)
     s_hp = SACHParams.default(gamma=0.0, lr_actor=1e-3, lr_critic=1e-3, lr_alpha=1e-3, target_entropy_scale=1.0)
     H = meta_cfg.context_len
-    floor = T.reward_floor(meta_cfg.env)  # the contexts' reward in the form the module was trained on
+
+    def floor(task_id):  # the contexts' reward in the form the module was trained on, per task
+        return T.reward_floor(meta_cfg.env, task_id)
+
     v_lim = cfg.velocity_limit
     example = L.Transition(jnp.zeros(STRIDE_OBS), jnp.zeros(1), jnp.zeros(()), jnp.zeros(STRIDE_OBS), jnp.zeros(()), jnp.zeros(()))
     leak_index = {name: i for i, name in enumerate(LEAKS)}
@@ -396,7 +405,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             u = jnp.where(on("route_goal") & goal_executed, true_id, u)
             q_u = stack.task_quantity(c.s, u)
             m_prev = jnp.where((c.hl_step == 0) | (u != d.channel), q_u, d.magnitude)
-            m_star = jnp.where(inferred, infer_target(c.ctx, c.mask, u, q_u, floor), true_target)
+            m_star = jnp.where(inferred, infer_target(c.ctx, c.mask, u, q_u, floor(u)), true_target)
             m = residual_magnitude(m_prev, m_star, a_high[:, 0], ~goal_executed, v_lim)
             g = smai(u, m)
             p_obs = jnp.concatenate([g, q_u[:, None], (m - q_u)[:, None]], -1)
@@ -433,7 +442,7 @@ def make_deploy(meta_cfg: MetaConfig, low_cfg: LowLevelConfig, cfg: DeployConfig
             # the end of a stride: context, records, the stride predictor's transition
             sbar1 = abstract(s)
             q_true = stack.task_quantity(s, true_id)
-            r = -T.scaled_error(true_target, q_true, floor)  # the meta stage's reward form (T.task_reward)
+            r = -T.scaled_error(true_target, q_true, floor(true_id))  # the meta stage's reward form (T.task_reward)
             ctx, mask = select(close, V.push(c.ctx, c.mask, V.context_row(d.sbar_start, r, sbar1)), (c.ctx, c.mask))
 
             def put(name, v):

@@ -69,6 +69,21 @@ def test_inferred_target_under_the_relative_reward():
     np.testing.assert_allclose(infer_target(ctx, one, fwd, jnp.zeros(2), 1.0), [5.0, 0.5], rtol=1e-5)
 
 
+def test_inferred_target_with_a_floor_per_episode():
+    """``relative_velocity`` contexts: one floor per episode (:func:`envs.tasks.reward_floor` of
+    its channel), in one call.  A goal (floor 0, plain): positions 1 then 2 with rewards -3, -2
+    give 4, as under the plain reward.  A velocity (floor 1, relative), v* = 2.5: v = 1 then 2
+    give -1.5/2.5 and -0.5/2.5; the newest entry's candidates 2 +- 0.2 are above the floor
+    (dropped), 2 / 0.8 = 2.5 and 2 / 1.2 = 1.67; only 2.5 is 0.6 of itself from 1."""
+    ctx = jnp.zeros((2, 4, 5))
+    ctx = ctx.at[0, -2].set(jnp.array([0.0, 0, -3.0, 1.0, 0])).at[0, -1].set(jnp.array([1.0, 0, -2.0, 2.0, 0]))
+    ctx = ctx.at[1, -2].set(jnp.array([0.0, 0, -0.6, 0, 1.0])).at[1, -1].set(jnp.array([0, 1.0, -0.2, 0, 2.0]))
+    both = jnp.array([[0, 0, 1, 1]] * 2, jnp.float32)
+    channel = jnp.array([T.GOAL_FORWARD, T.VELOCITY_FORWARD])
+    floor = T.reward_floor(env_config("simplified", reward="relative_velocity"), channel)
+    np.testing.assert_allclose(infer_target(ctx, both, channel, jnp.zeros(2), floor), [4.0, 2.5], rtol=1e-5)
+
+
 def test_strict_deployment_recovers_the_target_from_contexts_of_either_reward_form():
     """With the high-level policy's output pinned at ``alpha = 1`` (``m_t = m*``) and the oracle
     channel, strict deployment (``target_source = "inferred"``) commands the true goal once the
@@ -86,13 +101,13 @@ def test_strict_deployment_recovers_the_target_from_contexts_of_either_reward_fo
     dcfg = DeployConfig(episodes_per_task=2, high_level_steps=6, max_stride=2, seeds=1, adaptation_episodes=2, stride_hidden=(8,),
                         target_source="inferred", channel_source="oracle")  # fmt: skip
     goals = T.Task(jnp.array([0, 0, 1, 1], jnp.int32), jnp.array([4.0, 0.6, -3.0, -7.5]))
-    for reward in ("task", "relative"):
+    for reward in ("task", "relative", "relative_velocity"):  # relative_velocity: plain on the goals
         cfg = dataclasses.replace(meta_cfg, env=dataclasses.replace(meta_cfg.env, reward=reward))
         prog = make_deploy(cfg, low_cfg, dcfg)
         st, buf = prog.init_stride(jax.random.PRNGKey(2))
         rec = prog.run(mods, st, buf, jax.random.PRNGKey(4), goals, False)[2]
         np.testing.assert_allclose(rec["command"][:, 2:], np.broadcast_to(np.asarray(goals.target)[:, None], (4, 4)), rtol=1e-4, atol=1e-4)
-        first = [4.0, 0.6, -3.0, -7.5] if reward == "task" else [1.0, 0.6, -1.0, -1.0]
+        first = [1.0, 0.6, -1.0, -1.0] if reward == "relative" else [4.0, 0.6, -3.0, -7.5]
         np.testing.assert_allclose(rec["command"][:, 1], first, rtol=1e-4)
 
 

@@ -67,9 +67,35 @@ def test_relative_reward_by_hand(task_id, target, x, vx, expected):
     task = T.make_task(task_id, target)
     assert float(T.task_reward(task, jnp.float32(x), jnp.float32(vx), 1.0)) == pytest.approx(expected)
     cfg = env_config("simplified", reward="relative")
-    assert T.reward_floor(cfg) == 1.0 and T.reward_floor(dataclasses.replace(cfg, reward="task")) == 0.0
+    tid = jnp.int32(task_id)
+    assert float(T.reward_floor(cfg, tid)) == 1.0 and float(T.reward_floor(dataclasses.replace(cfg, reward="task"), tid)) == 0.0
     env = envs.make_from_config(cfg)
     s = env.step(env.reset_with_task(jax.random.PRNGKey(0), task), jnp.array([0.7]))
     x1, v1 = (float(v) for v in s.obs)
     q = v1 if task_id >= 2 else x1
     assert float(s.reward) == pytest.approx(-abs(target - q) / max(abs(target), 1.0), rel=1e-6)
+
+
+def test_relative_velocity_reward_is_plain_on_goals_and_relative_on_velocities_by_hand():
+    """``env.reward = "relative_velocity"``: the floor is 0 on the goal tasks and
+    ``relative_floor`` on the velocity ones, so a goal pays ``-|target - x|`` (4 m goal from
+    1.5 m: -2.5; -2 m from 1 m: -3) and a velocity ``-|target - vx| / max(|target|, 1)``
+    (2 m/s at 0.5: -0.75; -0.5 m/s at rest: -0.5, the floor); the simplified agent's step pays
+    the same."""
+    import envs
+    from remap_jax.config import env_config
+
+    cfg = env_config("simplified", reward="relative_velocity")
+    ids = jnp.arange(4, dtype=jnp.int32)
+    np.testing.assert_array_equal(np.asarray(T.reward_floor(cfg, ids)), [0.0, 0.0, 1.0, 1.0])
+    cases = [(0, 4.0, 1.5, 0.0, -2.5), (1, -2.0, 1.0, 0.0, -3.0), (2, 2.0, 0.0, 0.5, -0.75), (3, -0.5, 0.0, 0.0, -0.5)]
+    for task_id, target, x, vx, expected in cases:
+        task = T.make_task(task_id, target)
+        got = T.task_reward(task, jnp.float32(x), jnp.float32(vx), T.reward_floor(cfg, task.task_id))
+        assert float(got) == pytest.approx(expected)
+    env = envs.make_from_config(cfg)
+    for task_id, target in ((0, 4.0), (2, 2.0)):
+        s = env.step(env.reset_with_task(jax.random.PRNGKey(0), T.make_task(task_id, target)), jnp.array([0.7]))
+        x1, v1 = (float(v) for v in s.obs)
+        expected = -abs(target - v1) / max(abs(target), 1.0) if task_id >= 2 else -abs(target - x1)
+        assert float(s.reward) == pytest.approx(expected, rel=1e-6)
