@@ -36,7 +36,7 @@ def test_bench_envs_smoke(tmp_path):
 
 def test_bench_baselines_repeats_a_part_and_shares_out_a_chunk():
     """``repeated``: a part that carries its state runs ``n`` times in a row (2 + 5 x 1), one
-    that does not keeps the state and sums its outputs (4 calls of 2 x 3); ``with_shares``: a
+    that does not sums its outputs on the unchanged state (4 calls of 2 x 3); ``with_shares``: a
     context method's chunk is its loop steps, refits and evaluation (500 x 2 ms + 2 x 100 ms +
     800 ms = 2 s), each part's share of it by hand."""
     import jax
@@ -45,9 +45,8 @@ def test_bench_baselines_repeats_a_part_and_shares_out_a_chunk():
     from remap_jax.runs.bench_baselines import repeated, with_shares
 
     key = jax.random.PRNGKey(0)
-    assert float(jax.jit(repeated(lambda s, k: s + 1.0, 5, True))(jnp.float32(2.0), key)[0]) == 7.0
-    state, acc = jax.jit(repeated(lambda s, k: 2.0 * s, 4, False))(jnp.float32(3.0), key)
-    assert float(state) == 3.0 and float(acc) == 24.0
+    assert float(jax.jit(repeated(lambda s, k: s + 1.0, 5, True))(jnp.float32(2.0), key)) == 7.0
+    assert float(jax.jit(repeated(lambda s, k: 2.0 * s, 4, False))(jnp.float32(3.0), key)) == 24.0
     rows = [{"method": "melts", "part": p, "ms_per_call": ms, "per_chunk": n}
             for p, ms, n in (("posterior", 0.5, 500), ("loop_step", 2.0, 500), ("refit", 100.0, 2), ("evaluate", 800.0, 1))]  # fmt: skip
     shares = {r["part"]: r["share_of_chunk"] for r in with_shares(rows)}

@@ -58,45 +58,50 @@ def timed(fn: Callable[[Any, jax.Array], Any], state: Any, repeats: int, seed: i
     t0 = time.perf_counter()
     jax.block_until_ready(f(state, key))
     compile_s = time.perf_counter() - t0
+    keys = jax.block_until_ready(
+        [jax.random.fold_in(key, i + 1) for i in range(repeats)]
+    )  # made first: fold_in's own dispatch is not timed
     times = []
-    for i in range(repeats):
+    for k in keys:
         t0 = time.perf_counter()
-        jax.block_until_ready(f(state, jax.random.fold_in(key, i + 1)))
+        jax.block_until_ready(f(state, k))
         times.append(time.perf_counter() - t0)
     return compile_s, statistics.median(times)
 
 
 def repeated(one: Callable[[Any, jax.Array], Any], n: int, carries: bool) -> Callable[[Any, jax.Array], Any]:
     """``one(state, key)`` scanned ``n`` times with a key of its own each: a part that
-    ``carries`` returns the next state; one that does not returns an output, summed into a
-    carried scalar so that it is not dead code (each call's key keeps it from being
+    ``carries`` returns the next state, carried through the scan (the last one returned); one
+    that does not returns an output, summed into a carried scalar (returned) so that it is not
+    dead code, while the state stays a loop-invariant input of the scan (neither carried nor
+    returned, so not copied; each call's key keeps the part itself from being
     loop-invariant)."""
 
     def run(state, key):
-        def body(carry, k):
-            st, acc = carry
-            out = one(st, k)
-            if carries:
-                return (out, acc), None
-            return (st, acc + sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in jax.tree_util.tree_leaves(out))), None
+        keys = jax.random.split(key, n)
+        if carries:
+            return jax.lax.scan(lambda st, k: (one(st, k), None), state, keys)[0]
 
-        (st, acc), _ = jax.lax.scan(body, (state, jnp.float32(0.0)), jax.random.split(key, n))
-        return st, acc
+        def body(acc, k):
+            return acc + sum(jnp.sum(jnp.asarray(x, jnp.float32)) for x in jax.tree_util.tree_leaves(one(state, k))), None
+
+        return jax.lax.scan(body, jnp.float32(0.0), keys)[0]  # the state is not returned: no copy of it
 
     return run
 
 
-def context_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple[Callable, int]], dict[str, float]]:
+def context_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple], dict[str, float]]:
     """The first state of ``cfg.method`` (a context method), its parts ``name -> (fn(state,
-    key), calls per timed run)``, and how often each runs in one chunk; with ``seeds > 1`` also
-    ``loop_step_<seeds>_seeds``, the loop step of that many seeds vmapped (none of a chunk)."""
+    key), calls per timed run[, the state it is timed on])``, and how often each runs in one
+    chunk; with ``seeds > 1`` also ``loop_step_<seeds>_seeds``, the loop step of that many seeds
+    vmapped, timed on their stacked states (none of a chunk)."""
     module, mcfg, hp, _ = CONTEXT_METHODS[cfg.method](cfg)
     env = envs.make_from_config(mcfg.env)
     prog = module.make_train(lambda n, training: envs.wrap(env, n, auto_reset=training), mcfg, tracking_metrics)
     state = jax.jit(prog.init)(jax.random.PRNGKey(seed), hp)
     batch, learner, n = mcfg.sac.batch_size, prog.learner, 10
-    parts: dict[str, tuple[Callable, int]] = {
-        "posterior": (repeated(lambda st, k: learner.posterior(st.agent, st.ctx + 1e-6 * jax.random.normal(k, st.ctx.shape), st.mask), n, False), n),
+    parts: dict[str, tuple] = {
+        "posterior": (repeated(lambda st, k: learner.posterior(st.agent, st.ctx + 1e-6 * jax.random.uniform(k, ()), st.mask), n, False), n),
         "env_step": (repeated(lambda st, k: prog.env_step(st, k, False)[0], n, True), n),
         "sample": (repeated(lambda st, k: prog.sample_batch(st.buffer, k, batch), n, False), n),
         "update": (repeated(lambda st, k: st._replace(agent=learner.update(st.agent, prog.sample_batch(st.buffer, k, batch), hp, k)[0]), n, True), n),
@@ -112,12 +117,12 @@ def context_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[An
     if seeds > 1:  # the loop step of `seeds` training seeds as lanes of one vmapped program (baseline_train.py --seeds)
         lanes = jax.tree_util.tree_map(lambda x: jnp.stack([x] * seeds), state)
         one = jax.vmap(lambda st, k: prog.steps(st._replace(key=k), hp, n)[0], in_axes=(0, None))
-        parts[f"loop_step_{seeds}_seeds"] = (lambda st, k: one(lanes, k), n)
+        parts[f"loop_step_{seeds}_seeds"] = (one, n, lanes)  # timed on the lanes' state, not the one seed's
         per_chunk[f"loop_step_{seeds}_seeds"] = 0  # not a part of one seed's chunk
     return state, parts, per_chunk
 
 
-def rl2_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple[Callable, int]], dict[str, float]]:
+def rl2_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple], dict[str, float]]:
     """RL2's first state, its parts (a rollout; a rollout and its PPO epochs) and their counts
     in one chunk."""
     env = envs.make_from_config(cfg.rl2.env)
@@ -136,8 +141,8 @@ def bench_method(cfg: BaselineRunConfig, repeats: int, seed: int, seeds: int = 1
     share of a chunk's estimate (the loop's steps, refits and evaluation)."""
     state, parts, per_chunk = (rl2_parts if cfg.method == "rl2" else context_parts)(cfg, seed, seeds)
     rows = []
-    for name, (fn, calls) in parts.items():
-        compile_s, s = timed(fn, state, repeats, seed)
+    for name, (fn, calls, *own) in parts.items():  # a part may bring its own state (the seeds' lanes)
+        compile_s, s = timed(fn, own[0] if own else state, repeats, seed)
         rows.append({"method": cfg.method, "part": name, "calls": calls, "ms_per_call": 1e3 * s / calls, "compile_s": compile_s,
                      "per_chunk": per_chunk[name], "device": device_name()})  # fmt: skip
         print(f"{cfg.method:6s} {name:10s} {rows[-1]['ms_per_call']:10.3f} ms/call (compile {compile_s:6.1f} s)", flush=True)
