@@ -91,5 +91,5 @@ def reward_floor(cfg: EnvConfig, task_id: jax.Array) -> jax.Array:
     ``"relative"``, on the velocity tasks only under ``"relative_velocity"`` (the goals keep the
     plain form), 0 otherwise.  The env's step and deployment's contexts read the reward
     through it."""
-    on = {"relative": jnp.ones_like(task_id, bool), "relative_velocity": IS_VELOCITY[task_id]}.get(cfg.reward)
-    return jnp.zeros(jnp.shape(task_id), jnp.float32) if on is None else jnp.where(on, cfg.relative_floor, 0.0).astype(jnp.float32)
+    on = {"relative": True, "relative_velocity": IS_VELOCITY[task_id]}.get(cfg.reward, False)
+    return jnp.broadcast_to(jnp.where(on, cfg.relative_floor, 0.0), jnp.shape(task_id)).astype(jnp.float32)

@@ -170,7 +170,7 @@ def infer_target(
     q_last = jnp.where(is_vel, ctx[..., -1, 4], ctx[..., -1, 3])
     q_prev = jnp.where(is_vel, ctx[..., -2, 4], ctx[..., -2, 3])
     d_last, d_prev = jnp.abs(ctx[..., -1, 2]), jnp.abs(ctx[..., -2, 2])
-    floor = jnp.broadcast_to(jnp.asarray(relative_floor, jnp.float32), q_last.shape)
+    floor = jnp.asarray(relative_floor, jnp.float32)
     cands, valid = target_candidates(q_last, d_last, floor)
     fit = jnp.where(valid, jnp.abs(T.scaled_error(cands, q_prev[..., None], floor[..., None]) - d_prev[..., None]), jnp.inf)
     two = jnp.take_along_axis(cands, jnp.argmin(fit, axis=-1)[..., None], axis=-1)[..., 0]
@@ -189,14 +189,13 @@ def target_candidates(q: jax.Array, d: jax.Array, relative_floor: jax.Array | fl
     target beyond the floor gives ``d = 1``: only ``+-f``, the nearest targets that explain the
     reward, are kept, so a strict deployment moves off the start toward the channel's direction
     and reads the target once it has moved.  The floor is a number or one per entry of ``q``."""
-    f = jnp.broadcast_to(jnp.asarray(relative_floor, jnp.float32), q.shape)[..., None]
-    plain = jnp.stack([q + d, q - d, q, q], -1)
-    plain_ok = jnp.broadcast_to(jnp.array([True, True, False, False]), plain.shape)
-    c = jnp.stack([q + d * f[..., 0], q - d * f[..., 0], q / (1.0 - d), q / (1.0 + d)], -1)  # q / 0 at d = 1: not finite, not kept
+    f = jnp.asarray(relative_floor, jnp.float32)
+    plain = jnp.stack([q + d, q - d, q, q], -1)  # the last two: not candidates of the plain form
+    c = jnp.stack([q + d * f, q - d * f, q / (1.0 - d), q / (1.0 + d)], -1)  # q / 0 at d = 1: not finite, not kept
+    f = f[..., None]
     solves = jnp.isfinite(c) & (jnp.abs(T.scaled_error(c, q[..., None], f) - d[..., None]) <= 1e-4 * (1.0 + d[..., None]))
     side = jnp.concatenate([jnp.abs(c[..., :2]) <= f, jnp.abs(c[..., 2:]) >= f], -1)  # at |m| = f both forms agree
-    relative = f > 0
-    return jnp.where(relative, jnp.nan_to_num(c), plain), jnp.where(relative, solves & side, plain_ok)
+    return jnp.where(f > 0, jnp.nan_to_num(c), plain), jnp.where(f > 0, solves & side, jnp.array([True, True, False, False]))
 
 
 class Decision(NamedTuple):

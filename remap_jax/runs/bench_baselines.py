@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -45,27 +44,18 @@ from remap_jax.config import BaselineRunConfig, baseline_preset
 from remap_jax.env_train import tracking_metrics
 from remap_jax.report import BENCHMARKS, markdown_table, update_markdown_section, write_json
 from remap_jax.runs.baseline_train import CONTEXT_METHODS
-from remap_jax.runs.runlog import device_name
+from remap_jax.runs.runlog import device_name, time_calls
 
 COLUMNS = ["method", "part", "calls", "ms_per_call", "compile_s", "per_chunk", "share_of_chunk", "chunk_s_estimate"]
 
 
 def timed(fn: Callable[[Any, jax.Array], Any], state: Any, repeats: int, seed: int) -> tuple[float, float]:
-    """``(compile seconds, median seconds)`` of ``jax.jit(fn)(state, key)`` over ``repeats``
-    calls after the compiling one, each blocked until its result is ready."""
+    """``(compile seconds, median seconds)`` of ``jax.jit(fn)(state, key)``: the benchmark
+    scripts' timing loop (:func:`remap_jax.runs.runlog.time_calls`), each call with a key of its
+    own, the keys made first (so that their ``fold_in`` is not timed)."""
     f = jax.jit(fn)
-    key = jax.random.PRNGKey(seed)
-    t0 = time.perf_counter()
-    jax.block_until_ready(f(state, key))
-    compile_s = time.perf_counter() - t0
-    keys = jax.block_until_ready(
-        [jax.random.fold_in(key, i + 1) for i in range(repeats)]
-    )  # made first: fold_in's own dispatch is not timed
-    times = []
-    for k in keys:
-        t0 = time.perf_counter()
-        jax.block_until_ready(f(state, k))
-        times.append(time.perf_counter() - t0)
+    keys = jax.block_until_ready([jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(repeats + 1)])
+    _, compile_s, times = time_calls(lambda _, i: f(state, keys[i]), None, repeats)
     return compile_s, statistics.median(times)
 
 
@@ -122,7 +112,7 @@ def context_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[An
     return state, parts, per_chunk
 
 
-def rl2_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, dict[str, tuple], dict[str, float]]:
+def rl2_parts(cfg: BaselineRunConfig, seed: int) -> tuple[Any, dict[str, tuple], dict[str, float]]:
     """RL2's first state, its parts (a rollout; a rollout and its PPO epochs) and their counts
     in one chunk."""
     env = envs.make_from_config(cfg.rl2.env)
@@ -138,8 +128,9 @@ def rl2_parts(cfg: BaselineRunConfig, seed: int, seeds: int = 1) -> tuple[Any, d
 
 def bench_method(cfg: BaselineRunConfig, repeats: int, seed: int, seeds: int = 1) -> list[dict]:
     """One row per part of ``cfg.method``'s loop: ms per call, its compile seconds and its
-    share of a chunk's estimate (the loop's steps, refits and evaluation)."""
-    state, parts, per_chunk = (rl2_parts if cfg.method == "rl2" else context_parts)(cfg, seed, seeds)
+    share of a chunk's estimate (the loop's steps, refits and evaluation); ``seeds`` (the
+    context methods) adds the loop step of that many seeds vmapped."""
+    state, parts, per_chunk = rl2_parts(cfg, seed) if cfg.method == "rl2" else context_parts(cfg, seed, seeds)
     rows = []
     for name, (fn, calls, *own) in parts.items():  # a part may bring its own state (the seeds' lanes)
         compile_s, s = timed(fn, own[0] if own else state, repeats, seed)
